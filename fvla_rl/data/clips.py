@@ -21,8 +21,9 @@ Why 4N+1: the Wan 3D-VAE encodes the first frame alone and then every 4 frames i
 frame, so a clip must have 1 + 4N frames (diffusers silently drops the rest).
 
 Built on TorchRL's ``SliceSampler`` (trajectory key = ``episode``, ``strict_length=True``,
-``cache_values=True``): it draws the window starts; the gathers of the selected frames and of the
-chunk are index arithmetic on the memory-mapped storage (uint8 stays uint8).
+``cache_values=True``): it draws the window starts (over an in-memory copy of the episode column);
+the gathers of the selected frames and of the chunk are index arithmetic on the memory-mapped
+storage (uint8 stays uint8). A sampler sees the episodes committed when it was built.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ class ClipSampler:
         pixels: bool = True,
         generator: torch.Generator | None = None,
     ):
-        from torchrl.data import SliceSampler
+        from torchrl.data import LazyTensorStorage, SliceSampler
 
         self.offsets = torch.tensor(frame_offsets(horizon, frames))
         self.store, self.batch_size, self.horizon, self.chunk, self.pixels = store, batch_size, horizon, chunk, pixels
@@ -106,8 +107,15 @@ class ClipSampler:
         self._sampler = SliceSampler(
             slice_len=horizon, traj_key=keys.EPISODE, strict_length=True, cache_values=True
         )
-        self._generator = generator
+        # SliceSampler indexes its storage's rows while building indices (to read trajectory ends):
+        # on the frame store that would read every sampled frame's pixels once more. It samples over
+        # an in-memory copy of the episode column instead (8 bytes per frame), measured 2x faster
+        # end to end (docs/benchmarks.md).
         self._data = store.storage._storage
+        n = store.num_frames
+        self._index_storage = LazyTensorStorage(n)
+        self._index_storage.set(torch.arange(n), TensorDict({keys.EPISODE: self._data[keys.EPISODE][:n].clone()}, [n]))
+        self._generator = generator
         self._instructions = [store.meta.instructions.get(t, t) for t in store.meta.tasks]
 
     def sample_starts(self) -> torch.Tensor:
@@ -115,9 +123,9 @@ class ClipSampler:
         if self._generator is not None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(int(torch.randint(2**62, (1,), generator=self._generator)))
-                idx, _ = self._sampler.sample(self.store.storage, self.batch_size * self.horizon)
+                idx, _ = self._sampler.sample(self._index_storage, self.batch_size * self.horizon)
         else:
-            idx, _ = self._sampler.sample(self.store.storage, self.batch_size * self.horizon)
+            idx, _ = self._sampler.sample(self._index_storage, self.batch_size * self.horizon)
         idx = idx[0] if isinstance(idx, tuple) else idx
         return torch.as_tensor(idx).reshape(self.batch_size, self.horizon)[:, 0]
 

@@ -63,18 +63,33 @@ class AssetMissingError(RuntimeError):
 
 
 def canonical_task(task: str) -> str:
-    """'PickCube' -> 'PickCube-v1'; raises :class:`UnknownTaskError` with the known tasks."""
+    """'PickCube' -> 'PickCube-v1'; raises :class:`UnknownTaskError` listing the known tasks.
+
+    Tasks of the instruction table are known without importing ManiSkill; any other task registered
+    in ManiSkill is accepted too (its instruction is derived from its name).
+    """
     name = task if re.search(r"-v\d+$", task) else f"{task}-v1"
-    if name not in TASK_INSTRUCTIONS:
-        raise UnknownTaskError(
-            f"unknown task {task!r}: fvla_rl knows {sorted(TASK_INSTRUCTIONS)}. To add one, put its "
-            "ManiSkill id and an instruction in fvla_rl.envs.maniskill.TASK_INSTRUCTIONS."
-        )
-    return name
+    if name in TASK_INSTRUCTIONS:
+        return name
+    import mani_skill.envs  # noqa: F401
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if name in REGISTERED_ENVS:
+        return name
+    raise UnknownTaskError(
+        f"unknown task {task!r}: neither fvla_rl's instruction table nor ManiSkill {mani_skill_version()} "
+        f"has it. Tasks with instructions: {sorted(TASK_INSTRUCTIONS)}. To add one, put its ManiSkill id "
+        "and an instruction in fvla_rl.envs.maniskill.TASK_INSTRUCTIONS."
+    )
 
 
 def instruction_for(task: str) -> str:
-    return TASK_INSTRUCTIONS[canonical_task(task)]
+    """The task's language instruction (from the table, else from its name: 'PickSingleYCB' -> 'pick single ycb')."""
+    name = canonical_task(task)
+    if name in TASK_INSTRUCTIONS:
+        return TASK_INSTRUCTIONS[name]
+    words = re.findall(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|\d+", name.split("-")[0])
+    return " ".join(w.lower() for w in words)
 
 
 def check_assets(task: str) -> None:
@@ -284,7 +299,7 @@ def make_env(
         wrapped = gpu_cls(env, device=device or "cuda", num_envs=num_envs)
     wrapped.set_info_dict_reader(_success_reader(wrapped))
     task_name = canonical_task(task)
-    out = TransformedEnv(wrapped, instr_cls(TASK_INSTRUCTIONS[task_name]))
+    out = TransformedEnv(wrapped, instr_cls(instruction_for(task_name)))
     out.task = task_name
     out.max_episode_steps = int(raw.spec.max_episode_steps or raw.unwrapped.spec.max_episode_steps or 100)
     return out

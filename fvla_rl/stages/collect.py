@@ -134,7 +134,10 @@ def _hydra_main():
     @hydra.main(config_path=str(CONF_DIR), config_name="collect", version_base="1.3")
     def main(dcfg) -> None:
         cfg = CollectConfig(**OmegaConf.to_container(dcfg, resolve=True))
-        store = collect(cfg)
+        try:
+            store = collect(cfg)
+        except KeyboardInterrupt:
+            sys.exit(130)
         print(format_summary(store.summary()))
 
     main()

@@ -1,0 +1,118 @@
+"""Collection on the real simulator with real Ray workers, into a real store on disk."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from fvla_rl import keys
+from fvla_rl.data.store import EpisodeStore
+from fvla_rl.stages.collect import CollectConfig, collect, plan_jobs
+
+
+def _assert_consistent(store: EpisodeStore):
+    """Whole episodes only: every committed episode's rows carry its id and consecutive steps."""
+    assert store.num_frames == sum(e.length for e in store.meta.episodes)
+    for i, rec in enumerate(store.meta.episodes):
+        ep = store.episode(i)
+        assert ep[keys.EPISODE].unique().tolist() == [rec.id]
+        assert torch.equal(ep[keys.STEP], torch.arange(rec.length))
+        assert bool(ep[keys.NEXT, keys.DONE][-1]) and not ep[keys.NEXT, keys.DONE][:-1].any()
+    seeds = [(e.task, e.seed) for e in store.meta.episodes]
+    assert len(seeds) == len(set(seeds)), "duplicate episodes"
+
+
+def test_unknown_task_fails_before_any_work():
+    from fvla_rl.envs.maniskill import UnknownTaskError
+
+    with pytest.raises(UnknownTaskError):
+        CollectConfig(tasks=["PickCube", "NotATask"])
+
+
+def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_episode):
+    from fvla_rl.data.store import StoreMeta
+
+    store = EpisodeStore.create(tmp_path / "s", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
+    store.append_episode(make_episode(5), task="PickCube-v1", seed=10)
+    store.mark_failed("PickCube-v1", 11)
+    cfg = CollectConfig(tasks=["PickCube", "PushCube"], episodes_per_task=2, seed=10, store=str(tmp_path / "s"))
+    jobs, need = plan_jobs(store, cfg)
+    assert need == {"PickCube-v1": 1, "PushCube-v1": 2}
+    first = [next(jobs) for _ in range(4)]
+    assert first == [("PushCube-v1", 10), ("PushCube-v1", 11), ("PickCube-v1", 12), ("PushCube-v1", 12)]
+
+
+def test_demos_of_two_tasks_with_two_ray_workers_end_to_end(tmp_path):
+    cfg = CollectConfig(tasks=["PickCube", "PushCube"], episodes_per_task=1, workers=2, resolution=32,
+                        store=str(tmp_path / "store"), progress=False)
+    collect(cfg)
+    store = EpisodeStore.open(tmp_path / "store")
+    assert sorted(e.task for e in store.meta.episodes) == ["PickCube-v1", "PushCube-v1"]
+    assert {e.worker for e in store.meta.episodes} <= {0, 1}
+    assert all(e.success for e in store.meta.episodes)
+    _assert_consistent(store)
+    ep = store.episode(0)
+    assert ep[keys.PIXELS].shape[1:] == (2, 3, 32, 32) and ep[keys.PIXELS].float().std() > 5
+    assert store.meta.provenance["collect"][0]["workers"] == 2
+    # a second run of the same config does nothing: the store already has what was asked
+    collect(cfg)
+    assert len(EpisodeStore.open(tmp_path / "store")) == 2
+
+
+def _wait_for(pred, timeout, what):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+def _episodes(path):
+    try:
+        return len(EpisodeStore.open(path))
+    except Exception:  # noqa: BLE001 (not created yet)
+        return 0
+
+
+def _ray_worker_pids(driver_pid):
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines() if "ray::EpisodeWorker" in line]
+
+
+def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
+    """SIGKILL a Ray worker mid-run (it is replaced, its episode redone), then Ctrl-C the driver;
+    the store holds whole episodes only, and rerunning continues to the requested count."""
+    store_path = tmp_path / "store"
+    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=4",
+            "workers=2", "resolution=32", f"store={store_path}", "progress=false",
+            f"hydra.run.dir={tmp_path / 'hydra'}"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
+        pids = _ray_worker_pids(proc.pid)
+        assert pids, "no Ray worker process found"
+        os.kill(pids[0], signal.SIGKILL)
+        _wait_for(lambda: _episodes(store_path) >= 2, 300, "an episode after the kill")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "died" in out and "replacing" in out, out[-2000:]
+    store = EpisodeStore.open(store_path)
+    _assert_consistent(store)
+    n_before = len(store)
+    seeds_before = [e.seed for e in store.meta.episodes]
+    assert 2 <= n_before <= 4
+    # resume: the same request, continued (in-process worker this time), no duplicates
+    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=4, workers=0, resolution=32,
+                          store=str(store_path), progress=False))
+    store = EpisodeStore.open(store_path)
+    assert len(store) == 4
+    _assert_consistent(store)
+    assert [e.seed for e in store.meta.episodes[:n_before]] == seeds_before  # kept, and continued after

@@ -1,0 +1,75 @@
+import pytest
+import torch
+
+from fvla_rl import keys
+from fvla_rl.envs.maniskill import (
+    TASK_INSTRUCTIONS,
+    AssetMissingError,
+    UnknownTaskError,
+    canonical_task,
+    instruction_for,
+    make_env,
+    make_gym_env,
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("PickCube", resolution=32)
+    yield e
+    e.close()
+
+
+def test_env_specs_pass(env):
+    from torchrl.envs.utils import check_env_specs
+
+    check_env_specs(env)
+
+
+def test_two_views_and_proprio_shapes(env):
+    td = env.rollout(3)
+    assert td[keys.PIXELS].shape == (3, 2, 3, 32, 32)
+    assert td[keys.PIXELS].dtype == torch.uint8
+    assert td[keys.PROPRIO].shape == (3, 18)
+    assert td[keys.ACTION].shape == (3, 7)  # pd_ee_delta_pose
+    assert td[keys.NEXT, keys.SUCCESS].dtype == torch.bool
+    # both views are real renders, and they differ (third-person vs wrist)
+    first = td[keys.PIXELS][0].float()
+    assert first[0].std() > 5 and first[1].std() > 5
+    assert (first[0] - first[1]).abs().mean() > 5
+
+
+def test_instruction_is_the_tasks(env):
+    td = env.reset()
+    assert td[keys.INSTRUCTION] == TASK_INSTRUCTIONS["PickCube-v1"]
+
+
+def test_every_task_has_its_own_instruction():
+    assert len(set(TASK_INSTRUCTIONS.values())) == len(TASK_INSTRUCTIONS)
+    assert instruction_for("StackCube") == TASK_INSTRUCTIONS["StackCube-v1"]
+
+
+def test_unknown_task_error_lists_known_tasks():
+    with pytest.raises(UnknownTaskError, match="PickCube-v1"):
+        canonical_task("FlyToTheMoon")
+
+
+def test_task_needing_download_names_asset_and_leaves_no_folder():
+    from mani_skill.utils import assets
+
+    src = assets.DATA_SOURCES["ycb"]
+    target = src.output_dir / src.target_path
+    existed = target.exists()
+    with pytest.raises(AssetMissingError, match=r"(?s)ycb.*download_asset ycb"):
+        make_gym_env("PickSingleYCB", resolution=32)
+    assert target.exists() == existed
+
+
+def test_lite_wrist_camera_keeps_hand_view_identical():
+    """The lite URDF only swaps the camera body's visual: the wrist camera sees the same image."""
+    imgs = {}
+    for lite in (False, True):
+        e = make_env("PickCube", resolution=32, lite_wrist_camera=lite)
+        imgs[lite] = e.reset(seed=3)[keys.PIXELS]
+        e.close()
+    assert torch.equal(imgs[False][1], imgs[True][1])
