@@ -1,0 +1,140 @@
+import pytest
+import torch
+
+from fvla_rl.models.tokenizer import TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames, fit_compact_vae, load_vae, wan_vae_config
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    torch.manual_seed(0)
+    return build_tokenizer("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+
+
+def clips(b=2, t=5, r=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, t, 2, 3, r, r), dtype=torch.uint8, generator=g)
+
+
+def test_clip_tokens_and_first_frame_target_shapes(tokenizer):
+    tokens, target = tokenizer(clips())
+    # 2 views x 2 latent frames x (32/16)^2 = 16 tokens; target 2 x 1 x 4 = 8
+    assert tokens.shape == (2, 16, 48) and target.shape == (2, 8, 48)
+
+
+def test_token_order_is_view_major_then_time_then_space(tokenizer):
+    x = clips()
+    tokens, _ = tokenizer(x)
+    video = tokenizer.to_unit_range(x[:, :, 1].permute(0, 2, 1, 3, 4))  # view 1: [B, 3, T, R, R]
+    z1 = tokenizer.encode(video)  # [B, C, 2, 2, 2]
+    torch.testing.assert_close(tokens[:, 8:], z1.flatten(2).transpose(1, 2))
+
+
+def test_first_latent_frame_depends_on_first_frame_only(tokenizer):
+    """Causality: the clip's first latent frame equals the encoding of frame 0 alone."""
+    x = clips()
+    video = tokenizer.to_unit_range(x[:, :, 0].permute(0, 2, 1, 3, 4))
+    z_clip = tokenizer.encode(video)
+    z_first = tokenizer.encode(video[:, :, :1])
+    assert (z_clip[:, :, :1] - z_first).abs().max().item() == 0.0
+
+
+def test_first_frame_target_equals_encoding_the_first_frame_alone(tokenizer):
+    x = clips()
+    _, target = tokenizer(x)
+    first = tokenizer.to_unit_range(x[:, :1].permute(0, 2, 3, 1, 4, 5).reshape(4, 3, 1, 32, 32))
+    torch.testing.assert_close(target, tokenizer.flatten(tokenizer.encode(first), 2), rtol=0, atol=0)
+
+
+def test_last_frame_target_is_the_last_frame_encoded_alone():
+    torch.manual_seed(0)
+    tok = build_tokenizer("compact", clip_frames=5, recon_frame="last", allow_random=True, base_dim=8, decoder_base_dim=8)
+    x = clips()
+    _, target = tok(x)
+    last = tok.to_unit_range(x[:, -1:].permute(0, 2, 3, 1, 4, 5).reshape(4, 3, 1, 32, 32))
+    torch.testing.assert_close(target, tok.flatten(tok.encode(last), 2))
+
+
+@pytest.mark.parametrize("frames", [4, 6, 16, 18])
+def test_clip_length_must_be_4n_plus_1(frames):
+    with pytest.raises(ValueError, match="4N\\+1"):
+        check_clip_frames(frames)
+    with pytest.raises(ValueError, match="4N\\+1"):
+        TokenizerConfig(clip_frames=frames)
+
+
+def test_tokenizer_rejects_a_clip_of_the_wrong_length(tokenizer):
+    with pytest.raises(ValueError, match="4N\\+1"):
+        tokenizer(clips(t=6))
+
+
+def test_tokenizer_stays_frozen_in_train_mode(tokenizer):
+    tokenizer.train()
+    assert not tokenizer.vae.training and not any(p.requires_grad for p in tokenizer.parameters())
+
+
+def test_latents_are_normalised_with_config_mean_and_std():
+    torch.manual_seed(0)
+    from diffusers import AutoencoderKLWan
+
+    cfg = wan_vae_config("compact", 8, 8, 1)
+    cfg["latents_mean"] = [0.5] * 48
+    cfg["latents_std"] = [2.0] * 48
+    vae = AutoencoderKLWan(**cfg)
+    tok = VideoTokenizer(vae, clip_frames=1)
+    x = torch.rand(1, 3, 1, 32, 32) * 2 - 1
+    raw = vae.encode(x).latent_dist.mode()
+    torch.testing.assert_close(tok.encode(x), (raw - 0.5) / 2.0)
+
+
+def test_wan22_preset_matches_the_published_geometry():
+    cfg = wan_vae_config("wan2.2")
+    assert (cfg["z_dim"], cfg["base_dim"], cfg["decoder_base_dim"], cfg["patch_size"], cfg["scale_factor_spatial"], cfg["scale_factor_temporal"]) == (48, 160, 256, 2, 16, 4)
+
+
+def test_missing_wan22_weights_error_names_what_to_download(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HOME", str(tmp_path))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(FileNotFoundError, match="Wan-AI/Wan2.2-TI2V-5B-Diffusers"):
+        load_vae(None, "wan2.2")
+    with pytest.raises(FileNotFoundError, match="huggingface-cli download"):
+        load_vae(tmp_path / "nowhere", "wan2.2")
+
+
+def test_tokenizer_round_trips_through_diffusers_format(tokenizer, tmp_path):
+    tokenizer.vae.save_pretrained(tmp_path / "vae")
+    again = build_tokenizer("compact", pretrained_path=str(tmp_path), clip_frames=5)  # pipeline-style parent dir
+    x = clips()
+    torch.testing.assert_close(again(x), tokenizer(x), rtol=0, atol=0)
+    assert again.fingerprint() == tokenizer.fingerprint()
+
+
+def test_fingerprint_changes_with_weights_and_options(tokenizer):
+    fp = tokenizer.fingerprint()
+    other = VideoTokenizer(tokenizer.vae, clip_frames=5, recon_frame="last")
+    assert other.fingerprint() != fp
+
+
+def _smooth_clips(frames, side, batch=1):
+    """Colour gradients that drift over time: learnable in a few steps."""
+    g = torch.Generator().manual_seed(0)
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, side), torch.linspace(0, 1, side), indexing="ij")
+    while True:
+        c = torch.rand(batch, 1, 2, 3, 1, 1, generator=g)
+        shift = torch.arange(frames).view(1, frames, 1, 1, 1, 1) * 0.05
+        yield ((c * xx + (1 - c) * yy + shift).clamp(0, 1) * 255).to(torch.uint8)
+
+
+def test_fit_compact_vae_saves_a_vae_the_tokenizer_loads(tmp_path):
+    res = fit_compact_vae(_smooth_clips(1, 16), steps=2, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
+    assert len(res.losses) == 2 and (tmp_path / "fit_report.json").exists()
+    tok = build_tokenizer("compact", pretrained_path=str(tmp_path), clip_frames=1)
+    assert tok.vae.config.latents_std != [1.0] * 48  # fitted statistics travel with the weights
+    clip = next(_smooth_clips(1, 16))
+    # the fitted std can be small, which amplifies float summation-order noise: compare loosely
+    torch.testing.assert_close(tok(clip), VideoTokenizer(res.vae, clip_frames=1)(clip), atol=1e-3, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_fit_compact_vae_improves_psnr(tmp_path):
+    res = fit_compact_vae(_smooth_clips(5, 32, 2), steps=25, lr=2e-3, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
+    assert res.psnr > res.psnr_before + 3
