@@ -67,9 +67,16 @@ def test_task_needing_download_names_asset_and_leaves_no_folder():
 
 def test_lite_wrist_camera_keeps_hand_view_identical():
     """The lite URDF only swaps the camera body's visual: the wrist camera sees the same image."""
-    imgs = {}
+    from fvla_rl.envs.maniskill import lite_wristcam_urdf
+
+    imgs, urdfs = {}, {}
     for lite in (False, True):
         e = make_env("PickCube", resolution=32, lite_wrist_camera=lite)
         imgs[lite] = e.reset(seed=3)[keys.PIXELS]
+        agent = e.base_env._env.unwrapped.agent
+        urdfs[lite] = agent.urdf_path
+        assert agent.uid == "panda_wristcam"
         e.close()
+    assert urdfs[True] == str(lite_wristcam_urdf()) and urdfs[False] != urdfs[True]
+    assert "<mesh" not in lite_wristcam_urdf().read_text().split('<link name="camera_link">')[1].split("</link>")[0]
     assert torch.equal(imgs[False][1], imgs[True][1])
