@@ -1,0 +1,70 @@
+"""Motion-planning demos recorded in pd_ee_delta_pose with two views (real simulator, 64x64)."""
+
+import numpy as np
+import pytest
+
+from fvla_rl import keys
+from fvla_rl.data.demos import SUPPORTED_DEMO_TASKS, DemoRecorder, supported_task
+
+R = 64
+
+
+def test_unknown_task_raises_clear_error():
+    with pytest.raises(ValueError, match="PickCube-v1") as err:
+        DemoRecorder("NoSuchTask")
+    assert "no demonstration source" in str(err.value)
+    # a task ManiSkill (and fvla_rl) knows but that has no motion-planning solution
+    with pytest.raises(ValueError, match="no demonstration source"):
+        supported_task("PushT")
+
+
+def test_supported_tasks_cover_required():
+    for task in ("PickCube", "PushCube", "PullCube", "StackCube", "LiftPegUpright", "PlugCharger"):
+        assert supported_task(task) in SUPPORTED_DEMO_TASKS
+
+
+@pytest.fixture(scope="module")
+def pick_cube_demo():
+    rec = DemoRecorder("PickCube", resolution=R)
+    try:
+        yield rec, rec.record(seed=0)
+    finally:
+        rec.close()
+
+
+@pytest.mark.slow  # ~20-25 s on 2 CPU cores (two env builds + one rendered episode)
+def test_pick_cube_demo_episode(pick_cube_demo):
+    rec, res = pick_cube_demo
+    assert res.planner_success and res.converted_success
+    assert res.task == "PickCube-v1" and res.seed == 0
+    ep = res.episode
+    assert ep is not None and res.length == ep.batch_size[0] > 10
+    L = res.length
+
+    pixels = ep[keys.PIXELS]
+    assert pixels.shape == (L, len(keys.VIEWS), 3, R, R) and pixels.dtype.is_floating_point is False
+    assert str(pixels.dtype) == "torch.uint8"
+    for v in range(len(keys.VIEWS)):  # both views non-blank at the first and the last frame
+        for t in (0, L - 1):
+            img = pixels[t, v].float()
+            assert img.std() > 5, (v, t)
+    # the wrist camera moves with the arm: its view changes over the episode
+    assert (pixels[0, 1].float() - pixels[-1, 1].float()).abs().mean() > 5
+
+    assert ep[keys.PROPRIO].shape == (L, 18)
+    action = ep[keys.ACTION].numpy()
+    space = rec.action_space
+    assert action.shape == (L, 7) and action.dtype == np.float32
+    assert np.all(action >= space.low - 1e-6) and np.all(action <= space.high + 1e-6)
+
+    step = ep[keys.STEP]
+    assert str(step.dtype) == "torch.int64" and bool((step[1:] > step[:-1]).all()) and int(step[0]) == 0
+
+    nxt = ep[keys.NEXT]
+    for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS):
+        assert nxt[key].shape == (L, 1) and str(nxt[key].dtype) == "torch.bool"
+    assert nxt[keys.REWARD].shape == (L, 1) and str(nxt[keys.REWARD].dtype) == "torch.float32"
+    done = nxt[keys.DONE][:, 0]
+    assert bool(done[-1]) and not bool(done[:-1].any())  # done only at the end
+    assert bool(nxt[keys.SUCCESS][-1, 0]) and not bool(nxt[keys.SUCCESS][:-1].any())  # ends at first success
+    assert not bool(nxt[keys.TRUNCATED].any())
