@@ -59,7 +59,8 @@ class EpisodeWorker:
             rec = self._recorders[task] = DemoRecorder(task, **self.env_kwargs)
         res = rec.record(seed)
         info = dict(planner_success=res.planner_success, converted_success=res.converted_success,
-                    length=res.length, plan_seconds=res.plan_seconds, total_seconds=res.total_seconds)
+                    length=res.length, plan_seconds=res.plan_seconds, total_seconds=res.total_seconds,
+                    control_freq=rec.control_freq)
         ok = res.episode is not None
         return EpisodeResult(task, seed, self.worker_id, res.episode, ok, info, time.perf_counter() - t0)
 

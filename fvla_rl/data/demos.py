@@ -292,6 +292,11 @@ class DemoRecorder:
     def action_space(self):
         return self._target.action_space
 
+    @property
+    def control_freq(self) -> float:
+        """Control steps per second of the recorded episodes (ManiSkill's ``control_freq``)."""
+        return float(self._target.unwrapped.control_freq)
+
     def close(self) -> None:
         for env in (self._plan_env, self._target):
             env.close()

@@ -75,8 +75,7 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
 
     store = EpisodeStore.create(
         cfg.store,
-        StoreMeta(resolution=cfg.resolution, control_mode=cfg.control_mode, control_freq=20.0,
-                  max_frames=cfg.store_max_frames),
+        StoreMeta(resolution=cfg.resolution, control_mode=cfg.control_mode, max_frames=cfg.store_max_frames),
         exist_ok=True,
     )
     jobs, need = plan_jobs(store, cfg)
@@ -95,6 +94,7 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
             if not res.ok:
                 store.mark_failed(res.task, res.seed)
             elif remaining[res.task] > 0:  # an in-flight job may finish after its task completed
+                store.meta.control_freq = store.meta.control_freq or res.info["control_freq"]
                 store.append_episode(res.episode, task=res.task, instruction=instruction_for(res.task),
                                      seed=res.seed, worker=res.worker, source="motion_planning")
                 remaining[res.task] -= 1

@@ -58,6 +58,7 @@ def test_demos_of_two_tasks_with_two_ray_workers_end_to_end(tmp_path):
     ep = store.episode(0)
     assert ep[keys.PIXELS].shape[1:] == (2, 3, 32, 32) and ep[keys.PIXELS].float().std() > 5
     assert store.meta.provenance["collect"][0]["workers"] == 2
+    assert store.meta.control_freq == 20.0  # ManiSkill's control_freq of the tabletop tasks
     # a second run of the same config does nothing: the store already has what was asked
     collect(cfg)
     assert len(EpisodeStore.open(tmp_path / "store")) == 2
