@@ -3,8 +3,9 @@
 Compares, in one run and on the same episodes:
 
 1. ``ClipSampler`` (TorchRL ``SliceSampler`` + gathers from the memory-mapped store): windows/s;
-2. a raw storage gather of the same number of frames (random contiguous index ranges taken straight
-   from the memmap tensors, no sampler, no chunk/mask logic) - the ceiling (target ratio >= 0.8);
+2. a raw storage gather of the same number of frames (random windows taken straight from the
+   memmap tensors with ``index_select``, no sampler, no chunk/mask logic; also with advanced
+   indexing ``t[idx]``, which is what a naive gather does) - target ratio sampler/raw >= 0.8;
 3. reading the same kind of windows with h5py from ManiSkill-format ``.h5`` trajectory files
    (``traj_i/obs/sensor_data/<cam>/rgb`` gzip-5 as ManiSkill's ``RecordEpisode`` writes them, and
    ``traj_i/actions``).
@@ -110,15 +111,20 @@ def main(argv=None) -> None:
         sampler_wps = a.rounds * a.batch / (time.perf_counter() - t0)
         assert b[keys.CLIP_PIXELS].shape[:2] == (a.batch, a.horizon)
 
-        pixels = store.storage._storage[keys.PIXELS]
-        actions = store.storage._storage[keys.ACTION]
+        pixels = store.storage._storage[keys.PIXELS].as_subclass(torch.Tensor)
+        actions = store.storage._storage[keys.ACTION].as_subclass(torch.Tensor)
         n = store.num_frames
-        t0 = time.perf_counter()
-        for _ in range(a.rounds):
-            starts = torch.randint(0, n - a.horizon, (a.batch,))
-            pixels[(starts[:, None] + torch.arange(a.horizon)).reshape(-1)]
-            actions[(starts[:, None] + torch.arange(16)).reshape(-1)]
-        raw_wps = a.rounds * a.batch / (time.perf_counter() - t0)
+
+        def raw(gather) -> float:
+            t0 = time.perf_counter()
+            for _ in range(a.rounds):
+                starts = torch.randint(0, n - a.horizon, (a.batch,))
+                gather(pixels, (starts[:, None] + torch.arange(a.horizon)).reshape(-1))
+                gather(actions, (starts[:, None] + torch.arange(16)).reshape(-1))
+            return a.rounds * a.batch / (time.perf_counter() - t0)
+
+        raw_wps = raw(lambda t, i: torch.index_select(t, 0, i))
+        fancy_wps = raw(lambda t, i: t[i])
 
         h5 = Path(d) / "trajectory.h5"
         write_h5(store, h5)
@@ -126,7 +132,8 @@ def main(argv=None) -> None:
         h5_wps = h5_windows_per_s(h5, a.batch, a.horizon, 16, h5_rounds, [length] * a.episodes)
     print_table(f"clip sampling, [{a.batch}, {a.horizon}] windows of two {a.resolution}x{a.resolution} views", [
         ("ClipSampler (SliceSampler + memmap store)", sampler_wps, "windows/s"),
-        ("raw storage gather, same frames", raw_wps, "windows/s"),
+        ("raw storage gather, same frames (index_select)", raw_wps, "windows/s"),
+        ("raw storage gather, same frames (advanced indexing)", fancy_wps, "windows/s"),
         ("h5py from ManiSkill .h5 (gzip-5)", h5_wps, "windows/s"),
     ])
     print(f"ratio sampler/raw = {sampler_wps / raw_wps:.2f} (target >= 0.8), sampler/h5py = {sampler_wps / h5_wps:.1f}")

@@ -68,6 +68,25 @@ def frame_offsets(horizon: int = 17, frames: int | None = None) -> list[int]:
     return torch.linspace(0, horizon - 1, frames).round().long().tolist()
 
 
+def gather_frames(frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``frames[starts[:, None] + offsets]`` as ``[B, len(offsets), ...]``, fast on uint8 memmaps.
+
+    Tensor advanced indexing of ``[N, V, 3, R, R]`` uint8 runs element by element (~600 windows/s for
+    [256, 17] at 64x64 here); a window of consecutive frames is one contiguous block, so copying
+    slices into a preallocated batch is ~20x faster, and ``index_select`` ~8x for arbitrary offsets
+    (docs/benchmarks.md).
+    """
+    frames = frames.as_subclass(torch.Tensor)  # plain tensor view of the memmap (no copy)
+    n = len(offsets)
+    if torch.equal(offsets, torch.arange(int(offsets[0]), int(offsets[0]) + n)):
+        out = torch.empty((starts.shape[0], n, *frames.shape[1:]), dtype=frames.dtype)
+        for i, s in enumerate((starts + int(offsets[0])).tolist()):
+            out[i].copy_(frames[s : s + n])
+        return out
+    idx = (starts[:, None] + offsets).reshape(-1)
+    return torch.index_select(frames, 0, idx).reshape(starts.shape[0], n, *frames.shape[1:])
+
+
 class ClipSampler:
     """Draws clip batches from an :class:`EpisodeStore` (layout in :mod:`fvla_rl.keys`).
 
@@ -154,11 +173,9 @@ class ClipSampler:
         if keys.PROPRIO in data.keys():
             out.set(keys.PROPRIO, data[keys.PROPRIO][starts])
         if self.pixels:
-            frame_idx = (starts[:, None] + self.offsets).reshape(-1)
-            clip = data[keys.PIXELS][frame_idx]
-            clip = clip.reshape(B, len(self.offsets), *clip.shape[1:])
+            clip = gather_frames(data[keys.PIXELS], starts, self.offsets)
             out.set(keys.CLIP_PIXELS, clip)
-            out.set(keys.PIXELS, clip[:, 0] if self.offsets[0] == 0 else data[keys.PIXELS][starts])
+            out.set(keys.PIXELS, clip[:, 0])
         out.set(keys.INSTRUCTION, NonTensorStack(*[self._instructions[i] for i in task_id.tolist()], batch_size=[B]))
         return out
 
