@@ -1,6 +1,7 @@
 """The ``fvla`` command: one entry point for the stages and the store tools.
 
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
+    fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
     fvla store-summary STORE                 episodes / frames per task, sizes, success
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.1 / v3.0)
@@ -87,6 +88,7 @@ def _bench(argv):
 
 COMMANDS = {
     "collect": _module("fvla_rl.stages.collect"),
+    "tokenizer": _module("fvla_rl.stages.tokenizer"),
     "store-summary": _store_summary,
     "export-video": _export_video,
     "import-lerobot": _lerobot,

@@ -15,6 +15,8 @@ def register_configs() -> None:
     from hydra.core.config_store import ConfigStore
 
     from fvla_rl.stages.collect import CollectConfig
+    from fvla_rl.stages.tokenizer import TokenizerStageConfig
 
     cs = ConfigStore.instance()
     cs.store(name="collect_schema", node=CollectConfig)
+    cs.store(name="tokenizer_schema", node=TokenizerStageConfig)
