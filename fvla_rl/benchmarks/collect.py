@@ -3,7 +3,8 @@
 All three render both views of the same task at the same resolution with random actions; the
 collection paths go through :class:`fvla_rl.collectors.pool.WorkerPool` (Ray actors), run
 TorchRL rollouts in the workers and write every episode into an episode store on disk. Env start-up
-is excluded (each worker is warmed up with one episode first), so the figures are steady-state.
+is excluded (one pool of 2 warm workers; the 1-worker figure uses only its first worker), so the
+figures are steady-state.
 
     python -m fvla_rl.benchmarks.collect [--quick] [--task PickCube] [--resolution 64] [--episodes 6]
 
@@ -40,24 +41,26 @@ def raw_loop(task: str, resolution: int, steps: int) -> float:
     return fps
 
 
-def pool_throughput(task: str, resolution: int, workers: int, episodes: int, max_steps: int) -> float:
-    """frames/s of rollouts through ``workers`` Ray workers into an episode store."""
+def pool_throughput(task: str, resolution: int, episodes: int, max_steps: int) -> tuple[float, float]:
+    """frames/s of rollouts into an episode store through 1, then 2 Ray workers (one warm pool)."""
     from fvla_rl.collectors.policies import random_policy
     from fvla_rl.collectors.pool import WorkerPool
     from fvla_rl.data.store import EpisodeStore, StoreMeta
 
-    pool = WorkerPool(workers, dict(resolution=resolution))
+    pool = WorkerPool(2, dict(resolution=resolution))
     try:
-        warm = [(task, 1000 + i, random_policy, None, 5) for i in range(workers)]
-        list(pool.run(warm, "rollout"))  # env start-up, excluded
-        with tempfile.TemporaryDirectory() as d:
-            store = EpisodeStore.create(d + "/s", StoreMeta(resolution=resolution, control_mode="pd_ee_delta_pose"))
-            jobs = [(task, i, random_policy, None, max_steps) for i in range(episodes)]
-            t0, frames = time.perf_counter(), 0
-            for res in pool.run(jobs, "rollout"):
-                store.append_episode(res.episode, task=res.task, seed=res.seed, worker=res.worker, source="random")
-                frames += res.info["length"]
-            return frames / (time.perf_counter() - t0)
+        list(pool.run([(task, 1000 + i, random_policy, None, 5) for i in range(2)], "rollout"))  # start-up
+        fps = []
+        for parallel in (1, 2):
+            with tempfile.TemporaryDirectory() as d:
+                store = EpisodeStore.create(d + "/s", StoreMeta(resolution=resolution, control_mode="pd_ee_delta_pose"))
+                jobs = [(task, i, random_policy, None, max_steps) for i in range(episodes)]
+                t0, frames = time.perf_counter(), 0
+                for res in pool.run(jobs, "rollout", parallel=parallel):
+                    store.append_episode(res.episode, task=res.task, seed=res.seed, worker=res.worker, source="random")
+                    frames += res.info["length"]
+                fps.append(frames / (time.perf_counter() - t0))
+        return fps[0], fps[1]
     finally:
         pool.shutdown()
 
@@ -75,8 +78,7 @@ def main(argv=None) -> None:
     if a.quick:
         a.episodes, a.steps = 4, 15
     raw = raw_loop(a.task, a.resolution, a.episodes * a.steps // 2)
-    one = pool_throughput(a.task, a.resolution, 1, a.episodes, a.steps)
-    two = pool_throughput(a.task, a.resolution, 2, a.episodes, a.steps)
+    one, two = pool_throughput(a.task, a.resolution, a.episodes, a.steps)
     print_table(f"collection, {a.task} {a.resolution}x{a.resolution} two views, random actions", [
         ("raw env.step loop (1 process)", raw, "frames/s"),
         ("collect, 1 Ray worker -> store", one, "frames/s"),

@@ -17,9 +17,21 @@ log = logging.getLogger(__name__)
 
 
 def init_ray(num_cpus: int | None = None, address: str | None = None) -> None:
+    """Start (or join) Ray; with Ray already up, check it has ``num_cpus`` CPUs for the workers.
+
+    Each worker actor asks for one CPU: on a Ray with fewer CPUs than workers the extra actors would
+    wait forever for a CPU, so that is an error here rather than a hang.
+    """
     import ray
 
     if ray.is_initialized():
+        have = ray.cluster_resources().get("CPU", 0)
+        if num_cpus and have < num_cpus:
+            raise RuntimeError(
+                f"Ray is already running with {have:g} CPUs but {num_cpus} workers need one each: "
+                "call fvla_rl.collectors.pool.init_ray(num_cpus=N) with the largest worker count first, "
+                "or ray.shutdown() before starting more workers."
+            )
         return
     if address:
         ray.init(address=address, log_to_driver=False)
@@ -46,10 +58,12 @@ class WorkerPool:
     def _spawn(self, idx: int):
         return self._cls.remote(idx, **self.worker_kwargs)
 
-    def run(self, jobs: Iterable[tuple], method: str, stop=lambda job: False) -> Iterator[EpisodeResult]:
+    def run(self, jobs: Iterable[tuple], method: str, stop=lambda job: False,
+            parallel: int | None = None) -> Iterator[EpisodeResult]:
         """Run ``getattr(worker, method)(*job)`` for every job; yield results in completion order.
 
         ``stop(job)`` is asked before a job is dispatched; True skips it (e.g. its task is complete).
+        ``parallel`` uses only the first ``parallel`` workers (default: all).
         """
         jobs = iter(jobs)
         retry: deque = deque()
@@ -71,7 +85,7 @@ class WorkerPool:
         from ray.exceptions import RayActorError
 
         in_flight: dict = {}  # ref -> (worker index, job)
-        for idx in range(len(self.actors)):
+        for idx in range(min(parallel or len(self.actors), len(self.actors))):
             job = next_job()
             if job is None:
                 break

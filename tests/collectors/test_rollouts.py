@@ -50,3 +50,13 @@ def test_ray_collector_streams_batches_from_two_workers():
         assert b.numel() == 16
         assert b[keys.PIXELS].shape[-4:] == (2, 3, 32, 32)
         assert b[keys.ACTION].abs().max() <= 1.0
+
+
+def test_pool_larger_than_running_ray_is_an_error_not_a_hang():
+    import pytest
+
+    from fvla_rl.collectors.pool import init_ray
+
+    init_ray(num_cpus=2)
+    with pytest.raises(RuntimeError, match="already running with 2 CPUs but 3 workers"):
+        init_ray(num_cpus=3)
