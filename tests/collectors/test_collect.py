@@ -81,8 +81,19 @@ def _episodes(path):
 
 
 def _ray_worker_pids(driver_pid):
-    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
-    return [int(line.split()[0]) for line in out.splitlines() if "ray::EpisodeWorker" in line]
+    """EpisodeWorker actor processes descending from ``driver_pid`` (its private Ray), not others'."""
+    out = subprocess.run(["ps", "-eo", "pid=,ppid=,args="], capture_output=True, text=True).stdout
+    rows = [line.split(None, 2) for line in out.splitlines() if line.strip()]
+    parent = {int(r[0]): int(r[1]) for r in rows}
+
+    def descends(pid):
+        while pid > 1:
+            pid = parent.get(pid, 0)
+            if pid == driver_pid:
+                return True
+        return False
+
+    return [int(r[0]) for r in rows if len(r) == 3 and "ray::EpisodeWorker" in r[2] and descends(int(r[0]))]
 
 
 def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
@@ -92,19 +103,24 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=4",
             "workers=2", "resolution=32", f"store={store_path}", "progress=false",
             f"hydra.run.dir={tmp_path / 'hydra'}"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
-        pids = _ray_worker_pids(proc.pid)
-        assert pids, "no Ray worker process found"
-        os.kill(pids[0], signal.SIGKILL)
-        _wait_for(lambda: _episodes(store_path) >= 2, 300, "an episode after the kill")
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert "died" in out and "replacing" in out, out[-2000:]
+    log_file = tmp_path / "driver.log"
+    with open(log_file, "w") as log:
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True)
+        try:
+            _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
+            pids = _ray_worker_pids(proc.pid)
+            assert pids, "no Ray worker process of this driver found"
+            os.kill(pids[0], signal.SIGKILL)
+            _wait_for(lambda: "replacing" in log_file.read_text(), 120, "the driver to replace the dead worker")
+            _wait_for(lambda: _episodes(store_path) >= 2, 300, "an episode after the kill")
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    out = log_file.read_text()
+    assert "died" in out and "interrupted" in out, out[-2000:]
+    assert proc.returncode == 130
     store = EpisodeStore.open(store_path)
     _assert_consistent(store)
     n_before = len(store)
