@@ -289,7 +289,7 @@ def fit_compact_vae(
     """Fit a compact ``AutoencoderKLWan`` on uint8 clips ``[B, T, V, 3, R, R]`` (T = 4N+1).
 
     Loss: pixel MSE of the decoded posterior sample + ``kl_weight`` * KL. After fitting, the
-    per-channel latent mean/std over the evaluation clips are written into the config
+    per-channel latent mean/std over the last training clips are written into the config
     (``latents_mean`` / ``latents_std``, as the real Wan2.2 config carries them), and the VAE is saved
     with ``save_pretrained(save_dir)`` so :func:`load_vae` reads it like the real one. The first
     ``eval_batches`` clips are held out of training for the reported PSNR (they may have another
@@ -304,6 +304,7 @@ def fit_compact_vae(
     psnr_before = reconstruction_psnr(vae, held_out)
     opt = torch.optim.AdamW(vae.parameters(), lr=lr)
     losses = []
+    recent: list[torch.Tensor] = []  # the last training batches, for the latent statistics
     vae.train()
     for step in range(steps):
         try:
@@ -319,11 +320,13 @@ def fit_compact_vae(
         loss.backward()
         opt.step()
         losses.append(loss.item())
+        recent = (recent + [clips])[-max(eval_batches, 1):]
         if on_step is not None:
             on_step(step, losses[-1])
     vae.eval()
     with torch.no_grad():
-        z = torch.cat([vae.encode(_clips_to_video(c)).latent_dist.mode() for c in held_out])  # [B, C, T', h, w]
+        # statistics from training clips only (held-out clips stay unseen); held-out if no step ran
+        z = torch.cat([vae.encode(_clips_to_video(c)).latent_dist.mode() for c in recent or held_out])
         zc = z.transpose(0, 1).reshape(z.shape[1], -1)
         vae.register_to_config(latents_mean=zc.mean(1).tolist(), latents_std=zc.std(1).clamp_min(1e-4).tolist())
     psnr = reconstruction_psnr(vae, held_out)
