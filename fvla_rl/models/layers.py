@@ -10,17 +10,15 @@ import torch
 from torch import nn
 
 
+def _layer_kwargs(width: int, heads: int, mlp_ratio: float, dropout: float) -> dict:
+    """The one configuration of every torch Transformer layer here: pre-norm, GELU, batch-first."""
+    return dict(d_model=width, nhead=heads, dim_feedforward=int(width * mlp_ratio), dropout=dropout,
+                activation="gelu", batch_first=True, norm_first=True)
+
+
 def transformer_layer(width: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0) -> nn.TransformerEncoderLayer:
     """One pre-norm self-attention + MLP layer, ``[B, N, D] -> [B, N, D]``."""
-    return nn.TransformerEncoderLayer(
-        d_model=width,
-        nhead=heads,
-        dim_feedforward=int(width * mlp_ratio),
-        dropout=dropout,
-        activation="gelu",
-        batch_first=True,
-        norm_first=True,
-    )
+    return nn.TransformerEncoderLayer(**_layer_kwargs(width, heads, mlp_ratio, dropout))
 
 
 class TransformerStack(nn.Module):
@@ -72,16 +70,7 @@ class CrossAttentionStack(nn.Module):
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
         super().__init__()
         self.layers = nn.ModuleList(
-            nn.TransformerDecoderLayer(
-                d_model=width,
-                nhead=heads,
-                dim_feedforward=int(width * mlp_ratio),
-                dropout=dropout,
-                activation="gelu",
-                batch_first=True,
-                norm_first=True,
-            )
-            for _ in range(depth)
+            nn.TransformerDecoderLayer(**_layer_kwargs(width, heads, mlp_ratio, dropout)) for _ in range(depth)
         )
         self.norm = nn.LayerNorm(width)
 
