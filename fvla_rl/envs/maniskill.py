@@ -9,8 +9,8 @@ Paths:
 - CPU (``num_envs == 1``): ManiSkill's ``CPUGymWrapper`` under a TorchRL ``GymWrapper`` whose
   batch size is empty. ManiSkill's CPU backend allows one env per process, so parallelism comes from
   processes (Ray actors, see :mod:`fvla_rl.collectors`).
-- GPU (``num_envs > 1``): GPU physics and rendering through ``ManiSkillVectorEnv``, batch size
-  ``[num_envs]``. Written for CUDA machines; it cannot run on a machine without CUDA.
+- GPU (``num_envs > 1``): GPU physics and rendering in one batched ManiSkill env, batch size
+  ``[num_envs]``. Written for CUDA machines; it cannot run on a machine without CUDA (untested).
 
 "Lite wrist camera": the wrist camera's RealSense visual mesh has ~425k triangles that the software
 rasterizer draws every frame. With ``lite_wrist_camera=True`` the robot URDF is swapped for a copy
@@ -291,11 +291,10 @@ def make_env(
 
         env = _obs_wrapper_cls()(CPUGymWrapper(raw), resolution, batched=False)
         wrapped = cpu_cls(env, device=device or "cpu")
-    else:  # GPU physics + rendering; ManiSkillVectorEnv keeps torch tensors on the sim device
-        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-        vec = ManiSkillVectorEnv(raw, auto_reset=False, ignore_terminations=False)
-        env = _obs_wrapper_cls()(vec, resolution, batched=True)
+    else:  # GPU physics + rendering: the ManiSkill env itself is batched (torch tensors on the sim
+        # device), so it stays a gym.Env under the observation wrapper; TorchRL resets all sub-envs
+        # together (no partial resets). Written for CUDA machines, not run on the CPU machines.
+        env = _obs_wrapper_cls()(raw, resolution, batched=True)
         wrapped = gpu_cls(env, device=device or "cuda", num_envs=num_envs)
     wrapped.set_info_dict_reader(_success_reader(wrapped))
     task_name = canonical_task(task)
