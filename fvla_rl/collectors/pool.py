@@ -110,15 +110,6 @@ class WorkerPool:
             if job is not None:
                 in_flight[getattr(self.actors[idx], method).remote(*job)] = (idx, job)
 
-    def worker_pids(self) -> list[int]:
-        import os
-
-        if not self.actors:
-            return [os.getpid()]
-        import ray
-
-        return ray.get([a.pid.remote() for a in self.actors])
-
     def shutdown(self) -> None:
         if self.actors:
             import ray

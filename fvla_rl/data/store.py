@@ -24,7 +24,6 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import torch
@@ -327,10 +326,6 @@ class EpisodeStore:
         rec = self.meta.episodes[index]
         return self.storage[rec.start : rec.start + rec.length]
 
-    def frames(self, indices) -> torch.Tensor:
-        """Pixels ``[..., V, 3, R, R]`` uint8 of the given row indices."""
-        return self.storage._storage[keys.PIXELS][torch.as_tensor(indices)]
-
     def episode_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(start, length) per episode, int64 tensors ``[E]``."""
         starts = torch.tensor([e.start for e in self.meta.episodes], dtype=torch.int64)
@@ -396,12 +391,6 @@ def format_summary(summary: dict) -> str:
             f"{t['success'] / max(t['episodes'], 1):>9.0%}  {','.join(t['sources'])}"
         )
     return "\n".join(lines)
-
-
-def iter_episode_arrays(store: EpisodeStore, indices: Iterable[int] | None = None):
-    """Yield (record, episode TensorDict) pairs; used by exporters."""
-    for i in indices if indices is not None else range(len(store)):
-        yield store.meta.episodes[i], store.episode(i)
 
 
 def as_numpy_video(pixels: torch.Tensor) -> np.ndarray:

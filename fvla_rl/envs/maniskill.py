@@ -145,10 +145,7 @@ def software_rendering() -> bool:
 
 def lite_wristcam_urdf() -> Path:
     """Write (once) a copy of the panda_wristcam URDF whose camera visual is its collision box."""
-    from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
-
-    stock = Path(_STOCK_URDF.get("path") or PandaWristCam.urdf_path)
-    _STOCK_URDF.setdefault("path", str(stock))
+    stock = _stock_urdf()
     out_dir = Path(os.environ.get("FVLA_CACHE", Path.home() / ".cache" / "fvla_rl")) / "lite_wristcam"
     out = out_dir / "panda_v3_lite.urdf"
     if out.exists():
@@ -173,14 +170,17 @@ def lite_wristcam_urdf() -> Path:
     return out
 
 
-_STOCK_URDF: dict[str, str] = {}
+def _stock_urdf() -> Path:
+    """The URDF that ManiSkill's ``PandaWristCam`` ships with (its class default)."""
+    from mani_skill import PACKAGE_ASSET_DIR
+
+    return Path(PACKAGE_ASSET_DIR) / "robots" / "panda" / "panda_v3.urdf"
 
 
 def _set_wristcam_urdf(lite: bool) -> None:
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
-    _STOCK_URDF.setdefault("path", PandaWristCam.urdf_path)
-    PandaWristCam.urdf_path = str(lite_wristcam_urdf()) if lite else _STOCK_URDF["path"]
+    PandaWristCam.urdf_path = str(lite_wristcam_urdf() if lite else _stock_urdf())
 
 
 def make_gym_env(
@@ -374,10 +374,3 @@ def _wrapper_classes():
             return observation_spec
 
     return _ManiSkillCPUWrapper, _ManiSkillGPUWrapper, InstructionTransform
-
-
-def __getattr__(name):  # lazy: the torchrl classes are built on first use (cheap package import)
-    classes = dict(zip(("ManiSkillCPUWrapper", "ManiSkillGPUWrapper", "InstructionTransform"), _wrapper_classes()))
-    if name in classes:
-        return classes[name]
-    raise AttributeError(name)
