@@ -15,17 +15,17 @@ Per-step layout (TorchRL env output and one row of the episode store)::
     episode       [] int64               store-unique episode id (the SliceSampler trajectory key)
     step          [] int64               0-based frame index within the episode
     ("next", done|terminated|truncated|success)  [1] bool ; ("next", reward) [1] float32
-    instruction   str (NonTensorData, env output only; the store keeps instructions in metadata)
+    language_instruction  str (NonTensorData, env output only; the store keeps instructions in metadata)
 
 Clip batch (``fvla_rl.data.clips.ClipSampler``)::
 
     clip_pixels   [B, T, V, 3, R, R] uint8   frames t .. t+T-1 (after the frame-index strategy)
     pixels        [B, V, 3, R, R] uint8      the current frame t (= clip_pixels[:, 0])
     proprio       [B, P]                     at frame t
-    action_chunk  [B, H, A]                  actions t .. t+H-1, zero-padded past the episode end
-    action_mask   [B, H] bool                False where padded
+    ("vla_action", "chunk")  [B, H, A]       actions t .. t+H-1, zero-padded past the episode end
+    action_mask   [B, H] bool                False where padded (the opposite sense of TorchRL's action_is_pad)
     task_id       [B] ; episode [B] ; step [B]
-    instruction   list[str] of length B (NonTensorStack)
+    language_instruction  list[str] of length B (NonTensorStack)
     clip_tokens   [B, N, C]  and  recon_target [B, N_t, C]   (instead of pixels, from the latent cache)
 
 Model graph keys (``fvla_rl.models``)::
@@ -37,9 +37,22 @@ Model graph keys (``fvla_rl.models``)::
     recon              [B, N_t, C]    V_r, reconstructed first-frame latent
     action_pred        [B, H, A]      predicted action chunk (OFT head, or flow sampler)
     teacher_embedding  [B, N_m, D]    M_f from the frozen teacher (alignment target)
-    vlm_states         [B, L, D_vlm]  F_r, intermediate VLM hidden states
-    vlm_mask           [B, L] bool    True at real (non-padding) positions of vlm_states
+    vlm_states         [B, L, D_vlm]  F_r, hidden states of the VLM's align_layer (the adapter reads it)
+    vlm_mask           [B, L] bool    True at real prompt positions (not padding, not action queries)
+    vlm_output         [B, L, D_vlm]  the VLM's last-layer hidden states (the flow head reads them)
+    action_query_states [B, H, D_vlm] the H action-query tokens at the last layer (the OFT head reads them)
     adapted_embedding  [B, N_m, D]    F_a, adapter output aligned to teacher_embedding
+
+Policy output (``fvla_rl.models.policy.FutureVLAPolicy``, TorchRL's VLA schema)::
+
+    ("vla_action", "chunk")  [B, H, A]  the chunk in the env's action units (denormalised)
+    action                   [B, A]     its first step (what a one-step env executes)
+
+Names follow ``torchrl.data.vla.schema`` where a counterpart exists (``language_instruction``,
+``("vla_action", "chunk")``). Not mapped, on purpose: ``pixels`` / ``proprio`` are the episode store's
+on-disk column names and the env's outputs (TorchRL's VLA components take their keys as arguments, so
+the policy passes these); ``action_mask`` keeps fvla_rl's one mask sense (True = valid, as ``vlm_mask``
+and ``clip_mask``) instead of ``action_is_pad``.
 """
 
 # --- per-step / store
@@ -49,7 +62,7 @@ ACTION = "action"
 TASK_ID = "task_id"
 EPISODE = "episode"
 STEP = "step"
-INSTRUCTION = "instruction"
+INSTRUCTION = "language_instruction"  # torchrl.data.vla.schema.INSTRUCTION_KEY (tests/test_keys.py)
 NEXT = "next"
 DONE = "done"
 TERMINATED = "terminated"
@@ -59,7 +72,7 @@ SUCCESS = "success"
 
 # --- clip batch
 CLIP_PIXELS = "clip_pixels"
-ACTION_CHUNK = "action_chunk"
+ACTION_CHUNK = ("vla_action", "chunk")  # torchrl.data.vla.schema.ACTION_CHUNK_KEY (not imported: torchrl.data pulls in Ray)
 ACTION_MASK = "action_mask"
 CLIP_TOKENS = "clip_tokens"
 RECON_TARGET = "recon_target"
@@ -73,6 +86,8 @@ TEACHER_EMBEDDING = "teacher_embedding"
 VLM_STATES = "vlm_states"
 ADAPTED_EMBEDDING = "adapted_embedding"
 VLM_MASK = "vlm_mask"
+VLM_OUTPUT = "vlm_output"
+ACTION_QUERY_STATES = "action_query_states"
 
 VIEWS = ("base_camera", "hand_camera")
 """Camera order along the V axis everywhere in fvla_rl."""

@@ -1,4 +1,4 @@
-"""Benchmark of one cpu-preset training step (issue section 8): pretraining forward+backward of a
+"""Benchmark of one cpu-preset training step: pretraining forward+backward of a
 batch of 8 clips from cached tokens and with the (compact) VAE in the loop, and one student
 (post-training) step. Prints the figures and, on the last line, the VAE-in-the-loop / cached ratio.
 
@@ -42,11 +42,11 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     pre = presets.get_preset("cpu")
     lay, b, r = pre.layout, args.batch, pre.resolution
-    enc, dec, head = presets.build_encoder(pre), presets.build_decoder(pre), presets.build_head(pre)
+    model = presets.build_jvpm(pre)
+    enc, dec, head = model.encoder, model.decoder, model.head
     # An unfitted compact VAE costs the same as a fitted one: timing only.
     tok = presets.build_tokenizer_from(replace(pre, tokenizer=replace(pre.tokenizer, allow_random=True)))
-    params = [*enc.parameters(), *dec.parameters(), *head.parameters()]
-    opt = torch.optim.AdamW(params, lr=1e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     g = torch.Generator().manual_seed(0)
     td = TensorDict(
         {
@@ -72,9 +72,7 @@ def main(argv=None) -> None:
 
     student = presets.build_student(pre)
     teacher = graphs.make_teacher_graph(Teacher(enc, target_tokens=pre.student.adapter.num_queries))
-    from tensordict.nn import TensorDictModule
-
-    align = AlignLoss(graphs.make_backbone_module(student), TensorDictModule(student.adapter, [keys.VLM_STATES, keys.VLM_MASK], [keys.ADAPTED_EMBEDDING]), student.head, teacher, align_weight=1.0)
+    align = AlignLoss.from_student(student, teacher, align_weight=1.0)
     sopt = torch.optim.AdamW(student.parameters(), lr=1e-4)
     sb = cached.select(keys.CLIP_TOKENS, keys.ACTION_CHUNK, keys.ACTION_MASK).clone()
     sb[keys.PIXELS] = td[keys.CLIP_PIXELS][:, 0]

@@ -6,7 +6,8 @@ eq. 1, and appendix "Architecture Overview").
     visual stream:  V_f = Transformer_3(V_n)
     motor stream, n = 0..2:
         M'_n    = SelfAttnLayer_n(M_n)
-        M_{n+1} = sigmoid(r_n) * CrossAttn_n(M'_n, V_f, V_f) + M'_n        (eq. 1, one scalar r_n each)
+        M_{n+1} = sigmoid(r_n) * CrossAttn_n(M'_n, V_f, V_f) + M'_n        (eq. 1, one scalar r_n each;
+                  share_iterations=True: one layer, one cross-attention and one r for all three)
     M_f = M_3  (joint visuomotor embeddings)
 
 Token order (input and split): view-major, then latent time, then spatial row-major, as produced by
@@ -24,7 +25,10 @@ Table 5 ablations (one ``ablation`` option):
                      visual to motor tokens after the split).
     "full"           (d) the paper's model.
 
-Deviation: the paper does not give the width D or the head count; the presets choose them.
+Choices of ours where the paper is silent (marked in the code too): the width D and head count (presets),
+factorised learned positional embeddings, per-iteration weights by default (``share_iterations``), the
+final LayerNorm on M_f, gate_init = 0, and ``detach_visual_kv`` (off: L_A may reach V_f through the
+cross-attention keys/values).
 """
 
 from __future__ import annotations
@@ -83,27 +87,39 @@ class TokenLayout:
 
 @dataclass
 class GatedEncoderConfig:
-    """Config of :class:`JointVisuomotorEncoder` (field names = constructor arguments)."""
+    """Config of :class:`JointVisuomotorEncoder`. The token geometry (views, latent frames, spatial
+    tokens) and the token width C are not here: they come from the tokenizer (:class:`TokenLayout`)."""
 
-    token_dim: int = 48
     width: int = 64
     heads: int = 4
     mlp_ratio: float = 4.0
     encoder_layers: int = 2
     visual_layers: int = 3
     motor_iterations: int = 3
-    num_views: int = 2
-    latent_frames: int = 5
-    spatial_tokens: int = 16
     ablation: Ablation = "full"
-    gate_init: float = 0.0  # r_n at init; sigmoid(0) = 0.5 lets both paths train from the start
+    gate_init: float = 0.0  # r at init; sigmoid(0) = 0.5 lets both paths train from the start (ours)
     dropout: float = 0.0
+    # The paper (appendix "Joint Visuomotor Gating") describes "a single Transformer" for the motor stream
+    # and "a learnable scalar coefficient", applied three times: share_iterations=True reuses one motor
+    # layer, one cross-attention and one r for all iterations. Our default gives each iteration its own
+    # weights and r_n (eq. 1 per iteration); both are readings of the text.
+    share_iterations: bool = False
+    # Whether L_A may reach the visual stream through the cross-attention keys/values (the paper does not
+    # say). True detaches V_f inside the gate, so only L_I trains the visual stream.
+    detach_visual_kv: bool = False
 
     def __post_init__(self):
+        if self.ablation == "no_future":
+            raise ValueError(
+                "ablation 'no_future' (Table 5 variant a) has no pretraining model: skip pretraining and "
+                "train the student with align_weight=0."
+            )
         if self.ablation not in ABLATIONS:
             raise ValueError(f"ablation must be one of {sorted(ABLATIONS)}, got {self.ablation!r}")
         if self.width % self.heads:
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
+        if self.motor_iterations < 1 or self.encoder_layers < 0 or self.visual_layers < 0:
+            raise ValueError("motor_iterations must be >= 1 and layer counts >= 0")
 
 
 class JointVisuomotorEncoder(nn.Module):
@@ -112,49 +128,33 @@ class JointVisuomotorEncoder(nn.Module):
     For ``ablation="motor_only"`` the output is ``(None, M_f [B, N, D])``.
     """
 
-    def __init__(
-        self,
-        token_dim: int = 48,
-        width: int = 64,
-        heads: int = 4,
-        mlp_ratio: float = 4.0,
-        encoder_layers: int = 2,
-        visual_layers: int = 3,
-        motor_iterations: int = 3,
-        num_views: int = 2,
-        latent_frames: int = 5,
-        spatial_tokens: int = 16,
-        ablation: Ablation = "full",
-        gate_init: float = 0.0,
-        dropout: float = 0.0,
-    ):
+    def __init__(self, config: GatedEncoderConfig, layout: TokenLayout, token_dim: int = 48):
         super().__init__()
-        if ablation == "no_future":
-            raise ValueError(
-                "ablation 'no_future' (Table 5 variant a) has no pretraining model: skip pretraining and "
-                "train the student with align_weight=0."
-            )
-        if ablation not in ABLATIONS:
-            raise ValueError(f"ablation must be one of {sorted(ABLATIONS)}, got {ablation!r}")
-        self.ablation = ablation
-        self.num_tokens = num_views * latent_frames * spatial_tokens
+        c = self.config = config
+        self.layout, self.token_dim = layout, token_dim
+        self.ablation = c.ablation
+        self.num_tokens = layout.num_tokens
         if self.has_visual_stream and self.num_tokens % 2:
             raise ValueError(f"{self.num_tokens} tokens cannot be split evenly into visual and motor tokens")
-        self.proj = nn.Linear(token_dim, width)
-        # Factorised learned positional embeddings (view, latent time, spatial), summed.
-        self.pos_view = nn.Parameter(torch.zeros(num_views, 1, 1, width))
-        self.pos_time = nn.Parameter(torch.zeros(1, latent_frames, 1, width))
-        self.pos_space = nn.Parameter(torch.zeros(1, 1, spatial_tokens, width))
+        w = c.width
+        self.proj = nn.Linear(token_dim, w)
+        # Factorised learned positional embeddings (view, latent time, spatial), summed (ours: the paper
+        # gives no positional scheme).
+        self.pos_view = nn.Parameter(torch.zeros(layout.views, 1, 1, w))
+        self.pos_time = nn.Parameter(torch.zeros(1, layout.latent_frames, 1, w))
+        self.pos_space = nn.Parameter(torch.zeros(1, 1, layout.spatial_tokens, w))
         for p in (self.pos_view, self.pos_time, self.pos_space):
             nn.init.normal_(p, std=0.02)
-        self.encoder = TransformerStack(width, encoder_layers, heads, mlp_ratio, dropout)
+        self.encoder = TransformerStack(w, c.encoder_layers, c.heads, c.mlp_ratio, c.dropout)
         if self.has_visual_stream:
-            self.visual_stream = TransformerStack(width, visual_layers, heads, mlp_ratio, dropout)
-        self.motor_self = nn.ModuleList(transformer_layer(width, heads, mlp_ratio, dropout) for _ in range(motor_iterations))
+            self.visual_stream = TransformerStack(w, c.visual_layers, c.heads, c.mlp_ratio, c.dropout)
+        n_weights = 1 if c.share_iterations else c.motor_iterations
+        self.motor_self = nn.ModuleList(transformer_layer(w, c.heads, c.mlp_ratio, c.dropout) for _ in range(n_weights))
         if self.has_gate:
-            self.motor_cross = nn.ModuleList(CrossAttention(width, heads, dropout=dropout) for _ in range(motor_iterations))
-            self.gate_logits = nn.Parameter(torch.full((motor_iterations,), float(gate_init)))  # r_n
-        self.motor_norm = nn.LayerNorm(width)
+            self.motor_cross = nn.ModuleList(CrossAttention(w, c.heads, dropout=c.dropout) for _ in range(n_weights))
+            self.gate_logits = nn.Parameter(torch.full((n_weights,), float(c.gate_init)))  # r (or r_n)
+        # Final LayerNorm on M_f: ours (the paper does not say), it keeps the alignment target's scale fixed.
+        self.motor_norm = nn.LayerNorm(w)
 
     @property
     def has_visual_stream(self) -> bool:
@@ -178,15 +178,20 @@ class JointVisuomotorEncoder(nn.Module):
     def streams(self, visual_tokens: torch.Tensor | None, motor_tokens: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
         """The two streams after the split: ``(V_n, M_n) -> (V_f, M_f)``, each ``[B, N/2, D]``."""
         v_f = self.visual_stream(visual_tokens) if self.has_visual_stream else None
+        kv = v_f.detach() if v_f is not None and self.config.detach_visual_kv else v_f
         m = motor_tokens
-        for n, self_attn in enumerate(self.motor_self):
-            m_prime = self_attn(m)  # M'_n = SelfAttn(M_n)
+        for n in range(self.config.motor_iterations):
+            i = 0 if self.config.share_iterations else n
+            m_prime = self.motor_self[i](m)  # M'_n = SelfAttn(M_n)
             if self.has_gate:
-                gate = torch.sigmoid(self.gate_logits[n])
-                m = gate * self.motor_cross[n](m_prime, v_f) + m_prime  # eq. 1
+                m = self.gates()[i] * self.motor_cross[i](m_prime, kv) + m_prime  # eq. 1
             else:
                 m = m_prime
         return v_f, self.motor_norm(m)
+
+    def gates(self) -> torch.Tensor:
+        """sigma(r) per distinct gate ``[n_weights]`` (one value with ``share_iterations``); logged by pretrain."""
+        return torch.sigmoid(self.gate_logits)
 
     def forward(self, clip_tokens: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
         x = self.embed(clip_tokens)

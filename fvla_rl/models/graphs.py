@@ -1,10 +1,12 @@
-"""TensorDict graphs of FutureVLA (design "The graphs"; issue section 8). Only this file knows keys.
+"""TensorDict graphs of FutureVLA (docs/architecture.md "The graphs"). Only this file and the losses know keys.
 
     tokenizer        [clip_pixels]                          -> [clip_tokens, recon_target]
     pretrain graph   [clip_pixels | clip_tokens] (+proprio)  -> [visual_embedding, joint_embedding, recon, action_pred]
     teacher graph    [clip_pixels | clip_tokens]             -> [teacher_embedding]
-    student graph    [pixels, instruction] (+proprio)        -> [vlm_states, vlm_mask, adapted_embedding, action_pred]
-    rollout policy   [pixels, instruction] (+proprio)        -> [action_pred]        (current frame only)
+    student graph    [pixels, language_instruction] (+proprio)
+                         -> [vlm_states, vlm_mask, vlm_output (, action_query_states), adapted_embedding, action_pred]
+    rollout policy   [pixels, language_instruction] (+proprio) -> [action_pred]   (current frame only; see
+                     fvla_rl.models.policy for the env-facing policy with normalisation)
 
 ``*_representation`` graphs stop before the action head: the losses call the head's own training
 objective (flow matching needs noise and tau, not the sampled chunk).
@@ -17,6 +19,7 @@ from torch import nn
 
 from fvla_rl import keys
 from fvla_rl.models.gating import JointVisuomotorEncoder
+from fvla_rl.models.jvpm import JVPModel
 from fvla_rl.models.heads import ActionHead
 from fvla_rl.models.reconstruction import ReconstructionDecoder
 from fvla_rl.models.student import StudentVLA
@@ -87,9 +90,9 @@ def make_pretrain_representation(encoder: JointVisuomotorEncoder, decoder: Recon
     return TensorDictSequential(*mods)
 
 
-def make_pretrain_graph(encoder, decoder, head: ActionHead, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
+def make_pretrain_graph(model: JVPModel, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
     """Full pretraining graph: representation -> action head on M_f (``joint_embedding``)."""
-    return TensorDictSequential(make_pretrain_representation(encoder, decoder, tokenizer), make_head_module(head, keys.JOINT_EMBEDDING))
+    return TensorDictSequential(make_pretrain_representation(model.encoder, model.decoder, tokenizer), make_head_module(model.head, keys.JOINT_EMBEDDING))
 
 
 def make_teacher_graph(teacher: Teacher, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
@@ -99,27 +102,38 @@ def make_teacher_graph(teacher: Teacher, tokenizer: VideoTokenizer | None = None
     return TensorDictSequential(*mods, selected_out_keys=[keys.TEACHER_EMBEDDING])
 
 
+def student_head_keys(student: StudentVLA) -> tuple[str, str | None]:
+    """(conditioning key, mask key) of the student's head: flow -> last-layer states; OFT -> action queries."""
+    if student.backbone.num_action_queries:
+        return keys.ACTION_QUERY_STATES, None
+    return keys.VLM_OUTPUT, keys.VLM_MASK
+
+
 def make_backbone_module(student: StudentVLA) -> TensorDictModule:
-    return TensorDictModule(student.backbone, in_keys=[keys.PIXELS, keys.INSTRUCTION], out_keys=[keys.VLM_STATES, keys.VLM_MASK])
+    out = [keys.VLM_STATES, keys.VLM_MASK, keys.VLM_OUTPUT]
+    if student.backbone.num_action_queries:
+        out.append(keys.ACTION_QUERY_STATES)
+    return TensorDictModule(student.backbone, in_keys=[keys.PIXELS, keys.INSTRUCTION], out_keys=out)
+
+
+def make_adapter_module(student: StudentVLA) -> TensorDictModule:
+    return TensorDictModule(student.adapter, in_keys=[keys.VLM_STATES, keys.VLM_MASK], out_keys=[keys.ADAPTED_EMBEDDING])
+
+
+def make_student_head_module(student: StudentVLA) -> TensorDictModule:
+    return make_head_module(student.head, *student_head_keys(student))
 
 
 def make_student_representation(student: StudentVLA) -> TensorDictSequential:
-    """VLM backbone -> adapter: ``[pixels, instruction] -> [vlm_states, vlm_mask, adapted_embedding]``."""
-    return TensorDictSequential(
-        make_backbone_module(student),
-        TensorDictModule(student.adapter, in_keys=[keys.VLM_STATES, keys.VLM_MASK], out_keys=[keys.ADAPTED_EMBEDDING]),
-    )
+    """VLM backbone -> adapter: ``[pixels, instruction] -> [vlm_states, vlm_mask, vlm_output, ..., adapted_embedding]``."""
+    return TensorDictSequential(make_backbone_module(student), make_adapter_module(student))
 
 
 def make_student_graph(student: StudentVLA) -> TensorDictSequential:
-    """Backbone -> adapter -> F_a, and backbone -> action head -> ``action_pred``."""
-    return TensorDictSequential(make_student_representation(student), make_head_module(student.head, keys.VLM_STATES, keys.VLM_MASK))
+    """Backbone -> adapter -> F_a, and backbone (last layer) -> action head -> ``action_pred``: one VLM pass."""
+    return TensorDictSequential(make_student_representation(student), make_student_head_module(student))
 
 
 def make_rollout_policy(student: StudentVLA) -> TensorDictSequential:
     """Current observation -> action chunk ``action_pred [B, H, A]`` (no adapter, no future frames)."""
-    return TensorDictSequential(
-        make_backbone_module(student),
-        make_head_module(student.head, keys.VLM_STATES, keys.VLM_MASK),
-        selected_out_keys=[keys.ACTION_PRED],
-    )
+    return TensorDictSequential(make_backbone_module(student), make_student_head_module(student), selected_out_keys=[keys.ACTION_PRED])

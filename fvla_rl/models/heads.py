@@ -1,11 +1,11 @@
 """Action heads conditioned on a token sequence (paper section 3.1 "Predict Motor Chunking", eqs. 3-5).
 
-Both heads read conditioning tokens ``cond [B, L, Dc]`` (M_f in pretraining, the VLM states F_r in
-the student) with an optional validity mask ``cond_valid [B, L]`` and optional proprio ``[B, P]``
+Both heads read conditioning tokens ``cond [B, L, Dc]`` (see "What each head reads" below) with an optional validity mask ``cond_valid [B, L]`` and optional proprio ``[B, P]``
 (appended as one extra conditioning token), and predict an action chunk ``[B, H, A]``.
 
-* :class:`OFTHead` (eq. 3): H learned action queries pool the conditioning tokens by cross-attention,
-  two residual MLP blocks, a linear read-out; trained with the masked L1 (MAE) loss.
+* :class:`OFTHead` (eq. 3): H per-step features (learned queries pooling the conditioning tokens by
+  cross-attention, or the student's action-query tokens), the paper's two residual MLP blocks, a linear
+  read-out; trained with the masked L1 (MAE) loss.
 * :class:`FlowMatchingHead` (eqs. 4-5): a GR00T-style conditional flow-matching head; a DiT-style
   velocity network (timestep embedding with adaptive LayerNorm, self-attention over the noisy chunk,
   cross-attention to the conditioning tokens).
@@ -16,14 +16,25 @@ Flow-matching time direction (one convention, used in training and sampling alik
     sampling integrates dX/dtau = v from tau = 0 (X^0 = eps) to tau = 1 with Euler steps.
 The paper writes the target as u = eps - X, the same field with the opposite sign (it is the
 velocity of the reverse time 1 - tau); we use X - eps so that training and the sampler share one
-time axis. tau = time_max * (1 - s), s ~ Beta(alpha=1.5, beta=1.0): as in GR00T, the Beta's mass near
-s = 1 puts more training on the noisy end, and time_max = 0.999 keeps tau < 1.
+time axis. tau = time_max * (1 - s), s ~ Beta(alpha=1.5, beta=1.0) is pi0's formula (GR00T writes
+(time_max - s) / time_max); the Beta's mass near s = 1 puts more training on the noisy end, and
+time_max = 0.999 keeps tau < 1.
+
+What the paper leaves open and we chose: the OFT head's reduction of M_f to H steps (learned-query
+cross-attention pooling), the flow head's sinusoidal continuous time embedding and DiT blocks, the tau
+law above and 4 Euler steps at inference.
+
+What each head reads: in pretraining both read M_f (``joint_embedding``). In the student the flow head
+cross-attends to the VLM's last-layer hidden states (GR00T conditions its DiT on the VLM's output
+tokens) and the OFT head reads H action-query tokens appended to the VLM input and read at the last
+layer (OpenVLA-OFT's parallel decoding), ``OFTHeadConfig.reads="queries"``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -71,32 +82,71 @@ class ResidualMLP(nn.Module):
 
 @dataclass
 class OFTHeadConfig:
-    """Config of :class:`OFTHead` (field names = constructor arguments)."""
+    """Config of :class:`OFTHead`. ``cond_dim`` is not here: it is the width of what the head reads (derived)."""
 
-    cond_dim: int = 64
+    kind: Literal["oft"] = "oft"
     width: int = 64
     horizon: int = 16
     action_dim: int = 7
     heads: int = 4
     proprio_dim: int = 0
+    # What the head reads (our reading of "map M_f to the chunk"; the paper does not say how the tokens
+    # are reduced): "pool" - H learned queries cross-attend to any number of conditioning tokens (M_f in
+    # pretraining); "queries" - the conditioning *is* H per-step features (the student's action-query
+    # tokens read at the VLM's last layer, OpenVLA-OFT's parallel decoding).
+    reads: Literal["pool", "queries"] = "pool"
+
+    def __post_init__(self):
+        if self.kind != "oft":
+            raise ValueError(f"OFTHeadConfig.kind is 'oft', got {self.kind!r}")
+        if self.reads not in ("pool", "queries"):
+            raise ValueError(f"OFT head reads must be 'pool' or 'queries', got {self.reads!r}")
+        if self.width % self.heads:
+            raise ValueError(f"OFT head width {self.width} must be divisible by heads {self.heads}")
+        if min(self.width, self.horizon, self.action_dim) <= 0 or self.proprio_dim < 0:
+            raise ValueError("OFT head width, horizon and action_dim must be positive and proprio_dim >= 0")
 
 
 class OFTHead(nn.Module):
-    """OFT-style regression head: ``cond [B, L, Dc] -> action chunk [B, H, A]`` (eq. 3)."""
+    """OFT-style regression head (eq. 3): ``cond [B, L, Dc] -> action chunk [B, H, A]``.
 
-    def __init__(self, cond_dim: int = 64, width: int = 64, horizon: int = 16, action_dim: int = 7, heads: int = 4, proprio_dim: int = 0):
+    ``reads="pool"``: H learned queries pool the conditioning tokens by cross-attention, then the paper's
+    two residual MLP blocks and a linear read-out. ``reads="queries"``: ``cond`` is ``[B, H, Dc]`` (one
+    feature per chunk step), projected and passed through the same two blocks. Proprio, if configured,
+    is one extra conditioning token (pool) or added to every step (queries).
+    """
+
+    def __init__(self, config: OFTHeadConfig, cond_dim: int):
         super().__init__()
-        self.horizon, self.action_dim, self.proprio_dim = horizon, action_dim, proprio_dim
-        self.cond = _Conditioning(cond_dim, width, proprio_dim)
-        self.queries = nn.Parameter(torch.randn(horizon, width) * 0.02)
-        self.pool = CrossAttention(width, heads)
-        self.blocks = nn.Sequential(ResidualMLP(width, 4 * width), ResidualMLP(width, 4 * width))
-        self.out = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, action_dim))
+        self.config = config
+        c = config
+        self.horizon, self.action_dim, self.proprio_dim = c.horizon, c.action_dim, c.proprio_dim
+        self.cond = _Conditioning(cond_dim, c.width, c.proprio_dim if c.reads == "pool" else 0)
+        if c.reads == "pool":
+            self.queries = nn.Parameter(torch.randn(c.horizon, c.width) * 0.02)
+            self.pool = CrossAttention(c.width, c.heads)
+        else:
+            self.step_proprio = nn.Linear(c.proprio_dim, c.width) if c.proprio_dim > 0 else None
+        self.blocks = nn.Sequential(ResidualMLP(c.width, 4 * c.width), ResidualMLP(c.width, 4 * c.width))
+        self.out = nn.Sequential(nn.LayerNorm(c.width), nn.Linear(c.width, c.action_dim))
 
-    def forward(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None) -> torch.Tensor:
+    def features(self, cond, cond_valid=None, proprio=None) -> torch.Tensor:
+        """``[B, H, W]`` per-step features before the residual blocks."""
+        if self.config.reads == "queries":
+            if cond.shape[1] != self.horizon:
+                raise ValueError(f"this OFT head reads {self.horizon} action-query features, got {cond.shape[1]}")
+            x = self.cond.proj(cond)
+            if self.step_proprio is not None:
+                if proprio is None:
+                    raise ValueError("this head was built with proprio_dim > 0 and needs proprio [B, P]")
+                x = x + self.step_proprio(proprio).unsqueeze(1)
+            return x
         ctx, cond_valid = self.cond(cond, cond_valid, proprio)
         q = self.queries.unsqueeze(0).expand(ctx.shape[0], -1, -1)
-        return self.out(self.blocks(q + self.pool(q, ctx, cond_valid)))
+        return q + self.pool(q, ctx, cond_valid)
+
+    def forward(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        return self.out(self.blocks(self.features(cond, cond_valid, proprio)))
 
     def loss(self, cond, actions, action_mask=None, cond_valid=None, proprio=None) -> torch.Tensor:
         """Masked L1 between the predicted and the target chunk ``[B, H, A]`` (mask ``[B, H]``)."""
@@ -143,9 +193,14 @@ class DiTBlock(nn.Module):
 
 @dataclass
 class FlowHeadConfig:
-    """Config of :class:`FlowMatchingHead` (field names = constructor arguments)."""
+    """Config of :class:`FlowMatchingHead`. ``cond_dim`` is derived from what the head reads.
 
-    cond_dim: int = 64
+    Choices of ours, not the paper's: the sinusoidal continuous time embedding, ``num_inference_steps=4``
+    (GR00T's default), and tau = time_max * (1 - s), s ~ Beta(1.5, 1) (pi0's sampling formula; GR00T
+    writes (time_max - s) / time_max). The time direction is fixed (module docstring), not a switch.
+    """
+
+    kind: Literal["flow"] = "flow"
     width: int = 64
     depth: int = 2
     heads: int = 4
@@ -156,44 +211,33 @@ class FlowHeadConfig:
     time_beta_alpha: float = 1.5
     time_beta_beta: float = 1.0
     time_max: float = 0.999
-    # Documented convention, not a switch: tau=0 noise, tau=1 data, velocity target X - eps.
-    time_direction: str = "noise_to_data"
 
     def __post_init__(self):
-        if self.time_direction != "noise_to_data":
-            raise ValueError("only time_direction='noise_to_data' (tau=0 noise, tau=1 data, target X - eps) is implemented")
+        if self.kind != "flow":
+            raise ValueError(f"FlowHeadConfig.kind is 'flow', got {self.kind!r}")
+        if self.width % self.heads:
+            raise ValueError(f"flow head width {self.width} must be divisible by heads {self.heads}")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
+        if not 0 < self.time_max <= 1 or self.time_beta_alpha <= 0 or self.time_beta_beta <= 0:
+            raise ValueError("time_max must be in (0, 1] and the Beta parameters positive")
 
 
 class FlowMatchingHead(nn.Module):
     """GR00T-style flow-matching head (eqs. 4-5); ``forward`` samples a chunk ``[B, H, A]`` with Euler steps."""
 
-    def __init__(
-        self,
-        cond_dim: int = 64,
-        width: int = 64,
-        depth: int = 2,
-        heads: int = 4,
-        horizon: int = 16,
-        action_dim: int = 7,
-        proprio_dim: int = 0,
-        num_inference_steps: int = 4,
-        time_beta_alpha: float = 1.5,
-        time_beta_beta: float = 1.0,
-        time_max: float = 0.999,
-        time_direction: str = "noise_to_data",
-    ):
+    def __init__(self, config: FlowHeadConfig, cond_dim: int):
         super().__init__()
-        if time_direction != "noise_to_data":
-            raise ValueError("only time_direction='noise_to_data' is implemented")
-        self.horizon, self.action_dim, self.proprio_dim = horizon, action_dim, proprio_dim
-        self.num_inference_steps, self.time_max = num_inference_steps, time_max
-        self.register_buffer("beta_params", torch.tensor([time_beta_alpha, time_beta_beta]), persistent=False)
-        self.cond = _Conditioning(cond_dim, width, proprio_dim)
-        self.action_in = nn.Linear(action_dim, width)
-        self.action_pos = nn.Parameter(torch.randn(1, horizon, width) * 0.02)
-        self.time = TimestepEmbedding(width)
-        self.blocks = nn.ModuleList(DiTBlock(width, heads) for _ in range(depth))
-        self.out = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, action_dim))
+        self.config = c = config
+        self.horizon, self.action_dim, self.proprio_dim = c.horizon, c.action_dim, c.proprio_dim
+        self.num_inference_steps, self.time_max = c.num_inference_steps, c.time_max
+        self.register_buffer("beta_params", torch.tensor([c.time_beta_alpha, c.time_beta_beta]), persistent=False)
+        self.cond = _Conditioning(cond_dim, c.width, c.proprio_dim)
+        self.action_in = nn.Linear(c.action_dim, c.width)
+        self.action_pos = nn.Parameter(torch.randn(1, c.horizon, c.width) * 0.02)
+        self.time = TimestepEmbedding(c.width)
+        self.blocks = nn.ModuleList(DiTBlock(c.width, c.heads) for _ in range(c.depth))
+        self.out = nn.Sequential(nn.LayerNorm(c.width), nn.Linear(c.width, c.action_dim))
 
     def sample_tau(self, batch: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
         """``[batch]`` flow times, tau = time_max * (1 - s), s ~ Beta(alpha, beta)."""
@@ -241,14 +285,23 @@ class FlowMatchingHead(nn.Module):
 
 
 ActionHead = OFTHead | FlowMatchingHead
+HeadConfig = OFTHeadConfig | FlowHeadConfig
+HEADS: dict[str, tuple[type, type]] = {"oft": (OFTHeadConfig, OFTHead), "flow": (FlowHeadConfig, FlowMatchingHead)}
 
 
-def build_action_head(kind: str, config) -> ActionHead:
-    """``kind`` is "oft" or "flow"; ``config`` the matching dataclass."""
-    from dataclasses import asdict
+def head_config(kind_or_dict: str | dict, **overrides) -> HeadConfig:
+    """The head config of a kind ("oft" / "flow"), or rebuilt from its ``asdict`` (which carries ``kind``)."""
+    d = dict(kind_or_dict) if isinstance(kind_or_dict, dict) else {"kind": kind_or_dict}
+    d.update(overrides)
+    kind = d.get("kind")
+    if kind not in HEADS:
+        raise ValueError(f"action head kind must be one of {sorted(HEADS)}, got {kind!r}")
+    return HEADS[kind][0](**d)
 
-    if kind == "oft":
-        return OFTHead(**asdict(config))
-    if kind == "flow":
-        return FlowMatchingHead(**asdict(config))
-    raise ValueError(f"action head kind must be 'oft' or 'flow', got {kind!r}")
+
+def build_action_head(config: HeadConfig, cond_dim: int) -> ActionHead:
+    """The one place that maps a head config to its module."""
+    for cfg_cls, head_cls in HEADS.values():
+        if isinstance(config, cfg_cls):
+            return head_cls(config, cond_dim)
+    raise TypeError(f"not an action head config: {config!r}")

@@ -11,17 +11,19 @@ gives F_r: those values below are our choices (marked "ours").
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, field, replace
-from typing import Literal
+from dataclasses import asdict, dataclass, replace
 
 import torch
 
-from fvla_rl.models.gating import GatedEncoderConfig, JointVisuomotorEncoder, TokenLayout
-from fvla_rl.models.heads import FlowHeadConfig, OFTHeadConfig, build_action_head
+from fvla_rl.models.gating import GatedEncoderConfig, TokenLayout
+from fvla_rl.models.heads import HeadConfig, build_action_head, head_config
+from fvla_rl.models.jvpm import JVPMConfig, JVPModel
 from fvla_rl.models.layers import count_parameters
-from fvla_rl.models.reconstruction import ReconstructionConfig, ReconstructionDecoder
+from fvla_rl.models.reconstruction import ReconstructionConfig
 from fvla_rl.models.student import AdapterConfig, BackboneConfig, StudentConfig, StudentVLA
 from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, wan_vae_config
+
+TOKEN_DIM = 48  # Wan2.2's z_dim, shared by the compact VAE
 
 
 @dataclass
@@ -31,72 +33,58 @@ class ModelPreset:
     name: str
     resolution: int
     tokenizer: TokenizerConfig
-    encoder: GatedEncoderConfig
-    decoder: ReconstructionConfig
-    head_kind: Literal["oft", "flow"]
-    oft: OFTHeadConfig
-    flow: FlowHeadConfig
+    jvpm: JVPMConfig
     student: StudentConfig
-    extra: dict = field(default_factory=dict)
 
     @property
     def layout(self) -> TokenLayout:
         return TokenLayout.from_clip(self.tokenizer.clip_frames, self.resolution, self.tokenizer.num_views)
 
-    @property
-    def head_config(self):
-        return self.oft if self.head_kind == "oft" else self.flow
+    def with_head(self, kind: str) -> "ModelPreset":
+        """The same preset with action heads of ``kind`` ("oft" / "flow") in the pretrain model and the student."""
+        return replace(self, jvpm=replace(self.jvpm, head=_head(kind, self.jvpm.head)),
+                       student=replace(self.student, head=_head(kind, self.student.head, student=True)))
 
 
-def _make(name, resolution, frames, width, heads, mlp, head_kind, head_width, flow_depth, tokenizer, backbone, vlm_dim, adapter_width, adapter_layers, adapter_queries, horizon=16, action_dim=7):
-    layout = TokenLayout.from_clip(frames, resolution)
-    encoder = GatedEncoderConfig(token_dim=48, width=width, heads=heads, mlp_ratio=mlp, num_views=layout.views, latent_frames=layout.latent_frames, spatial_tokens=layout.spatial_tokens)
-    decoder = ReconstructionConfig(width=width, token_dim=48, num_target_tokens=layout.num_target_tokens, heads=heads, mlp_ratio=mlp)
-    oft = OFTHeadConfig(cond_dim=width, width=head_width, horizon=horizon, action_dim=action_dim, heads=heads)
-    flow = FlowHeadConfig(cond_dim=width, width=head_width, depth=flow_depth, heads=heads, horizon=horizon, action_dim=action_dim)
-    student = StudentConfig(
-        backbone=backbone,
-        adapter=AdapterConfig(vlm_dim=vlm_dim, width=adapter_width, out_dim=width, num_queries=adapter_queries, layers=adapter_layers, heads=heads),
-        head_kind=head_kind,
-        oft=replace(oft, cond_dim=vlm_dim),
-        flow=replace(flow, cond_dim=vlm_dim),
-    )
-    return ModelPreset(name, resolution, tokenizer, encoder, decoder, head_kind, oft, flow, student)
+def _head(kind: str, like: HeadConfig, student: bool = False) -> HeadConfig:
+    """A head of ``kind`` with the sizes (width, heads, horizon, action/proprio dims) of ``like``."""
+    shared = {k: v for k, v in asdict(like).items() if k in ("width", "heads", "horizon", "action_dim", "proprio_dim")}
+    if kind == "oft":
+        shared["reads"] = "queries" if student else "pool"
+    return head_config(kind, **shared)
 
 
-def get_preset(name: str) -> ModelPreset:
+def _make(name, resolution, frames, width, heads, mlp, head_width, flow_depth, tokenizer, backbone, adapter_width, adapter_layers, adapter_queries, horizon=16, action_dim=7):
+    head = head_config("flow", width=head_width, depth=flow_depth, heads=heads, horizon=horizon, action_dim=action_dim)
+    jvpm = JVPMConfig(encoder=GatedEncoderConfig(width=width, heads=heads, mlp_ratio=mlp),
+                      decoder=ReconstructionConfig(heads=heads, mlp_ratio=mlp), head=head)
+    student = StudentConfig(backbone=backbone, head=head,
+                            adapter=AdapterConfig(width=adapter_width, out_dim=width, num_queries=adapter_queries, layers=adapter_layers, heads=heads))
+    return ModelPreset(name, resolution, tokenizer, jvpm, student)
+
+
+def get_preset(name: str, head: str = "flow") -> ModelPreset:
     if name == "cpu":
-        return _make(
-            "cpu", resolution=64, frames=17, width=64, heads=4, mlp=2.0, head_kind="flow", head_width=64, flow_depth=2,
+        pre = _make(
+            "cpu", resolution=64, frames=17, width=64, heads=4, mlp=2.0, head_width=64, flow_depth=2,
             tokenizer=TokenizerConfig(preset="compact", clip_frames=17),
-            backbone=BackboneConfig(preset="tiny", image_size=64, state_layer=-1, tiny_hidden_size=64, tiny_layers=2),
-            vlm_dim=64, adapter_width=64, adapter_layers=1, adapter_queries=80,
+            backbone=BackboneConfig(preset="tiny", image_size=64, align_layer=1, tiny_hidden_size=64, tiny_layers=2),
+            adapter_width=64, adapter_layers=1, adapter_queries=80,
         )
-    if name == "paper":
-        return _make(
-            "paper", resolution=224, frames=17, width=1024, heads=16, mlp=4.0, head_kind="flow", head_width=1024, flow_depth=8,  # widths: ours
+    elif name == "paper":
+        pre = _make(
+            "paper", resolution=224, frames=17, width=1024, heads=16, mlp=4.0, head_width=1024, flow_depth=8,  # widths: ours
             tokenizer=TokenizerConfig(preset="wan2.2", clip_frames=17),
-            backbone=BackboneConfig(preset="qwen3-vl-4b", image_size=224, state_layer=18, dtype="bfloat16"),  # F_r layer: ours
-            vlm_dim=2560, adapter_width=1024, adapter_layers=2, adapter_queries=980,  # adapter: ours
+            backbone=BackboneConfig(preset="qwen3-vl-4b", image_size=224, align_layer=18, dtype="bfloat16"),  # F_r layer: ours
+            adapter_width=1024, adapter_layers=2, adapter_queries=980,  # adapter: ours
         )
-    raise ValueError(f"model preset must be 'cpu' or 'paper', got {name!r}")
+    else:
+        raise ValueError(f"model preset must be 'cpu' or 'paper', got {name!r}")
+    return pre if head == "flow" else pre.with_head(head)
 
 
-def build_encoder(preset: ModelPreset, device=None) -> JointVisuomotorEncoder:
-    with torch.device(device or "cpu"):
-        return JointVisuomotorEncoder(**asdict(preset.encoder))
-
-
-def build_decoder(preset: ModelPreset, device=None) -> ReconstructionDecoder | None:
-    if preset.encoder.ablation == "motor_only":
-        return None
-    with torch.device(device or "cpu"):
-        return ReconstructionDecoder(**asdict(preset.decoder))
-
-
-def build_head(preset: ModelPreset, device=None):
-    with torch.device(device or "cpu"):
-        return build_action_head(preset.head_kind, preset.head_config)
+def build_jvpm(preset: ModelPreset, device=None) -> JVPModel:
+    return JVPModel(preset.jvpm, preset.layout, TOKEN_DIM, device=device)
 
 
 def build_tokenizer_from(preset: ModelPreset):
@@ -116,20 +104,24 @@ def parameter_counts(name: str) -> dict[str, int]:
     tk = preset.tokenizer
     with torch.device(device):
         vae = AutoencoderKLWan(**wan_vae_config(tk.preset, tk.base_dim, tk.decoder_base_dim, tk.num_res_blocks))
+    jvpm = build_jvpm(preset, device)
+    width = preset.jvpm.encoder.width
+    oft, flow = preset.with_head("oft"), preset
     student = build_student(preset, device=device)
-    counts = {
+    student_oft = build_student(oft, device="meta")
+    return {
         "tokenizer (VAE, frozen)": count_parameters(vae),
         "  of which encoder+quant_conv": count_parameters(vae.encoder) + count_parameters(vae.quant_conv),
-        "gated encoder (JVPM)": count_parameters(build_encoder(preset, device)),
-        "reconstruction decoder": count_parameters(build_decoder(preset, device)),
-        "OFT head (on M_f)": _meta_count(lambda: build_action_head("oft", preset.oft)),
-        "flow head (on M_f)": _meta_count(lambda: build_action_head("flow", preset.flow)),
-        "student VLM backbone": count_parameters(student.backbone),
+        "gated encoder (JVPM)": count_parameters(jvpm.encoder),
+        "reconstruction decoder": count_parameters(jvpm.decoder),
+        "OFT head (on M_f)": _meta_count(lambda: build_action_head(oft.jvpm.head, width)),
+        "flow head (on M_f)": _meta_count(lambda: build_action_head(flow.jvpm.head, width)),
+        "student VLM backbone": count_parameters(student.backbone.vlm),
         "  of which vision tower": count_parameters(student.backbone.vlm.model.visual),
-        "student adapter": count_parameters(student.adapter),
-        f"student {preset.student.head_kind} head (on F_r)": count_parameters(student.head),
+        "student adapter (on F_r)": count_parameters(student.adapter),
+        "student flow head (on the last layer)": count_parameters(student.head),
+        "student OFT head (on action queries) + its queries": count_parameters(student_oft.head) + count_parameters(student_oft.backbone) - count_parameters(student_oft.backbone.vlm),
     }
-    return counts
 
 
 def _meta_count(fn) -> int:

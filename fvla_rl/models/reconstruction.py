@@ -3,7 +3,9 @@
 
     V_f [B, N/2, D] --QueryPool (N_t learnable queries, softmax weights over the visual tokens)-->
         [B, N_t, D] --+ target position embedding, 3 Transformer layers, D->C--> V_r [B, N_t, C]
-    L_I = ||V_r - V_t||^2 with V_t the tokenizer's latent of the target frame (fvla_rl.objectives.pretrain)
+    L_I = ||V_r - V_t||^2 with V_t the tokenizer's latent of the target frame (fvla_rl.objectives.pretrain);
+          we take the mean squared error over tokens and channels (eq. 2 writes an L2 norm; the mean only
+          rescales lambda).
 
 N_t is the first-frame target's token count (392 for two 224x224 views; 32 at 64x64).
 """
@@ -42,35 +44,31 @@ class QueryPool(nn.Module):
 
 @dataclass
 class ReconstructionConfig:
-    """Config of :class:`ReconstructionDecoder` (field names = constructor arguments)."""
+    """Config of :class:`ReconstructionDecoder`. Its width (the encoder's D), the token width C and the
+    target token count N_t are derived from the encoder and the tokenizer, not configured."""
 
-    width: int = 64
-    token_dim: int = 48
-    num_target_tokens: int = 32
     heads: int = 4
     layers: int = 3
     mlp_ratio: float = 4.0
     dropout: float = 0.0
 
+    def __post_init__(self):
+        if self.layers < 0 or self.heads < 1:
+            raise ValueError("decoder layers must be >= 0 and heads >= 1")
+
 
 class ReconstructionDecoder(nn.Module):
     """``V_f [B, N/2, D] -> V_r [B, N_t, C]``."""
 
-    def __init__(
-        self,
-        width: int = 64,
-        token_dim: int = 48,
-        num_target_tokens: int = 32,
-        heads: int = 4,
-        layers: int = 3,
-        mlp_ratio: float = 4.0,
-        dropout: float = 0.0,
-    ):
+    def __init__(self, config: ReconstructionConfig, width: int, token_dim: int, num_target_tokens: int):
         super().__init__()
+        self.config = config
+        if width % config.heads:
+            raise ValueError(f"decoder width {width} must be divisible by heads {config.heads}")
         self.pool = QueryPool(width, num_target_tokens)
         # The pooled tokens are averages of visual tokens; this tells the decoder which target slot each is.
         self.target_pos = nn.Parameter(torch.randn(1, num_target_tokens, width) * 0.02)
-        self.decoder = TransformerStack(width, layers, heads, mlp_ratio, dropout)
+        self.decoder = TransformerStack(width, config.layers, config.heads, config.mlp_ratio, config.dropout)
         self.out = nn.Linear(width, token_dim)
 
     def forward(self, visual_embedding: torch.Tensor) -> torch.Tensor:

@@ -2,21 +2,20 @@
 (tokenizer + gated encoder) producing the joint visuomotor embeddings M_f of the *future* clip,
 the alignment target of ``beta * ||M_f - F_a||^2``.
 
-Pooling to the student's size: if the student's adapter outputs fewer tokens (N_a) than M_f has
-(N_m), M_f is average-pooled along the token axis into N_a contiguous groups
-(``adaptive_avg_pool1d``): motor tokens are ordered view-major / time / space, so each pooled token
-averages neighbouring positions. ``target_tokens=None`` keeps all N_m tokens.
+Pooling to the student's size (ours; the paper does not say how M_f and F_a are matched): if the
+student's adapter outputs fewer tokens (N_a) than M_f has (N_m), M_f is average-pooled along the token
+axis into N_a contiguous groups (``adaptive_avg_pool1d``): motor tokens are ordered view-major / time /
+space, so each pooled token averages neighbouring positions. ``target_tokens=None`` keeps all N_m tokens.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from fvla_rl.models.gating import GatedEncoderConfig, JointVisuomotorEncoder
+from fvla_rl.models.gating import JointVisuomotorEncoder
 
 
 def pool_tokens(x: torch.Tensor, num_tokens: int | None) -> torch.Tensor:
@@ -50,15 +49,8 @@ class Teacher(nn.Module):
         return pool_tokens(m_f, self.target_tokens)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, target_tokens: int | None = None, map_location="cpu") -> "Teacher":
-        """Load a checkpoint written by :func:`save_encoder_checkpoint`."""
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        encoder = JointVisuomotorEncoder(**ckpt["encoder_config"])
-        encoder.load_state_dict(ckpt["encoder"])
-        return cls(encoder, target_tokens)
+    def from_pretrained(cls, directory: str | Path, target_tokens: int | None = None, device: str = "cpu") -> "Teacher":
+        """The encoder of a pretrain model directory (:class:`fvla_rl.models.jvpm.JVPModel`)."""
+        from fvla_rl.models.jvpm import JVPModel
 
-
-def save_encoder_checkpoint(path: str | Path, config: GatedEncoderConfig, encoder: JointVisuomotorEncoder, **extra) -> None:
-    """Write ``{"encoder_config": asdict(config), "encoder": state_dict, **extra}`` (what the teacher loads)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"encoder_config": asdict(config), "encoder": encoder.state_dict(), **extra}, path)
+        return cls(JVPModel.from_pretrained(directory, device).encoder, target_tokens)

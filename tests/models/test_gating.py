@@ -2,11 +2,13 @@ import pytest
 import torch
 
 from fvla_rl.models.gating import GatedEncoderConfig, JointVisuomotorEncoder, TokenLayout
+from tests.models.conftest import LAYOUT
 
 
 def tiny_encoder(ablation="full", **kw):
     torch.manual_seed(0)
-    return JointVisuomotorEncoder(token_dim=8, width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, visual_layers=1, motor_iterations=3, num_views=2, latent_frames=2, spatial_tokens=4, ablation=ablation, **kw)
+    cfg = GatedEncoderConfig(width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, visual_layers=1, motor_iterations=3, ablation=ablation, **kw)
+    return JointVisuomotorEncoder(cfg, LAYOUT, token_dim=8)
 
 
 def test_paper_layout_gives_1960_tokens_and_392_target():
@@ -21,36 +23,68 @@ def test_layout_rejects_clip_length_not_4n_plus_1():
 
 
 def test_full_encoder_splits_tokens_evenly():
-    enc = tiny_encoder()
-    v_f, m_f = enc(torch.randn(3, 16, 8))
+    v_f, m_f = tiny_encoder()(torch.randn(3, 16, 8))
     assert v_f.shape == (3, 8, 16) and m_f.shape == (3, 8, 16)
 
 
-def test_gate_equation_matches_manual_computation():
-    enc = tiny_encoder(gate_init=0.7).eval()
+def test_the_split_puts_the_first_half_of_the_tokens_in_the_visual_stream():
+    enc = tiny_encoder().eval()
+    x = torch.randn(2, 16, 8)
+    emb = enc.embed(x)
+    v_f, m_f = enc(x)
+    v_ref, m_ref = enc.streams(emb[:, :8], emb[:, 8:])
+    torch.testing.assert_close(v_f, v_ref)
+    torch.testing.assert_close(m_f, m_ref)
+
+
+def _manual_motor_stream(enc, v, m, index):
+    """Eq. 1 written out: M' = SelfAttn(M); M = sigma(r) CrossAttn(M', V_f) + M', with weights index(n)."""
+    v_f = enc.visual_stream(v)
+    x = m
+    for n in range(enc.config.motor_iterations):
+        i = index(n)
+        x_prime = enc.motor_self[i](x)
+        x = torch.sigmoid(enc.gate_logits[i]) * enc.motor_cross[i](x_prime, v_f) + x_prime
+    return enc.motor_norm(x)
+
+
+def test_gate_equation_matches_manual_computation_per_iteration():
+    enc = tiny_encoder().eval()
     with torch.no_grad():
         enc.gate_logits.copy_(torch.tensor([0.3, -1.2, 2.0]))
     v, m = torch.randn(2, 8, 16), torch.randn(2, 8, 16)
-    _, m_f = enc.streams(v, m)
-    v_f = enc.visual_stream(v)
-    x = m
-    for n in range(3):
-        x_prime = enc.motor_self[n](x)
-        x = torch.sigmoid(enc.gate_logits[n]) * enc.motor_cross[n](x_prime, v_f) + x_prime
-    torch.testing.assert_close(m_f, enc.motor_norm(x))
+    torch.testing.assert_close(enc.streams(v, m)[1], _manual_motor_stream(enc, v, m, lambda n: n))
+
+
+def test_shared_iterations_reuse_one_layer_one_cross_attention_and_one_r():
+    enc = tiny_encoder(share_iterations=True).eval()
+    assert len(enc.motor_self) == len(enc.motor_cross) == 1 and enc.gate_logits.shape == (1,)
+    v, m = torch.randn(2, 8, 16), torch.randn(2, 8, 16)
+    torch.testing.assert_close(enc.streams(v, m)[1], _manual_motor_stream(enc, v, m, lambda n: 0))
+    shared, per_iteration = sum(p.numel() for p in enc.parameters()), sum(p.numel() for p in tiny_encoder().parameters())
+    assert shared < per_iteration
+
+
+def test_closed_gate_ignores_the_visual_stream():
+    enc = tiny_encoder().eval()
+    with torch.no_grad():
+        enc.gate_logits.fill_(-1e4)  # sigma(r) = 0: M_{n+1} = M'_n
+    m = torch.randn(2, 8, 16)
+    a = enc.streams(torch.randn(2, 8, 16), m)[1]
+    b = enc.streams(torch.randn(2, 8, 16), m)[1]
+    torch.testing.assert_close(a, b)
 
 
 def test_gradient_reaches_every_gate_scalar():
     enc = tiny_encoder()
     _, m_f = enc(torch.randn(2, 16, 8))
     m_f.square().mean().backward()
-    assert enc.gate_logits.grad is not None and (enc.gate_logits.grad.abs() > 0).all()
+    assert (enc.gate_logits.grad.abs() > 0).all()
 
 
 def _visual_to_motor_grad(enc):
     v = torch.randn(2, 8, 16, requires_grad=True)
-    m = torch.randn(2, 8, 16)
-    _, m_f = enc.streams(v, m)
+    _, m_f = enc.streams(v, torch.randn(2, 8, 16))
     (g,) = torch.autograd.grad(m_f.sum(), v, allow_unused=True)
     return torch.zeros(()) if g is None else g.abs().sum()
 
@@ -63,6 +97,14 @@ def test_full_model_has_a_path_from_visual_to_motor_tokens():
     assert _visual_to_motor_grad(tiny_encoder("full")) > 0
 
 
+def test_detach_visual_kv_stops_the_action_loss_at_the_gate_but_keeps_the_forward():
+    attached, detached = tiny_encoder(), tiny_encoder(detach_visual_kv=True)
+    detached.load_state_dict(attached.state_dict())
+    assert _visual_to_motor_grad(detached) == 0
+    x = torch.randn(2, 16, 8)
+    torch.testing.assert_close(attached.eval()(x)[1], detached.eval()(x)[1])
+
+
 def test_motor_only_keeps_all_tokens_and_no_visual_stream():
     enc = tiny_encoder("motor_only")
     v_f, m_f = enc(torch.randn(2, 16, 8))
@@ -71,9 +113,16 @@ def test_motor_only_keeps_all_tokens_and_no_visual_stream():
 
 def test_no_future_variant_is_not_an_encoder():
     with pytest.raises(ValueError, match="align_weight=0"):
-        tiny_encoder("no_future")
+        GatedEncoderConfig(ablation="no_future")
 
 
-def test_config_rejects_unknown_ablation():
+def test_config_rejects_unknown_ablation_and_indivisible_width():
     with pytest.raises(ValueError, match="ablation"):
         GatedEncoderConfig(ablation="e")
+    with pytest.raises(ValueError, match="divisible"):
+        GatedEncoderConfig(width=10, heads=4)
+
+
+def test_encoder_rejects_clips_of_another_token_count():
+    with pytest.raises(ValueError, match="expected 16 clip tokens"):
+        tiny_encoder()(torch.randn(1, 20, 8))

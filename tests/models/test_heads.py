@@ -3,17 +3,21 @@ import math
 import pytest
 import torch
 
-from fvla_rl.models.heads import FlowHeadConfig, FlowMatchingHead, OFTHead, masked_mean
+from fvla_rl.models.heads import FlowHeadConfig, FlowMatchingHead, OFTHead, OFTHeadConfig, build_action_head, head_config, masked_mean
 
 
 def flow_head(**kw):
     torch.manual_seed(0)
-    return FlowMatchingHead(cond_dim=8, width=16, depth=1, heads=2, horizon=4, action_dim=3, **kw)
+    return FlowMatchingHead(FlowHeadConfig(width=16, depth=1, heads=2, horizon=4, action_dim=3, **kw), cond_dim=8)
+
+
+def oft_head(**kw):
+    torch.manual_seed(0)
+    return OFTHead(OFTHeadConfig(width=16, horizon=4, action_dim=3, heads=2, **kw), cond_dim=8)
 
 
 def test_oft_head_predicts_chunk_and_l1_loss():
-    torch.manual_seed(0)
-    head = OFTHead(cond_dim=8, width=16, horizon=4, action_dim=3, heads=2)
+    head = oft_head()
     cond, actions = torch.randn(2, 5, 8), torch.randn(2, 4, 3)
     pred = head(cond)
     assert pred.shape == (2, 4, 3)
@@ -21,8 +25,7 @@ def test_oft_head_predicts_chunk_and_l1_loss():
 
 
 def test_oft_loss_ignores_padded_steps():
-    torch.manual_seed(0)
-    head = OFTHead(cond_dim=8, width=16, horizon=4, action_dim=3, heads=2)
+    head = oft_head()
     cond, actions = torch.randn(2, 5, 8), torch.randn(2, 4, 3)
     mask = torch.tensor([[True, True, False, False], [True, True, True, True]])
     garbage = actions.clone()
@@ -88,13 +91,39 @@ def test_flow_head_trains_toward_a_fixed_chunk():
     assert loss.item() < 0.5 * first
 
 
-def test_flow_config_rejects_other_time_direction():
-    with pytest.raises(ValueError, match="noise_to_data"):
-        FlowHeadConfig(time_direction="data_to_noise")
+def test_flow_config_validates_once_with_a_sentence():
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        FlowHeadConfig(num_inference_steps=0)
+    with pytest.raises(ValueError, match="divisible"):
+        OFTHeadConfig(width=10, heads=4)
 
 
 def test_proprio_token_is_required_when_configured():
-    head = OFTHead(cond_dim=8, width=16, horizon=4, action_dim=3, heads=2, proprio_dim=5)
+    head = oft_head(proprio_dim=5)
     assert head(torch.randn(2, 3, 8), proprio=torch.randn(2, 5)).shape == (2, 4, 3)
     with pytest.raises(ValueError, match="proprio"):
         head(torch.randn(2, 3, 8))
+
+
+def test_oft_head_on_action_queries_maps_each_step_feature_to_its_step():
+    head = oft_head(reads="queries").eval()
+    q = torch.randn(2, 4, 8)
+    out = head(q)
+    assert out.shape == (2, 4, 3)
+    q2 = q.clone()
+    q2[:, 2] += 5.0  # only step 2's feature changes: only step 2's action changes (no mixing across steps)
+    diff = (head(q2) - out).abs().amax(-1)
+    assert diff[:, 2].min() > 1e-4 and diff[:, [0, 1, 3]].max() == 0
+    with pytest.raises(ValueError, match="4 action-query features"):
+        head(torch.randn(2, 5, 8))
+
+
+def test_head_config_round_trips_through_its_dict_and_builds_the_right_module():
+    from dataclasses import asdict
+
+    for kind, cls in (("oft", OFTHead), ("flow", FlowMatchingHead)):
+        cfg = head_config(kind, width=16, heads=2, horizon=4)
+        assert head_config(asdict(cfg)) == cfg
+        assert isinstance(build_action_head(cfg, cond_dim=8), cls)
+    with pytest.raises(ValueError, match="kind"):
+        head_config("diffusion")

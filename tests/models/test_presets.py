@@ -1,38 +1,52 @@
 import pytest
 import torch
+from tensordict import TensorDict
 
 from fvla_rl import keys
 from fvla_rl.models import graphs, presets
+from fvla_rl.models.heads import FlowMatchingHead, OFTHead
 
 
 def test_paper_preset_has_the_papers_token_counts_on_meta():
     pre = presets.get_preset("paper")
-    enc = presets.build_encoder(pre, device="meta")
-    dec = presets.build_decoder(pre, device="meta")
-    assert (enc.num_tokens, enc.num_joint_tokens, dec.pool.queries.shape[0]) == (1960, 980, 392)
-    assert pre.student.adapter.num_queries == 980 and pre.oft.horizon == 16
-    assert enc.proj.weight.is_meta
+    model = presets.build_jvpm(pre, device="meta")
+    assert (model.encoder.num_tokens, model.encoder.num_joint_tokens, model.decoder.pool.queries.shape[0]) == (1960, 980, 392)
+    assert pre.student.adapter.num_queries == 980 and pre.jvpm.head.horizon == 16 and pre.tokenizer.clip_frames == 17
+    assert model.encoder.proj.weight.is_meta
+
+
+@pytest.mark.parametrize("kind, cls", [("oft", OFTHead), ("flow", FlowMatchingHead)])
+def test_one_head_choice_switches_the_pretrain_and_student_heads(kind, cls):
+    pre = presets.get_preset("cpu", head=kind)
+    model = presets.build_jvpm(pre, device="meta")
+    assert isinstance(model.head, cls) and pre.student.head.kind == kind
+    if kind == "oft":
+        assert (pre.jvpm.head.reads, pre.student.head.reads) == ("pool", "queries")
 
 
 def test_cpu_preset_pretrain_step_runs_forward_and_backward():
     from fvla_rl.objectives import PretrainLoss
-    from tensordict import TensorDict
 
     torch.manual_seed(0)
     pre = presets.get_preset("cpu")
-    enc, dec, head = presets.build_encoder(pre), presets.build_decoder(pre), presets.build_head(pre)
+    model = presets.build_jvpm(pre)
     lay = pre.layout
     td = TensorDict({keys.CLIP_TOKENS: torch.randn(8, lay.num_tokens, 48), keys.RECON_TARGET: torch.randn(8, lay.num_target_tokens, 48),
                      keys.ACTION_CHUNK: torch.randn(8, 16, 7), keys.ACTION_MASK: torch.ones(8, 16, dtype=torch.bool)}, batch_size=[8])
-    out = PretrainLoss(graphs.make_pretrain_representation(enc, dec), head)(td)
+    out = PretrainLoss(graphs.make_pretrain_representation(model.encoder, model.decoder), model.head)(td)
     (out["loss_action"] + out["loss_recon"]).backward()
-    assert enc.gate_logits.grad is not None
+    assert (model.encoder.gate_logits.grad.abs() > 0).all()
 
 
-def test_cpu_preset_parameter_table_lists_every_component():
-    table = presets.format_table("cpu", presets.parameter_counts("cpu"))
-    for name in ("tokenizer", "gated encoder", "reconstruction decoder", "OFT head", "flow head", "VLM backbone", "adapter"):
-        assert name in table
+def test_cpu_parameter_table_counts_what_the_built_modules_hold():
+    counts = presets.parameter_counts("cpu")
+    pre = presets.get_preset("cpu")
+    model, student = presets.build_jvpm(pre), presets.build_student(pre)
+    assert counts["gated encoder (JVPM)"] == sum(p.numel() for p in model.encoder.parameters())
+    assert counts["student VLM backbone"] == sum(p.numel() for p in student.backbone.vlm.parameters())
+    assert counts["student flow head (on the last layer)"] == sum(p.numel() for p in student.head.parameters())
+    table = presets.format_table("cpu", counts)
+    assert f"{counts['reconstruction decoder'] / 1e6:,.2f} M" in table and "N=160" in table
 
 
 @pytest.mark.slow

@@ -2,28 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from fvla_rl.models.student import AdapterConfig, BackboneConfig, StudentConfig, StudentVLA, patchify_images
-from fvla_rl.models.heads import FlowHeadConfig, OFTHeadConfig
-
-
-def tiny_config(head_kind="oft"):
-    return StudentConfig(
-        backbone=BackboneConfig(preset="tiny", image_size=64, tiny_hidden_size=32, tiny_layers=2),
-        adapter=AdapterConfig(vlm_dim=32, width=16, out_dim=16, num_queries=6, layers=1, heads=2),
-        head_kind=head_kind,
-        oft=OFTHeadConfig(cond_dim=32, width=16, horizon=4, action_dim=7, heads=2),
-        flow=FlowHeadConfig(cond_dim=32, width=16, depth=1, heads=2, horizon=4, action_dim=7),
-    )
-
-
-@pytest.fixture(scope="module")
-def student():
-    torch.manual_seed(0)
-    return StudentVLA(tiny_config()).eval()
-
-
-def current_pixels(b=2, seed=0):
-    return torch.randint(0, 256, (b, 2, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+from fvla_rl.models.student import BackboneConfig, StudentConfig, StudentVLA, patchify_images
+from tests.models.conftest import current_pixels, tiny_student, tiny_student_config
 
 
 def test_patchify_matches_qwen_image_processor_without_torchvision():
@@ -38,56 +18,96 @@ def test_patchify_matches_qwen_image_processor_without_torchvision():
     torch.testing.assert_close(pv, ref["pixel_values"].float(), atol=1e-5, rtol=1e-5)
 
 
-def test_student_forward_uses_current_frames_and_instruction_only(student):
-    states, mask = student.backbone(current_pixels(), ["pick up the cube", "push"])
-    n_img = student.backbone.tokens_per_image
-    assert n_img == 4 and states.shape[0] == 2 and states.shape[-1] == 32
+def test_oft_student_reads_action_queries_and_flow_student_reads_the_last_layer(oft_student, flow_student):
+    n_img = oft_student.backbone.tokens_per_image
+    states, mask, last, queries = oft_student.backbone(current_pixels(), ["pick up the cube", "push"])
+    assert n_img == 4 and states.shape[-1] == 32 and queries.shape == (2, 4, 32)
+    # the mask covers the prompt only (images with their start/end tokens, instruction), not the queries
     assert mask.sum(1).tolist() == [2 * (n_img + 2) + 16, 2 * (n_img + 2) + 4]
-    f_a = student.adapter(states, mask)
-    assert f_a.shape == (2, 6, 16)
-    assert student.head(states, mask).shape == (2, 4, 7)
+    assert oft_student.adapter(states, mask).shape == (2, 6, 16)
+    assert oft_student.head(queries).shape == (2, 4, 7)
+    out = flow_student.backbone(current_pixels(), ["pick", "push"])
+    assert len(out) == 3 and flow_student.head(out[2], out[1]).shape == (2, 4, 7)
 
 
-def test_padding_does_not_change_a_samples_states(student):
-    alone, _ = student.backbone(current_pixels(1), ["push"])
-    batched, mask = student.backbone(torch.cat([current_pixels(1), current_pixels(1, seed=1)]), ["push", "a much longer instruction"])
+def test_action_queries_do_not_change_the_prompt_states(oft_student, flow_student):
+    # same VLM weights, with and without queries: the causal mask keeps F_r at the prompt positions unchanged
+    flow_student.backbone.vlm.load_state_dict(oft_student.backbone.vlm.state_dict())
+    a, ma, *_ = oft_student.backbone(current_pixels(1), ["push"])
+    b, mb, _ = flow_student.backbone(current_pixels(1), ["push"])
+    n = int(mb.sum())
+    torch.testing.assert_close(a[0, :n], b[0, :n], atol=1e-5, rtol=1e-4)
+
+
+def test_padding_does_not_change_a_samples_states(flow_student):
+    alone, *_ = flow_student.backbone(current_pixels(1), ["push"])
+    batched, *_ = flow_student.backbone(torch.cat([current_pixels(1), current_pixels(1, seed=1)]), ["push", "a much longer instruction"])
     torch.testing.assert_close(batched[0, : alone.shape[1]], alone[0], atol=1e-5, rtol=1e-4)
 
 
-def test_images_change_the_states(student):
-    a, _ = student.backbone(current_pixels(1, 0), ["push"])
-    b, _ = student.backbone(current_pixels(1, 1), ["push"])
+def test_images_change_the_states(flow_student):
+    a, *_ = flow_student.backbone(current_pixels(1, 0), ["push"])
+    b, *_ = flow_student.backbone(current_pixels(1, 1), ["push"])
     assert (a - b).abs().max() > 1e-4
 
 
-def test_state_layer_selects_intermediate_hidden_states():
-    torch.manual_seed(0)
-    cfg = tiny_config()
-    cfg.backbone.state_layer = 1
-    s1 = StudentVLA(cfg).eval()
-    out = s1.backbone.vlm.model(**_inputs(s1), output_hidden_states=True)
-    states, _ = s1.backbone(current_pixels(1), ["push"])
-    torch.testing.assert_close(states, out.hidden_states[1])
+@pytest.mark.parametrize("head", ["oft", "flow"])
+def test_every_backbone_layer_gets_a_gradient_from_the_action_loss(head):
+    from fvla_rl.objectives import AlignLoss
+    from tests.models.conftest import student_batch
+
+    student = tiny_student(head, layers=4, align_layer=2)
+    loss = AlignLoss.from_student(student, align_weight=0.0)(student_batch())
+    loss["loss_action"].backward()
+    layers = student.backbone.vlm.model.language_model.layers
+    assert len(layers) == 4
+    for i, layer in enumerate(layers):
+        grad = sum(p.grad.abs().sum() for p in layer.parameters() if p.grad is not None)
+        assert grad > 0, f"decoder layer {i} got no gradient from L_A"
 
 
-def _inputs(student):
-    pv, grid = student.backbone.preprocess_images(current_pixels(1))
-    ids, mask = student.backbone.build_input_ids(["push"], 2)
-    return dict(input_ids=ids, attention_mask=mask, pixel_values=pv, image_grid_thw=grid, mm_token_type_ids=(ids == student.backbone.vlm.config.image_token_id).long())
+def test_align_layer_selects_the_hidden_states_the_adapter_reads():
+    student = tiny_student("flow", layers=3, align_layer=1).eval()
+    bb = student.backbone
+    pv, grid = bb.preprocess_images(current_pixels(1))
+    ids, mask, _ = bb.build_input_ids(["push"], 2)
+    ref = bb.vlm.model(input_ids=ids, attention_mask=mask, pixel_values=pv, image_grid_thw=grid,
+                       mm_token_type_ids=(ids == bb.vlm.config.image_token_id).long(), output_hidden_states=True)
+    states, _, last = bb(current_pixels(1), ["push"])
+    torch.testing.assert_close(states, ref.hidden_states[1])
+    torch.testing.assert_close(last, ref.last_hidden_state)
+    assert (states - last).abs().max() > 1e-3
 
 
-def test_student_round_trips_in_hugging_face_format(student, tmp_path):
-    student.save_pretrained(tmp_path)
-    assert (tmp_path / "vlm" / "config.json").exists() and (tmp_path / "vlm" / "model.safetensors").exists()
+def test_truncated_backbone_drops_the_layers_past_num_layers():
+    full = tiny_student("flow", layers=4, align_layer=1).eval()
+    cut = tiny_student("flow", layers=4, align_layer=1, num_layers=2).eval()
+    assert len(cut.backbone.vlm.model.language_model.layers) == 2
+    assert sum(p.numel() for p in cut.parameters()) < sum(p.numel() for p in full.parameters())
+    with pytest.raises(ValueError, match="align_layer 3"):
+        tiny_student("flow", layers=4, align_layer=3, num_layers=2)
+
+
+def test_student_round_trips_in_the_project_model_format(oft_student, tmp_path):
+    oft_student.save_pretrained(tmp_path)
+    assert (tmp_path / "config.json").exists() and len(list(tmp_path.glob("model-*.safetensors"))) == 1
     again = StudentVLA.from_pretrained(tmp_path).eval()
     px, ins = current_pixels(), ["pick", "place"]
-    a, ma = student.backbone(px, ins)
-    b, mb = again.backbone(px, ins)
-    torch.testing.assert_close(a, b, rtol=0, atol=0)
-    torch.testing.assert_close(student.head(a, ma), again.head(b, mb), rtol=0, atol=0)
-    torch.testing.assert_close(student.adapter(a, ma), again.adapter(b, mb), rtol=0, atol=0)
+    for x, y in zip(oft_student.backbone(px, ins), again.backbone(px, ins)):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    s, m, _, q = again.backbone(px, ins)
+    torch.testing.assert_close(oft_student.head(q), again.head(q), rtol=0, atol=0)
+    torch.testing.assert_close(oft_student.adapter(s, m), again.adapter(s, m), rtol=0, atol=0)
 
 
 def test_paper_backbone_without_weights_names_the_download():
     with pytest.raises(FileNotFoundError, match="Qwen3-VL-4B-Instruct"):
         StudentVLA(StudentConfig(backbone=BackboneConfig(preset="qwen3-vl-4b", image_size=224)))
+
+
+def test_student_oft_head_must_read_action_queries():
+    from dataclasses import replace
+
+    cfg = tiny_student_config("oft")
+    with pytest.raises(ValueError, match="reads='queries'"):
+        StudentConfig(backbone=cfg.backbone, adapter=cfg.adapter, head=replace(cfg.head, reads="pool"))

@@ -2,9 +2,13 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.models import graphs
-from fvla_rl.models.heads import FlowMatchingHead
 from fvla_rl.objectives import PretrainLoss
-from tests.models.test_graphs import batch, parts
+from tests.models.conftest import batch, jvpm
+
+
+def parts(ablation="full", head="oft"):
+    m = jvpm(ablation, head)
+    return m.encoder, m.decoder, m.head
 
 
 def test_pretrain_loss_returns_weighted_terms_separately():
@@ -47,7 +51,6 @@ def test_padded_action_steps_do_not_affect_the_loss():
 
 
 def test_flow_head_pretrain_loss_runs_with_motor_only_variant():
-    enc, _, _ = parts("motor_only")
-    head = FlowMatchingHead(cond_dim=16, width=16, depth=1, heads=2, horizon=4, action_dim=7)
+    enc, _, head = parts("motor_only", head="flow")
     out = PretrainLoss(graphs.make_pretrain_representation(enc, None), head)(batch())
     assert set(out.keys()) == {"loss_action"} and out["loss_action"] > 0

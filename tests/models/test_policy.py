@@ -1,0 +1,70 @@
+import pytest
+import torch
+
+from fvla_rl import keys
+from fvla_rl.models.normalizer import Normalizer
+from fvla_rl.models.policy import FutureVLAPolicy
+from tests.models.conftest import current_pixels, student_batch, tiny_student
+
+
+def constant_student(value: float = 0.0):
+    """An OFT student whose head outputs ``value`` at every step (normalised units)."""
+    student = tiny_student("oft").eval()
+    with torch.no_grad():
+        lin = student.head.out[-1]
+        lin.weight.zero_()
+        lin.bias.fill_(value)
+    return student
+
+
+def env_units():
+    mean, std = [0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 1.0], [0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 1.0]
+    return Normalizer.from_stats("mean_std", {"mean": mean, "std": std}), torch.tensor(mean), torch.tensor(std)
+
+
+def test_policy_emits_the_chunk_in_the_envs_units_under_the_vla_schema_key():
+    norm, mean, std = env_units()
+    policy = FutureVLAPolicy(constant_student(0.5), norm, execute_steps=3)
+    assert policy.out_keys == [("vla_action", "chunk")] and keys.PIXELS in policy.in_keys
+    out = policy(student_batch().select(keys.PIXELS, keys.INSTRUCTION))
+    chunk = out["vla_action", "chunk"]
+    assert chunk.shape == (2, 3, 7)
+    torch.testing.assert_close(chunk, (mean + 0.5 * std).expand(2, 3, 7))
+
+
+def test_policy_accepts_an_unbatched_env_observation():
+    from tensordict import TensorDict
+
+    norm, mean, _ = env_units()
+    td = TensorDict({keys.PIXELS: current_pixels(1)[0]}, batch_size=[])
+    td.set_non_tensor(keys.INSTRUCTION, "pick up the cube")
+    chunk = FutureVLAPolicy(constant_student(0.0), norm)(td)["vla_action", "chunk"]
+    torch.testing.assert_close(chunk, mean.expand(4, 7))
+
+
+def test_execute_steps_must_fit_in_the_chunk():
+    norm, *_ = env_units()
+    with pytest.raises(ValueError, match="1..4"):
+        FutureVLAPolicy(constant_student(), norm, execute_steps=5)
+
+
+@pytest.mark.slow
+def test_multi_action_executes_k_policy_steps_as_one_macro_step_on_maniskill():
+    from torchrl.envs.transforms import MultiAction
+
+    from fvla_rl.envs.maniskill import make_env
+
+    norm, mean, std = env_units()
+    policy = FutureVLAPolicy(constant_student(0.0), norm, execute_steps=3)
+    env = make_env("PushCube", resolution=64)
+    env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))
+    elapsed = lambda: int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])  # ManiSkill's counter
+    try:
+        td = env.reset(seed=0)
+        before = elapsed()
+        td = env.step(policy(td))
+        after = elapsed()
+        assert after - before == 3
+        assert td["next", keys.PIXELS].shape == (2, 3, 64, 64) and td["next", keys.REWARD].shape == (1,)
+    finally:
+        env.close()
