@@ -2,17 +2,17 @@
 
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
     fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
-    fvla store-summary STORE                 episodes / frames per task, sizes, success
+    fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
-    fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.1 / v3.0)
+    fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
     fvla check                               can ManiSkill render here?
-    fvla bench {collect,render,clips,demos} [--quick]
+    fvla bench {collect,render,clips,demos,model} [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
-import runpy
+import importlib
 import sys
 
 
@@ -53,25 +53,13 @@ def _export_video(argv):
     return 0
 
 
-def _module(name):
+def _main_of(module: str):
+    """``module.main(argv)``, imported only when the command runs (importing fvla_rl stays cheap)."""
+
     def run(argv):
-        sys.argv = [name] + list(argv)
-        runpy.run_module(name, run_name="__main__")
-        return 0
+        return importlib.import_module(module).main(argv)
 
     return run
-
-
-def _lerobot(argv):
-    from fvla_rl.data.lerobot import main
-
-    return main(argv)
-
-
-def _check(argv):
-    from fvla_rl.envs.check import main
-
-    return main()
 
 
 BENCHES = {"collect": "fvla_rl.benchmarks.collect", "render": "fvla_rl.benchmarks.render",
@@ -83,16 +71,16 @@ def _bench(argv):
     if not argv or argv[0] not in BENCHES:
         print(f"usage: fvla bench {{{','.join(BENCHES)}}} [--quick]", file=sys.stderr)
         return 2
-    return _module(BENCHES[argv[0]])(argv[1:])
+    return _main_of(BENCHES[argv[0]])(argv[1:])
 
 
 COMMANDS = {
-    "collect": _module("fvla_rl.stages.collect"),
-    "tokenizer": _module("fvla_rl.stages.tokenizer"),
+    "collect": _main_of("fvla_rl.stages.collect"),
+    "tokenizer": _main_of("fvla_rl.stages.tokenizer"),
     "store-summary": _store_summary,
     "export-video": _export_video,
-    "import-lerobot": _lerobot,
-    "check": _check,
+    "import-lerobot": _main_of("fvla_rl.data.lerobot"),
+    "check": lambda argv: importlib.import_module("fvla_rl.envs.check").main(),
     "bench": _bench,
 }
 

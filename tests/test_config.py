@@ -1,27 +1,81 @@
-"""Every top-level config composes with Hydra and builds its stage's schema dataclass."""
+"""Every stage config composes with Hydra from the installed package and builds its stage's schema."""
+
+import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
+from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 
-from fvla_rl.config import CONF_DIR, register_configs
+from fvla_rl.config import CONF_PACKAGE, conf_dir, register_schema
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = sorted(p.stem for p in (REPO / "conf").glob("*.yaml"))
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in CONF_DIR.glob("*.yaml")))
-def test_top_level_config_composes(name):
-    register_configs()
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose(name)
-    assert OmegaConf.to_container(cfg, resolve=True)
+def compose_stage(name, overrides=()):
+    """The stage's composed config, built into its schema dataclass (which validates it)."""
+    schema = importlib.import_module(f"fvla_rl.stages.{name}").SCHEMA
+    register_schema(name, schema)
+    with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
+        cfg = compose(name, overrides=list(overrides))
+    return schema(**OmegaConf.to_container(cfg, resolve=True))
+
+
+def test_the_installed_configs_are_the_repositorys():
+    assert conf_dir().resolve() == (REPO / "conf").resolve() and STAGES
+
+
+CANONICALISED = {("collect", "tasks")}  # the schema canonicalises task names (PickCube -> PickCube-v1)
+
+
+@pytest.mark.parametrize("name", STAGES)
+def test_stage_config_composes_into_its_schema_with_the_yaml_values(name):
+    raw = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / f"{name}.yaml"))
+    cfg = compose_stage(name)
+    checked = [k for k in raw if k not in ("defaults", "hydra") and (name, k) not in CANONICALISED]
+    assert checked
+    for key in checked:
+        assert getattr(cfg, key) == raw[key], key
 
 
 def test_collect_config_builds_and_validates():
-    from fvla_rl.stages.collect import CollectConfig
-
-    register_configs()
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("collect", overrides=["tasks=[StackCube]", "workers=0"])
-    c = CollectConfig(**OmegaConf.to_container(cfg, resolve=True))
+    c = compose_stage("collect", ["tasks=[StackCube]", "workers=0"])
     assert c.tasks == ["StackCube-v1"] and c.workers == 0
     with pytest.raises(ValueError, match=">= 0"):
-        CollectConfig(workers=-1)
+        type(c)(workers=-1)
+
+
+def test_every_package_directory_is_listed_for_installation():
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "fvla_rl").rglob("__init__.py")}
+    assert found | {CONF_PACKAGE} == listed
+
+
+@pytest.mark.slow
+def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(REPO)],
+                   check=True, capture_output=True)
+    code = f"""
+import importlib, fvla_rl
+from hydra import compose, initialize_config_module
+from omegaconf import OmegaConf
+from fvla_rl.config import CONF_PACKAGE, register_schema
+assert fvla_rl.__file__.startswith({str(site)!r}), fvla_rl.__file__
+for name in {STAGES!r}:
+    schema = importlib.import_module("fvla_rl.stages." + name).SCHEMA
+    register_schema(name, schema)
+    with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
+        schema(**OmegaConf.to_container(compose(name), resolve=True))
+print("composed")
+"""
+    # from an empty directory, with only the installed copy on the path
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and "composed" in out.stdout, out.stderr[-2000:]

@@ -123,25 +123,22 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
     return store
 
 
-def _hydra_main():
-    import hydra
-    from omegaconf import OmegaConf
+def collect_and_report(cfg: CollectConfig) -> None:
+    try:
+        store = collect(cfg)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None  # collect() said what the store holds
+    print(format_summary(store.summary()))
 
-    from fvla_rl.config import CONF_DIR, register_configs
 
-    register_configs()
+SCHEMA = CollectConfig  # what conf/collect.yaml is checked against (tests/test_config.py)
 
-    @hydra.main(config_path=str(CONF_DIR), config_name="collect", version_base="1.3")
-    def main(dcfg) -> None:
-        cfg = CollectConfig(**OmegaConf.to_container(dcfg, resolve=True))
-        try:
-            store = collect(cfg)
-        except KeyboardInterrupt:
-            sys.exit(130)
-        print(format_summary(store.summary()))
 
-    main()
+def main(argv: list[str] | None = None) -> None:
+    from fvla_rl.config import run_stage
+
+    run_stage("collect", SCHEMA, collect_and_report, argv)
 
 
 if __name__ == "__main__":
-    _hydra_main()
+    main()

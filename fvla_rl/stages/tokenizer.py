@@ -429,28 +429,15 @@ def format_result(r: TokenizerStageResult) -> str:
     return "\n".join(lines)
 
 
-def _hydra_main():
-    import hydra
-    from omegaconf import OmegaConf
+SCHEMA = TokenizerStageConfig  # what conf/tokenizer.yaml is checked against (tests/test_config.py)
 
-    from fvla_rl.config import CONF_DIR, register_configs
-    from fvla_rl.data.store import StoreError
 
-    register_configs()
+def main(argv: list[str] | None = None) -> None:
+    from fvla_rl.config import run_stage
 
-    @hydra.main(config_path=str(CONF_DIR), config_name="tokenizer", version_base="1.3")
-    def main(dcfg) -> None:
-        try:
-            tokenizer_stage(TokenizerStageConfig(**OmegaConf.to_container(dcfg, resolve=True)))
-        except KeyboardInterrupt:
-            print("\ninterrupted: nothing was saved for an unfinished fit or cache; rerun the same command.", file=sys.stderr)
-            sys.exit(130)
-        except (StoreError, FileNotFoundError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            sys.exit(2)
-
-    main()
+    run_stage("tokenizer", SCHEMA, tokenizer_stage, argv,
+              interrupted="interrupted: nothing was saved for an unfinished fit or cache; rerun the same command.")
 
 
 if __name__ == "__main__":
-    _hydra_main()
+    main()

@@ -1,0 +1,1 @@
+"""fvla_rl.benchmarks."""

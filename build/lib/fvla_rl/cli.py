@@ -1,0 +1,97 @@
+"""The ``fvla`` command: one entry point for the stages and the store tools.
+
+    fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
+    fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
+    fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
+    fvla export-video STORE EPISODE OUT.mp4  both views side by side
+    fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
+    fvla check                               can ManiSkill render here?
+    fvla bench {collect,render,clips,demos,model} [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+
+def _store_summary(argv):
+    p = argparse.ArgumentParser(prog="fvla store-summary")
+    p.add_argument("store")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    a = p.parse_args(argv)
+    import json
+
+    from fvla_rl.data.store import EpisodeStore, StoreError, format_summary
+
+    try:
+        s = EpisodeStore.open(a.store).summary()
+    except StoreError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(s, indent=1) if a.json else format_summary(s))
+    return 0
+
+
+def _export_video(argv):
+    p = argparse.ArgumentParser(prog="fvla export-video")
+    p.add_argument("store")
+    p.add_argument("episode", type=int)
+    p.add_argument("out")
+    p.add_argument("--scale", type=int, default=2, help="integer upscaling for viewing (default 2)")
+    a = p.parse_args(argv)
+    from fvla_rl.data.export import export_episode_mp4
+    from fvla_rl.data.store import EpisodeStore, StoreError
+
+    try:
+        path = export_episode_mp4(EpisodeStore.open(a.store), a.episode, a.out, scale=a.scale)
+    except (StoreError, IndexError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+def _main_of(module: str):
+    """``module.main(argv)``, imported only when the command runs (importing fvla_rl stays cheap)."""
+
+    def run(argv):
+        return importlib.import_module(module).main(argv)
+
+    return run
+
+
+BENCHES = {"collect": "fvla_rl.benchmarks.collect", "render": "fvla_rl.benchmarks.render",
+           "clips": "fvla_rl.benchmarks.clips", "demos": "fvla_rl.benchmarks.demos",
+           "model": "fvla_rl.benchmarks.model_step"}
+
+
+def _bench(argv):
+    if not argv or argv[0] not in BENCHES:
+        print(f"usage: fvla bench {{{','.join(BENCHES)}}} [--quick]", file=sys.stderr)
+        return 2
+    return _main_of(BENCHES[argv[0]])(argv[1:])
+
+
+COMMANDS = {
+    "collect": _main_of("fvla_rl.stages.collect"),
+    "tokenizer": _main_of("fvla_rl.stages.tokenizer"),
+    "store-summary": _store_summary,
+    "export-video": _export_video,
+    "import-lerobot": _main_of("fvla_rl.data.lerobot"),
+    "check": lambda argv: importlib.import_module("fvla_rl.envs.check").main(),
+    "bench": _bench,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print(__doc__)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    return COMMANDS[argv[0]](argv[1:]) or 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+# Stage `tokenizer` (fvla_rl/stages/tokenizer.py): fit the compact VAE on the store's frames (or load
+# wan2.2), report reconstruction PSNR, build the latent cache under <store>/latents/.
+# The embedded default is the CPU one: compact widths 16, 300 steps of 4 five-frame clips at 64x64.
+defaults:
+  - tokenizer_schema
+  - _self_
+
+store: data/store
+preset: compact           # compact: fit on the store | wan2.2: load pretrained_path, no fitting
+pretrained_path: null     # wan2.2: dir with config.json (+ weights) or a pipeline dir with vae/
+out: null                 # null: <store>/tokenizer/<preset>; ${hydra:runtime.output_dir} for a run dir
+horizon: 17
+frames: null              # frame-index strategy 2/5/9/17 (paper Tab. 16); null = every frame
+recon_frame: first
+
+# fit (compact only)
+steps: 300
+batch_size: 4
+fit_frames: 5             # train on the first 5 of each clip's frames (~3x cheaper; see the stage docstring)
+lr: 0.002
+kl_weight: 1.0e-06
+base_dim: 16
+decoder_base_dim: 16
+num_res_blocks: 1
+holdout_fraction: 0.1
+eval_clips: 4
+seed: 0
+force: false
+
+# latent cache
+build_cache: true
+cache_stride: 4
+cache_batch_size: 8
+cache_dtype: float16
+
+plots: true
+threads: 1                # torch intra-op threads (0: torch default); 2 under contention measured 10x slower
+progress: true
+
+hydra:
+  run:
+    dir: outputs/tokenizer/${now:%Y-%m-%d_%H-%M-%S}

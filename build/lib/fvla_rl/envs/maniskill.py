@@ -1,0 +1,376 @@
+"""ManiSkill3 tasks as TorchRL environments with two camera views and a language instruction.
+
+Each step yields the per-step layout of :mod:`fvla_rl.keys`: ``pixels`` ``[V=2, 3, R, R]`` uint8
+(third-person ``base_camera`` then wrist ``hand_camera``, robot ``panda_wristcam``), ``proprio``
+``[18]`` (qpos then qvel), ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
+
+Paths:
+
+- CPU (``num_envs == 1``): ManiSkill's ``CPUGymWrapper`` under a TorchRL ``GymWrapper`` whose
+  batch size is empty. ManiSkill's CPU backend allows one env per process, so parallelism comes from
+  processes (Ray actors, see :mod:`fvla_rl.collectors`).
+- GPU (``num_envs > 1``): GPU physics and rendering in one batched ManiSkill env, batch size
+  ``[num_envs]``. Written for CUDA machines; it cannot run on a machine without CUDA (untested).
+
+"Lite wrist camera": the wrist camera's RealSense visual mesh has ~425k triangles that the software
+rasterizer draws every frame. With ``lite_wrist_camera=True`` the robot URDF is swapped for a copy
+whose camera-link visual is its collision box (the uid stays ``panda_wristcam`` because ManiSkill's
+scene builders pick initial joint positions by uid). Hand-camera images are unchanged (the camera
+sits inside the mesh and never sees it); the base camera sees a box instead of the camera body.
+It is on by default when rendering in software (no CUDA).
+
+Tasks that need asset downloads fail at construction with :class:`AssetMissingError` naming the
+asset and the command that downloads it; nothing is prompted and no folder is created.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from fvla_rl import keys
+
+PROPRIO_DIM = 18  # panda qpos (9) + qvel (9)
+
+# One instruction per task, phrased like the task's success condition (ManiSkill ships none).
+TASK_INSTRUCTIONS: dict[str, str] = {
+    "PickCube-v1": "pick up the red cube and move it to the green goal",
+    "PushCube-v1": "push the cube to the red and white target",
+    "PullCube-v1": "pull the cube back to the red and white target",
+    "PullCubeTool-v1": "use the L-shaped tool to pull the cube closer",
+    "StackCube-v1": "stack the red cube on top of the green cube",
+    "LiftPegUpright-v1": "lift the peg and stand it upright",
+    "PlugCharger-v1": "plug the charger into the wall receptacle",
+    "PegInsertionSide-v1": "insert the peg into the hole in the box from the side",
+    "PokeCube-v1": "use the peg to poke the cube to the goal",
+    "PlaceSphere-v1": "place the sphere into the shallow bin",
+    "RollBall-v1": "roll the ball to the goal region",
+    "PushT-v1": "push the T-shaped block onto the T-shaped target",
+    "StackPyramid-v1": "stack the three cubes into a pyramid",
+}
+
+
+class UnknownTaskError(ValueError):
+    pass
+
+
+class AssetMissingError(RuntimeError):
+    pass
+
+
+def canonical_task(task: str) -> str:
+    """'PickCube' -> 'PickCube-v1'; raises :class:`UnknownTaskError` listing the known tasks.
+
+    Tasks of the instruction table are known without importing ManiSkill; any other task registered
+    in ManiSkill is accepted too (its instruction is derived from its name).
+    """
+    name = task if re.search(r"-v\d+$", task) else f"{task}-v1"
+    if name in TASK_INSTRUCTIONS:
+        return name
+    import mani_skill.envs  # noqa: F401
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if name in REGISTERED_ENVS:
+        return name
+    raise UnknownTaskError(
+        f"unknown task {task!r}: neither fvla_rl's instruction table nor ManiSkill {mani_skill_version()} "
+        f"has it. Tasks with instructions: {sorted(TASK_INSTRUCTIONS)}. To add one, put its ManiSkill id "
+        "and an instruction in fvla_rl.envs.maniskill.TASK_INSTRUCTIONS."
+    )
+
+
+def instruction_for(task: str) -> str:
+    """The task's language instruction (from the table, else from its name: 'PickSingleYCB' -> 'pick single ycb')."""
+    name = canonical_task(task)
+    if name in TASK_INSTRUCTIONS:
+        return TASK_INSTRUCTIONS[name]
+    words = re.findall(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|\d+", name.split("-")[0])
+    return " ".join(w.lower() for w in words)
+
+
+def check_assets(task: str) -> None:
+    """Raise :class:`AssetMissingError` if ``task`` needs assets that are not on disk.
+
+    Uses ManiSkill's own registry (``asset_download_ids``) so that ``gym.make`` never reaches its
+    interactive download prompt nor leaves an empty folder behind.
+    """
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = REGISTERED_ENVS.get(task)
+    if spec is None:
+        raise UnknownTaskError(f"ManiSkill {mani_skill_version()} has no task {task!r}.")
+    missing = []
+    for asset_id in spec.asset_download_ids or []:
+        ids = (
+            assets.expand_data_group_into_individual_data_source_ids(asset_id)
+            if asset_id in assets.DATA_GROUPS
+            else [asset_id]
+        )
+        for source_id in ids:
+            src = assets.DATA_SOURCES[source_id]
+            path = Path(src.output_dir) / src.target_path
+            if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+                missing.append((asset_id, source_id, path))
+    if missing:
+        groups = sorted({m[0] for m in missing})
+        lines = "\n".join(f"  - {s} (expected at {p})" for _, s, p in missing[:5])
+        empty = [p for _, _, p in missing if p.is_dir()]
+        hint = f"\nRemove the empty folder(s) left by a failed download: {empty[:3]}" if empty else ""
+        raise AssetMissingError(
+            f"task {task} needs asset(s) that are not downloaded:\n{lines}\n"
+            f"Download on a machine with network access with "
+            f"`python -m mani_skill.utils.download_asset {' '.join(groups)}` "
+            f"(or copy ~/.maniskill/data from one), then retry.{hint}"
+        )
+
+
+def mani_skill_version() -> str:
+    import mani_skill
+
+    return getattr(mani_skill, "__version__", "?")
+
+
+def software_rendering() -> bool:
+    """True when there is no CUDA device, so SAPIEN renders with lavapipe on the CPU."""
+    import torch
+
+    return not torch.cuda.is_available()
+
+
+def lite_wristcam_urdf() -> Path:
+    """Write (once) a copy of the panda_wristcam URDF whose camera visual is its collision box."""
+    stock = _stock_urdf()
+    out_dir = Path(os.environ.get("FVLA_CACHE", Path.home() / ".cache" / "fvla_rl")) / "lite_wristcam"
+    out = out_dir / "panda_v3_lite.urdf"
+    if out.exists():
+        return out
+    out_dir.mkdir(parents=True, exist_ok=True)
+    text = stock.read_text()
+    link = re.search(r'<link name="camera_link">.*?</link>', text, flags=re.S)
+    if link is None:
+        raise RuntimeError(f"{stock} has no camera_link: cannot build the lite wrist camera URDF")
+    body = link.group(0)
+    collision = re.search(r"<collision>(.*?)</collision>", body, flags=re.S).group(1)
+    lite = re.sub(r"<visual>.*?</visual>", f"<visual>{collision}</visual>", body, flags=re.S)
+    # mesh paths are relative to the URDF: link the sibling asset folders and the SRDF.
+    for item in stock.parent.iterdir():
+        target = out_dir / (item.name.replace("panda_v3.", "panda_v3_lite.") if item.suffix == ".srdf" else item.name)
+        if item.is_dir() or item.name == "panda_v3.srdf":
+            if not target.exists():
+                target.symlink_to(item)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(text.replace(body, lite))
+    tmp.replace(out)
+    return out
+
+
+def _stock_urdf() -> Path:
+    """The URDF that ManiSkill's ``PandaWristCam`` ships with (its class default)."""
+    from mani_skill import PACKAGE_ASSET_DIR
+
+    return Path(PACKAGE_ASSET_DIR) / "robots" / "panda" / "panda_v3.urdf"
+
+
+def _set_wristcam_urdf(lite: bool) -> None:
+    from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+    PandaWristCam.urdf_path = str(lite_wristcam_urdf() if lite else _stock_urdf())
+
+
+def make_gym_env(
+    task: str,
+    *,
+    resolution: int = 128,
+    control_mode: str = "pd_ee_delta_pose",
+    lite_wrist_camera: bool | None = None,
+    num_envs: int = 1,
+    obs_mode: str = "rgb",
+    max_episode_steps: int | None = None,
+    sim_backend: str | None = None,
+):
+    """Build the raw ManiSkill gym env (batched torch outputs, ManiSkill's own obs dict).
+
+    ``obs_mode="state"`` skips cameras (used by the motion planner, which needs no pixels).
+    """
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401
+
+    task = canonical_task(task)
+    check_assets(task)
+    if lite_wrist_camera is None:
+        lite_wrist_camera = software_rendering()
+    _set_wristcam_urdf(lite_wrist_camera)
+    if sim_backend is None:
+        sim_backend = "cpu" if num_envs == 1 else "gpu"
+    kwargs = dict(
+        obs_mode=obs_mode,
+        robot_uids="panda_wristcam",
+        control_mode=control_mode,
+        num_envs=num_envs,
+        sim_backend=sim_backend,
+        render_mode="rgb_array",
+    )
+    if obs_mode != "state":
+        kwargs["sensor_configs"] = dict(width=resolution, height=resolution)
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    return gym.make(task, **kwargs)
+
+
+def _two_views(obs: dict, xp) -> tuple:
+    """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., 18] float32)."""
+    views = [obs["sensor_data"][cam]["rgb"] for cam in keys.VIEWS]
+    stack = xp.stack(views, axis=-4) if xp is np else xp.stack(views, dim=-4)
+    pixels = stack.swapaxes(-1, -3).swapaxes(-1, -2) if xp is np else stack.permute(
+        *range(stack.ndim - 3), -1, -3, -2
+    )
+    qpos, qvel = obs["agent"]["qpos"], obs["agent"]["qvel"]
+    proprio = np.concatenate([qpos, qvel], -1).astype(np.float32) if xp is np else xp.cat([qpos, qvel], -1).float()
+    return pixels, proprio
+
+
+def _obs_wrapper_cls():
+    import gymnasium as gym
+
+    class TwoViewObservation(gym.ObservationWrapper):
+        """ManiSkill's nested obs -> {pixels, proprio}; works on numpy (CPU) and torch (GPU)."""
+
+        def __init__(self, env, resolution: int, batched: bool):
+            super().__init__(env)
+            lead = (env.unwrapped.num_envs,) if batched else ()
+            self.observation_space = gym.spaces.Dict(
+                {
+                    keys.PIXELS: gym.spaces.Box(0, 255, lead + (len(keys.VIEWS), 3, resolution, resolution), np.uint8),
+                    keys.PROPRIO: gym.spaces.Box(-np.inf, np.inf, lead + (PROPRIO_DIM,), np.float32),
+                }
+            )
+            self._np = not batched
+
+        def observation(self, obs):
+            if self._np:
+                pixels, proprio = _two_views(obs, np)
+                return {keys.PIXELS: np.ascontiguousarray(pixels), keys.PROPRIO: proprio}
+            import torch
+
+            pixels, proprio = _two_views(obs, torch)
+            return {keys.PIXELS: pixels.contiguous(), keys.PROPRIO: proprio}
+
+    return TwoViewObservation
+
+
+def make_env(
+    task: str = "PickCube",
+    *,
+    resolution: int = 128,
+    control_mode: str = "pd_ee_delta_pose",
+    lite_wrist_camera: bool | None = None,
+    num_envs: int = 1,
+    max_episode_steps: int | None = None,
+    device: str | None = None,
+):
+    """The TorchRL env of a ManiSkill task (see the module docstring for the layout)."""
+    from torchrl.envs import TransformedEnv
+
+    cpu_cls, gpu_cls, instr_cls = _wrapper_classes()
+    raw = make_gym_env(
+        task,
+        resolution=resolution,
+        control_mode=control_mode,
+        lite_wrist_camera=lite_wrist_camera,
+        num_envs=num_envs,
+        max_episode_steps=max_episode_steps,
+    )
+    if num_envs == 1:
+        from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+        env = _obs_wrapper_cls()(CPUGymWrapper(raw), resolution, batched=False)
+        wrapped = cpu_cls(env, device=device or "cpu")
+    else:  # GPU physics + rendering: the ManiSkill env itself is batched (torch tensors on the sim
+        # device), so it stays a gym.Env under the observation wrapper; TorchRL resets all sub-envs
+        # together (no partial resets). Written for CUDA machines, not run on the CPU machines.
+        env = _obs_wrapper_cls()(raw, resolution, batched=True)
+        wrapped = gpu_cls(env, device=device or "cuda", num_envs=num_envs)
+    wrapped.set_info_dict_reader(_success_reader(wrapped))
+    task_name = canonical_task(task)
+    out = TransformedEnv(wrapped, instr_cls(instruction_for(task_name)))
+    out.task = task_name
+    out.max_episode_steps = int(raw.spec.max_episode_steps or raw.unwrapped.spec.max_episode_steps or 100)
+    return out
+
+
+def _success_reader(env):
+    """Info reader for ManiSkill's ``success`` flag (a Python bool on reset, an array on step)."""
+    import torch
+    from torchrl.data import Binary, Composite
+    from torchrl.envs.gym_like import BaseInfoDictReader
+
+    shape = env.batch_size
+
+    class SuccessReader(BaseInfoDictReader):
+        def __call__(self, info_dict, tensordict):
+            val = info_dict.get(keys.SUCCESS, False)
+            flag = torch.as_tensor(np.asarray(val) if not isinstance(val, torch.Tensor) else val)
+            tensordict.set(keys.SUCCESS, flag.to(torch.bool).reshape(*shape, 1))
+            return tensordict
+
+        @property
+        def info_spec(self):
+            return Composite({keys.SUCCESS: Binary(n=1, shape=shape + (1,), dtype=torch.bool)}, shape=shape)
+
+    return SuccessReader()
+
+
+@functools.cache
+def _wrapper_classes():
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.transforms import Transform
+    import torch
+
+    class _ManiSkillCPUWrapper(GymWrapper):
+        """GymWrapper over CPUGymWrapper: unbatched spaces, so the batch size is empty.
+
+        TorchRL reads ``num_envs == 1`` from the ManiSkill env and would otherwise build ``[1]``
+        specs around unbatched arrays (the batch-size errors recorded in docs/stack.md).
+        """
+
+        def _get_batch_size(self, env):
+            return torch.Size([])
+
+    class _ManiSkillGPUWrapper(GymWrapper):
+        def __init__(self, env, num_envs: int, **kwargs):
+            self._num = num_envs
+            super().__init__(env, **kwargs)
+
+        def _get_batch_size(self, env):
+            return torch.Size([self._num])
+
+    class InstructionTransform(Transform):
+        """Writes the task's language instruction (NonTensorData) into every reset and step."""
+
+        def __init__(self, instruction: str):
+            super().__init__(in_keys=[], out_keys=[keys.INSTRUCTION])
+            self.instruction = instruction
+
+        def _call(self, next_td):
+            next_td.set_non_tensor(keys.INSTRUCTION, self.instruction)
+            return next_td
+
+        def _reset(self, td, td_reset):
+            td_reset.set_non_tensor(keys.INSTRUCTION, self.instruction)
+            return td_reset
+
+        def transform_observation_spec(self, observation_spec):
+            from torchrl.data import NonTensor
+
+            observation_spec[keys.INSTRUCTION] = NonTensor(
+                shape=observation_spec.shape, example_data=self.instruction
+            )
+            return observation_spec
+
+    return _ManiSkillCPUWrapper, _ManiSkillGPUWrapper, InstructionTransform

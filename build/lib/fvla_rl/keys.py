@@ -1,0 +1,93 @@
+"""The data contract: every TensorDict key that crosses a module boundary in fvla_rl.
+
+Letters used project-wide in shapes:
+    B batch, T time/frames, V camera views (2: index 0 = third-person ``base_camera``,
+    index 1 = wrist ``hand_camera``), R image side (square views), N tokens, C tokenizer
+    latent channels (48 for Wan2.2), D model width, H action-chunk horizon (16), A action dim,
+    P proprio dim.
+
+Per-step layout (TorchRL env output and one row of the episode store)::
+
+    pixels        [V, 3, R, R] uint8     both camera views, channel-first
+    proprio       [P] float32            robot qpos then qvel
+    action        [A] float32            in the store's control mode (pd_ee_delta_pose: A = 7)
+    task_id       [] int64               index into the store's ``tasks`` list
+    episode       [] int64               store-unique episode id (the SliceSampler trajectory key)
+    step          [] int64               0-based frame index within the episode
+    ("next", done|terminated|truncated|success)  [1] bool ; ("next", reward) [1] float32
+    language_instruction  str (NonTensorData, env output only; the store keeps instructions in metadata)
+
+Clip batch (``fvla_rl.data.clips.ClipSampler``)::
+
+    clip_pixels   [B, T, V, 3, R, R] uint8   frames t .. t+T-1 (after the frame-index strategy)
+    pixels        [B, V, 3, R, R] uint8      the current frame t (= clip_pixels[:, 0])
+    proprio       [B, P]                     at frame t
+    ("vla_action", "chunk")  [B, H, A]       actions t .. t+H-1, zero-padded past the episode end
+    action_mask   [B, H] bool                False where padded (the opposite sense of TorchRL's action_is_pad)
+    task_id       [B] ; episode [B] ; step [B]
+    language_instruction  list[str] of length B (NonTensorStack)
+    clip_tokens   [B, N, C]  and  recon_target [B, N_t, C]   (instead of pixels, from the latent cache)
+
+Model graph keys (``fvla_rl.models``)::
+
+    clip_tokens        [B, N, C]      tokenizer output for the clip, views concatenated view-major
+    recon_target       [B, N_t, C]    tokenizer latent of the reconstruction target frame (V_t)
+    visual_embedding   [B, N/2, D]    V_f, visual stream output
+    joint_embedding    [B, N_m, D]    M_f, joint visuomotor embeddings (motor stream output)
+    recon              [B, N_t, C]    V_r, reconstructed first-frame latent
+    action_pred        [B, H, A]      predicted action chunk (OFT head, or flow sampler)
+    teacher_embedding  [B, N_m, D]    M_f from the frozen teacher (alignment target)
+    vlm_states         [B, L, D_vlm]  F_r, hidden states of the VLM's align_layer (the adapter reads it)
+    vlm_mask           [B, L] bool    True at real prompt positions (not padding, not action queries)
+    vlm_output         [B, L, D_vlm]  the VLM's last-layer hidden states (the flow head reads them)
+    action_query_states [B, H, D_vlm] the H action-query tokens at the last layer (the OFT head reads them)
+    adapted_embedding  [B, N_m, D]    F_a, adapter output aligned to teacher_embedding
+
+Policy output (``fvla_rl.models.policy.FutureVLAPolicy``, TorchRL's VLA schema)::
+
+    ("vla_action", "chunk")  [B, H, A]  the chunk in the env's action units (denormalised)
+    action                   [B, A]     its first step (what a one-step env executes)
+
+Names follow ``torchrl.data.vla.schema`` where a counterpart exists (``language_instruction``,
+``("vla_action", "chunk")``). Not mapped, on purpose: ``pixels`` / ``proprio`` are the episode store's
+on-disk column names and the env's outputs (TorchRL's VLA components take their keys as arguments, so
+the policy passes these); ``action_mask`` keeps fvla_rl's one mask sense (True = valid, as ``vlm_mask``
+and ``clip_mask``) instead of ``action_is_pad``.
+"""
+
+# --- per-step / store
+PIXELS = "pixels"
+PROPRIO = "proprio"
+ACTION = "action"
+TASK_ID = "task_id"
+EPISODE = "episode"
+STEP = "step"
+INSTRUCTION = "language_instruction"  # torchrl.data.vla.schema.INSTRUCTION_KEY (tests/test_keys.py)
+NEXT = "next"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+REWARD = "reward"
+SUCCESS = "success"
+
+# --- clip batch
+CLIP_PIXELS = "clip_pixels"
+ACTION_CHUNK = ("vla_action", "chunk")  # torchrl.data.vla.schema.ACTION_CHUNK_KEY (not imported: torchrl.data pulls in Ray)
+ACTION_MASK = "action_mask"
+CLIP_TOKENS = "clip_tokens"
+RECON_TARGET = "recon_target"
+
+# --- model graphs
+VISUAL_EMBEDDING = "visual_embedding"
+JOINT_EMBEDDING = "joint_embedding"
+RECON = "recon"
+ACTION_PRED = "action_pred"
+TEACHER_EMBEDDING = "teacher_embedding"
+VLM_STATES = "vlm_states"
+ADAPTED_EMBEDDING = "adapted_embedding"
+VLM_MASK = "vlm_mask"
+VLM_OUTPUT = "vlm_output"
+ACTION_QUERY_STATES = "action_query_states"
+
+VIEWS = ("base_camera", "hand_camera")
+"""Camera order along the V axis everywhere in fvla_rl."""

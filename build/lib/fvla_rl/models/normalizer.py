@@ -1,0 +1,111 @@
+"""Action and proprio normalisation, on TorchRL's VLA toolkit.
+
+Per-store statistics are a ``torchrl.data.vla.RobotDatasetMetadata`` (action statistics, control frequency,
+camera/state keys; built by :func:`fvla_rl.data.stats.store_statistics`) plus the proprio mean/std, which
+that container does not carry. The maps are ``torchrl.envs.transforms.ActionScaling`` instances
+(``from_metadata`` / ``from_stats``):
+
+    mode "quantile" (default; OpenVLA / LeRobot style): [q01, q99] -> [-1, 1] per action dimension
+    mode "mean_std": (a - mean) / std
+
+    training:  action_chunk -> normalised (padded steps stay 0), proprio -> (p - mean) / std
+    rollout:   the head's chunk -> denormalised into the env's units
+
+Dimensions whose range (or std) is below ``MIN_SCALE`` are left unscaled (scale 1, only shifted): a
+constant dimension, e.g. the binary gripper in a store where it never closes, would otherwise be blown up
+by 1/eps. Quantile-normalised actions outside [q01, q99] fall outside [-1, 1]; they are not clipped.
+
+The statistics travel with every checkpoint as JSON (:meth:`Normalizer.to_dict`), so a checkpoint evaluated
+on another store keeps the statistics it was trained with.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from fvla_rl import keys
+
+NormMode = Literal["quantile", "mean_std"]
+MIN_SCALE = 1e-4
+
+
+class Normalizer(nn.Module):
+    """``metadata``: RobotDatasetMetadata with ``action_low/high`` (quantile) or ``action_mean/std`` (mean_std)."""
+
+    def __init__(self, metadata, proprio_mean: torch.Tensor | None = None, proprio_std: torch.Tensor | None = None):
+        super().__init__()
+        from torchrl.envs.transforms import ActionScaling
+
+        self.metadata = metadata
+        self.action = ActionScaling.from_metadata(metadata, in_keys_inv=[], in_keys=[keys.ACTION_CHUNK], eps=MIN_SCALE)
+        self.proprio = None
+        if proprio_mean is not None:
+            std = torch.as_tensor(proprio_std, dtype=torch.float32)
+            std = torch.where(std < MIN_SCALE, torch.ones_like(std), std)
+            self.proprio = ActionScaling.from_stats(mean=torch.as_tensor(proprio_mean, dtype=torch.float32), std=std,
+                                                    in_keys_inv=[], in_keys=[keys.PROPRIO])
+
+    @classmethod
+    def from_stats(cls, mode: NormMode, action: dict, proprio: dict | None = None, dataset_id: str = "store", **meta) -> "Normalizer":
+        """Build from plain statistics: ``action`` has ``low``/``high`` (quantile) or ``mean``/``std`` (mean_std)."""
+        from torchrl.data.vla import RobotDatasetMetadata
+
+        if mode == "quantile":
+            low, high = (torch.as_tensor(action[k], dtype=torch.float32) for k in ("low", "high"))
+            narrow = (high - low) < 2 * MIN_SCALE
+            mid = (low + high) / 2
+            low, high = torch.where(narrow, mid - 1, low), torch.where(narrow, mid + 1, high)
+            stats = dict(action_low=low, action_high=high)
+        elif mode == "mean_std":
+            mean, std = (torch.as_tensor(action[k], dtype=torch.float32) for k in ("mean", "std"))
+            stats = dict(action_mean=mean, action_std=torch.where(std < MIN_SCALE, torch.ones_like(std), std))
+        else:
+            raise ValueError(f"normalisation mode must be 'quantile' or 'mean_std', got {mode!r}")
+        dim = int(next(iter(stats.values())).numel())
+        metadata = RobotDatasetMetadata(dataset_id, action_dim=dim, state_key=keys.PROPRIO, action_key=keys.ACTION, **stats, **meta)
+        p = proprio or {}
+        return cls(metadata, p.get("mean"), p.get("std"))
+
+    @property
+    def mode(self) -> NormMode:
+        return "mean_std" if self.metadata.action_mean is not None else "quantile"
+
+    def normalize_actions(self, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., A]`` env units -> normalised; steps where ``mask [...]`` is False stay exactly 0."""
+        out = self.action.normalize(actions)
+        return out if mask is None else out * mask.unsqueeze(-1).to(out.dtype)
+
+    def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.action.denormalize(actions)
+
+    def normalize_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
+        return proprio if self.proprio is None else self.proprio.normalize(proprio)
+
+    def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
+        """A clip batch for the losses: its action chunk (and proprio, if present) normalised, in place."""
+        td.set(keys.ACTION_CHUNK, self.normalize_actions(td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK, None)))
+        if keys.PROPRIO in td.keys():
+            td.set(keys.PROPRIO, self.normalize_proprio(td.get(keys.PROPRIO)))
+        return td
+
+    def to_dict(self) -> dict:
+        """JSON-able statistics (what checkpoints store)."""
+        import json
+
+        out = {"metadata": json.loads(self.metadata.to_json())}
+        if self.proprio is not None:
+            out["proprio"] = {"mean": self.proprio.loc.tolist(), "std": self.proprio.scale.tolist()}
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalizer":
+        import json
+
+        from torchrl.data.vla import RobotDatasetMetadata
+
+        p = d.get("proprio") or {}
+        return cls(RobotDatasetMetadata.from_json(json.dumps(d["metadata"])), p.get("mean"), p.get("std"))

@@ -1,0 +1,65 @@
+"""The env-facing FutureVLA policy: a ``torchrl.modules.vla.VLAWrapperBase`` around the student.
+
+    pixels [*B, V, 3, R, R] uint8, language_instruction (+ proprio [*B, P])
+      -> proprio normalised -> VLM backbone (last layer / action queries) -> action head
+      -> chunk denormalised into the env's units -> ("vla_action", "chunk") [*B, k, A]
+
+``execute_steps`` (k, default the whole chunk H) is how many steps of each predicted chunk the env
+executes before the policy replans; a ``torchrl.envs.transforms.MultiAction.from_vla()`` on the env runs
+them as one macro-step (evaluation and RL do this). Unbatched env outputs (ManiSkill's CPU envs have
+batch size ``[]``) are handled by adding and removing the batch dimension here.
+
+The flow head samples its chunk from noise; ``generator`` makes that reproducible (evaluation seeds it).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.modules.vla import VLAWrapperBase
+
+from fvla_rl import keys
+from fvla_rl.models.graphs import student_head_keys
+from fvla_rl.models.heads import FlowMatchingHead
+from fvla_rl.models.normalizer import Normalizer
+from fvla_rl.models.student import StudentVLA
+
+
+class FutureVLAPolicy(VLAWrapperBase):
+    def __init__(self, student: StudentVLA, normalizer: Normalizer, execute_steps: int | None = None,
+                 generator: torch.Generator | None = None):
+        head = student.head
+        k = head.horizon if execute_steps is None else int(execute_steps)
+        if not 1 <= k <= head.horizon:
+            raise ValueError(f"execute_steps must be in 1..{head.horizon} (the chunk length), got {execute_steps}")
+        super().__init__(model=student, action_dim=head.action_dim, chunk_size=k, image_key=keys.PIXELS,
+                         wrist_image_key=None, state_key=keys.PROPRIO, instruction_key=keys.INSTRUCTION,
+                         use_state=head.proprio_dim > 0, return_vla_action_container=False)
+        self.normalizer, self.generator = normalizer, generator
+        self._cond_keys = student_head_keys(student)
+
+    @torch.no_grad()
+    def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        student: StudentVLA = self.model
+        pixels = self._get_image(tensordict)
+        unbatched = pixels.ndim == 4
+        instruction = self._get_instruction(tensordict)
+        if unbatched:
+            pixels = pixels.unsqueeze(0)
+            instruction = [instruction if isinstance(instruction, str) else str(instruction)]
+        elif isinstance(instruction, str):
+            instruction = [instruction] * pixels.shape[0]
+        proprio = None
+        if self.use_state:
+            proprio = self._get_state(tensordict)
+            proprio = self.normalizer.normalize_proprio((proprio.unsqueeze(0) if unbatched else proprio).float())
+        outs = student.backbone(pixels, instruction)
+        named = dict(zip((keys.VLM_STATES, keys.VLM_MASK, keys.VLM_OUTPUT, keys.ACTION_QUERY_STATES), outs))
+        cond_key, mask_key = self._cond_keys
+        cond, mask = named[cond_key], named.get(mask_key) if mask_key else None
+        if isinstance(student.head, FlowMatchingHead):
+            chunk = student.head.sample(cond, mask, proprio, generator=self.generator)
+        else:
+            chunk = student.head(cond, mask, proprio)
+        chunk = self.normalizer.denormalize_actions(chunk[:, : self.chunk_size].float())
+        return chunk[0] if unbatched else chunk
