@@ -79,3 +79,29 @@ print("composed")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
                          capture_output=True, text=True)
     assert out.returncode == 0 and "composed" in out.stdout, out.stderr[-2000:]
+
+
+def test_run_stage_passes_its_argv_as_overrides_and_keeps_the_working_directory(tmp_path, monkeypatch):
+    from fvla_rl.config import run_stage
+    from fvla_rl.stages.collect import SCHEMA
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["pytest", "workers=7"])  # must be ignored: argv is passed explicitly
+    seen = []
+    run_stage("collect", SCHEMA, lambda cfg: seen.append((cfg, os.getcwd())), ["workers=0", "seed=5", "hydra.run.dir=run"])
+    cfg, cwd = seen[0]
+    assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and (tmp_path / "run" / ".hydra" / "config.yaml").exists()
+
+
+def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    from fvla_rl.config import run_stage
+    from fvla_rl.stages.collect import SCHEMA
+
+    monkeypatch.chdir(tmp_path)
+
+    def fail(cfg):
+        raise FileNotFoundError("no such store: collect one first")
+
+    with pytest.raises(SystemExit) as e:
+        run_stage("collect", SCHEMA, fail, ["hydra.run.dir=run"])
+    assert e.value.code == 2 and capsys.readouterr().err.strip().endswith("error: no such store: collect one first")
