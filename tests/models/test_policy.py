@@ -68,3 +68,20 @@ def test_multi_action_executes_k_policy_steps_as_one_macro_step_on_maniskill():
         assert td["next", keys.PIXELS].shape == (2, 3, 64, 64) and td["next", keys.REWARD].shape == (1,)
     finally:
         env.close()
+
+
+def test_a_saved_policy_acts_with_its_own_statistics_after_loading(tmp_path):
+    norm, mean, std = env_units()
+    policy = FutureVLAPolicy(constant_student(0.25), norm, execute_steps=2)
+    policy.save(tmp_path / "student")
+    again = FutureVLAPolicy.from_pretrained(tmp_path / "student", execute_steps=2)
+    td = student_batch().select(keys.PIXELS, keys.INSTRUCTION)
+    torch.testing.assert_close(again(td.clone())["vla_action", "chunk"], (mean + 0.25 * std).expand(2, 2, 7))
+
+
+def test_a_student_directory_without_statistics_is_refused(tmp_path):
+    from fvla_rl.models.checkpoint import CheckpointError
+
+    constant_student().save_pretrained(tmp_path / "bare")
+    with pytest.raises(CheckpointError, match="normaliser statistics"):
+        FutureVLAPolicy.from_pretrained(tmp_path / "bare")
