@@ -37,32 +37,46 @@ def test_the_split_puts_the_first_half_of_the_tokens_in_the_visual_stream():
     torch.testing.assert_close(m_f, m_ref)
 
 
-def _manual_motor_stream(enc, v, m, index):
-    """Eq. 1 written out: M' = SelfAttn(M); M = sigma(r) CrossAttn(M', V_f) + M', with weights index(n)."""
-    v_f = enc.visual_stream(v)
-    x = m
-    for n in range(enc.config.motor_iterations):
-        i = index(n)
-        x_prime = enc.motor_self[i](x)
-        x = torch.sigmoid(enc.gate_logits[i]) * enc.motor_cross[i](x_prime, v_f) + x_prime
-    return enc.motor_norm(x)
+class _Constant(torch.nn.Module):
+    """A stand-in cross-attention whose output is ``value`` everywhere."""
+
+    def __init__(self, value: float):
+        super().__init__()
+        self.value = value
+
+    def forward(self, queries, context):
+        return torch.full_like(queries, self.value)
 
 
-def test_gate_equation_matches_manual_computation_per_iteration():
-    enc = tiny_encoder().eval()
+def _with_probes(enc, cross_value=1.0):
+    """Self-attention -> identity, cross-attention -> a constant, final norm -> identity: eq. 1 then gives
+    M_f = M_0 + value * sum_n sigma(r_{i(n)}) in closed form."""
+    n = len(enc.motor_self)
+    enc.motor_self = torch.nn.ModuleList(torch.nn.Identity() for _ in range(n))
+    enc.motor_cross = torch.nn.ModuleList(_Constant(cross_value) for _ in range(n))
+    enc.motor_norm = torch.nn.Identity()
+    return enc
+
+
+def test_gated_update_adds_sigma_r_times_the_cross_attention_each_iteration():
+    enc = _with_probes(tiny_encoder().eval(), cross_value=2.0)
     with torch.no_grad():
         enc.gate_logits.copy_(torch.tensor([0.3, -1.2, 2.0]))
-    v, m = torch.randn(2, 8, 16), torch.randn(2, 8, 16)
-    torch.testing.assert_close(enc.streams(v, m)[1], _manual_motor_stream(enc, v, m, lambda n: n))
+    m = torch.randn(2, 8, 16)
+    expected = m + 2.0 * torch.sigmoid(torch.tensor([0.3, -1.2, 2.0])).sum()
+    torch.testing.assert_close(enc.streams(torch.randn(2, 8, 16), m)[1], expected)
 
 
 def test_shared_iterations_reuse_one_layer_one_cross_attention_and_one_r():
     enc = tiny_encoder(share_iterations=True).eval()
     assert len(enc.motor_self) == len(enc.motor_cross) == 1 and enc.gate_logits.shape == (1,)
-    v, m = torch.randn(2, 8, 16), torch.randn(2, 8, 16)
-    torch.testing.assert_close(enc.streams(v, m)[1], _manual_motor_stream(enc, v, m, lambda n: 0))
     shared, per_iteration = sum(p.numel() for p in enc.parameters()), sum(p.numel() for p in tiny_encoder().parameters())
     assert shared < per_iteration
+    _with_probes(enc, cross_value=1.0)
+    with torch.no_grad():
+        enc.gate_logits.fill_(0.5)
+    m = torch.randn(2, 8, 16)
+    torch.testing.assert_close(enc.streams(torch.randn(2, 8, 16), m)[1], m + 3 * torch.sigmoid(torch.tensor(0.5)))
 
 
 def test_closed_gate_ignores_the_visual_stream():

@@ -54,3 +54,16 @@ def test_flow_head_pretrain_loss_runs_with_motor_only_variant():
     enc, _, head = parts("motor_only", head="flow")
     out = PretrainLoss(graphs.make_pretrain_representation(enc, None), head)(batch())
     assert set(out.keys()) == {"loss_action"} and out["loss_action"] > 0
+
+
+def test_the_action_loss_is_computed_in_normalised_units():
+    from fvla_rl.models.normalizer import Normalizer
+
+    enc, dec, head = parts()
+    norm = Normalizer.from_stats("mean_std", {"mean": [1.0] * 7, "std": [4.0] * 7})
+    td = batch()
+    with_norm = PretrainLoss(graphs.make_pretrain_representation(enc, dec), head, normalizer=norm)(td)
+    manual = td.clone()
+    manual[keys.ACTION_CHUNK] = (td[keys.ACTION_CHUNK] - 1.0) / 4.0
+    torch.testing.assert_close(with_norm["loss_action"], PretrainLoss(graphs.make_pretrain_representation(enc, dec), head)(manual)["loss_action"])
+    assert torch.equal(td[keys.ACTION_CHUNK], batch()[keys.ACTION_CHUNK])  # the caller's batch is untouched
