@@ -100,7 +100,7 @@ def build_head(preset: ModelPreset, device=None):
 
 
 def build_tokenizer_from(preset: ModelPreset):
-    return build_tokenizer(**asdict(preset.tokenizer))
+    return build_tokenizer(preset.tokenizer)
 
 
 def build_student(preset: ModelPreset, device=None) -> StudentVLA:

@@ -10,7 +10,7 @@ from fvla_rl.models.reconstruction import ReconstructionDecoder
 from fvla_rl.models.student import StudentVLA
 from fvla_rl.models.teacher import Teacher, pool_tokens, save_encoder_checkpoint
 from fvla_rl.models.gating import GatedEncoderConfig
-from fvla_rl.models.tokenizer import build_tokenizer
+from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
 from tests.models.test_student import current_pixels, tiny_config
 
 ENC = GatedEncoderConfig(token_dim=48, width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, visual_layers=1, motor_iterations=2, num_views=2, latent_frames=2, spatial_tokens=4)
@@ -50,7 +50,7 @@ def test_pretrain_graph_from_cached_tokens_keys():
 
 def test_pretrain_graph_with_tokenizer_reads_pixels():
     torch.manual_seed(0)
-    tok = build_tokenizer("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
     g = graphs.make_pretrain_graph(*parts(), tokenizer=tok)
     assert g.in_keys == [keys.CLIP_PIXELS]
     td = batch().exclude(keys.CLIP_TOKENS, keys.RECON_TARGET)

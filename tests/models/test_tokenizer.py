@@ -1,13 +1,13 @@
 import pytest
 import torch
 
-from fvla_rl.models.tokenizer import TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames, fit_compact_vae, load_vae, wan_vae_config
+from fvla_rl.models.tokenizer import TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames, load_vae, wan_vae_config
 
 
 @pytest.fixture(scope="module")
 def tokenizer():
     torch.manual_seed(0)
-    return build_tokenizer("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    return build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
 
 
 def clips(b=2, t=5, r=32, seed=0):
@@ -47,7 +47,7 @@ def test_first_frame_target_equals_encoding_the_first_frame_alone(tokenizer):
 
 def test_last_frame_target_is_the_last_frame_encoded_alone():
     torch.manual_seed(0)
-    tok = build_tokenizer("compact", clip_frames=5, recon_frame="last", allow_random=True, base_dim=8, decoder_base_dim=8)
+    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, recon_frame="last", allow_random=True, base_dim=8, decoder_base_dim=8))
     x = clips()
     _, target = tok(x)
     last = tok.to_unit_range(x[:, -1:].permute(0, 2, 3, 1, 4, 5).reshape(4, 3, 1, 32, 32))
@@ -102,7 +102,7 @@ def test_missing_wan22_weights_error_names_what_to_download(tmp_path, monkeypatc
 
 def test_tokenizer_round_trips_through_diffusers_format(tokenizer, tmp_path):
     tokenizer.vae.save_pretrained(tmp_path / "vae")
-    again = build_tokenizer("compact", pretrained_path=str(tmp_path), clip_frames=5)  # pipeline-style parent dir
+    again = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(tmp_path), clip_frames=5))  # pipeline-style parent dir
     x = clips()
     torch.testing.assert_close(again(x), tokenizer(x), rtol=0, atol=0)
     assert again.fingerprint() == tokenizer.fingerprint()
@@ -111,30 +111,38 @@ def test_tokenizer_round_trips_through_diffusers_format(tokenizer, tmp_path):
 def test_fingerprint_changes_with_weights_and_options(tokenizer):
     fp = tokenizer.fingerprint()
     other = VideoTokenizer(tokenizer.vae, clip_frames=5, recon_frame="last")
-    assert other.fingerprint() != fp
+    assert other.fingerprint() != fp and other.weights_fingerprint() == tokenizer.weights_fingerprint()
+    torch.manual_seed(1)
+    reseeded = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
+    assert reseeded.weights_fingerprint() != tokenizer.weights_fingerprint()
 
 
-def _smooth_clips(frames, side, batch=1):
-    """Colour gradients that drift over time: learnable in a few steps."""
-    g = torch.Generator().manual_seed(0)
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, side), torch.linspace(0, 1, side), indexing="ij")
-    while True:
-        c = torch.rand(batch, 1, 2, 3, 1, 1, generator=g)
-        shift = torch.arange(frames).view(1, frames, 1, 1, 1, 1) * 0.05
-        yield ((c * xx + (1 - c) * yy + shift).clamp(0, 1) * 255).to(torch.uint8)
+def test_fingerprint_hashes_the_weights_once_and_sees_in_place_edits(monkeypatch):
+    torch.manual_seed(0)
+    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
+    import hashlib
+
+    calls = []
+    real = hashlib.sha256
+    monkeypatch.setattr(hashlib, "sha256", lambda *a: calls.append(1) or real(*a))
+    fp = tok.fingerprint()
+    for _ in range(4):
+        assert tok.fingerprint() == fp
+    weight_hashes = len(calls) - 5  # one sha256 of the options per call
+    assert weight_hashes == 1
+    with torch.no_grad():
+        next(tok.vae.parameters()).add_(1.0)  # in place: same storage, new version
+    assert tok.fingerprint() != fp
+    tok.vae.load_state_dict(build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8,
+                                                            decoder_base_dim=8)).vae.state_dict())
+    assert tok.fingerprint() != fp  # another random init loaded into the same tensors
 
 
-def test_fit_compact_vae_saves_a_vae_the_tokenizer_loads(tmp_path):
-    res = fit_compact_vae(_smooth_clips(1, 16), steps=2, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
-    assert len(res.losses) == 2 and (tmp_path / "fit_report.json").exists()
-    tok = build_tokenizer("compact", pretrained_path=str(tmp_path), clip_frames=1)
-    assert tok.vae.config.latents_std != [1.0] * 48  # fitted statistics travel with the weights
-    clip = next(_smooth_clips(1, 16))
-    # the fitted std can be small, which amplifies float summation-order noise: compare loosely
-    torch.testing.assert_close(tok(clip), VideoTokenizer(res.vae, clip_frames=1)(clip), atol=1e-3, rtol=1e-3)
-
-
-@pytest.mark.slow
-def test_fit_compact_vae_improves_psnr(tmp_path):
-    res = fit_compact_vae(_smooth_clips(5, 32, 2), steps=25, lr=2e-3, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
-    assert res.psnr > res.psnr_before + 3
+def test_build_tokenizer_takes_its_config():
+    torch.manual_seed(0)
+    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=9, recon_frame="last", num_views=1, allow_random=True,
+                                          base_dim=8, decoder_base_dim=8, num_res_blocks=2))
+    assert (tok.clip_frames, tok.recon_frame, tok.num_views) == (9, "last", 1)
+    assert (tok.vae.config.base_dim, tok.vae.config.num_res_blocks) == (8, 2)
+    with pytest.raises(ValueError, match="recon_frame"):
+        TokenizerConfig(recon_frame="middle")

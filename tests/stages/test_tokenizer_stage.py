@@ -10,8 +10,8 @@ import torch
 from fvla_rl import keys
 from fvla_rl.data.clips import ClipSampler
 from fvla_rl.data.store import EpisodeStore, StoreError, StoreMeta
-from fvla_rl.models.latent_cache import CachedClipSampler, LatentCache
-from fvla_rl.models.tokenizer import build_tokenizer
+from fvla_rl.data.latents import CachedClipSampler, LatentCache
+from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
 from fvla_rl.stages.tokenizer import TokenizerStageConfig, tokenizer_stage
 from tests.conftest import synthetic_episode
 
@@ -59,8 +59,8 @@ def fitted(tmp_path_factory):
 def test_fitted_tokenizer_loads_through_the_wan22_path_with_identical_latents(fitted):
     clip = ClipSampler(EpisodeStore.open(fitted.out.parent.parent), batch_size=3, horizon=5,
                        generator=torch.Generator().manual_seed(0)).sample()[keys.CLIP_PIXELS]
-    as_wan = build_tokenizer("wan2.2", pretrained_path=str(fitted.out), clip_frames=5)  # the paper preset's loader
-    as_compact = build_tokenizer("compact", pretrained_path=str(fitted.out), clip_frames=5)
+    as_wan = build_tokenizer(TokenizerConfig("wan2.2", pretrained_path=str(fitted.out), clip_frames=5))  # the paper preset's loader
+    as_compact = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(fitted.out), clip_frames=5))
     for tok in (as_wan, as_compact):
         torch.testing.assert_close(tok(clip), fitted.tokenizer(clip), rtol=0, atol=0)
     assert fitted.cache.fingerprint.startswith(as_wan.fingerprint())
@@ -83,9 +83,9 @@ def test_fit_report_holds_psnr_and_held_out_psnr_improves(fitted):
 
 def test_cached_clip_sampler_returns_the_tokens_of_the_sampled_windows(fitted):
     store = EpisodeStore.open(fitted.out.parent.parent)
-    assert fitted.cache.path.parent == store.path / "latents" and len(fitted.cache) == EPISODES * 5  # starts 0,2,..,8
+    assert fitted.cache.path.parent == store.path / "latents" and len(fitted.cache) == EPISODES * 7  # starts 0,2,..,12
     cached = CachedClipSampler(ClipSampler(store, batch_size=3, horizon=5, pixels=False,
-                                           generator=torch.Generator().manual_seed(1)), fitted.cache, store, stride=2)
+                                           generator=torch.Generator().manual_seed(1)), fitted.cache, store)
     batch = cached.sample()
     # 2 views x 2 latent frames x (32/16)^2 = 16 tokens of 48 channels; first-frame target: 2 x 1 x 4 = 8
     assert batch[keys.CLIP_TOKENS].shape == (3, 16, 48) and batch[keys.RECON_TARGET].shape == (3, 8, 48)
@@ -104,6 +104,10 @@ def test_rerun_reuses_the_fit_and_a_changed_fit_replaces_the_cache(tmp_path):
     again = tokenizer_stage(tiny(tmp_path / "store", steps=3))
     assert not again.fitted and not again.cache_built and weights.stat().st_mtime_ns == mtime
     assert again.cache.path == first.cache.path
+    # a finer stride than the cache holds rebuilds it (it used to return the stride-2 cache, then fail in the sampler)
+    fine = tokenizer_stage(tiny(tmp_path / "store", steps=3, cache_stride=1))
+    assert fine.cache_built and len(fine.cache) == EPISODES * LENGTH and fine.cache.info["stride"] == 1
+    assert not tokenizer_stage(tiny(tmp_path / "store", steps=3, cache_stride=2)).cache_built  # stride 1 serves 2
     changed = tokenizer_stage(tiny(tmp_path / "store", steps=3, seed=1))
     assert changed.fitted and changed.cache_built and changed.cache.fingerprint != first.cache.fingerprint
     assert not first.cache.path.exists() and changed.cache.path.exists()  # the replaced tokenizer's cache is gone
@@ -118,8 +122,6 @@ def test_clear_errors(tmp_path):
     with pytest.raises(StoreError, match="no episode store"):
         tokenizer_stage(tiny(tmp_path / "nowhere"))
     make_store(tmp_path / "store")
-    with pytest.raises(StoreError, match="at least 17 frames"):
-        tokenizer_stage(tiny(tmp_path / "store", horizon=17))
     with pytest.raises(FileNotFoundError, match="huggingface-cli download"):
         tokenizer_stage(tiny(tmp_path / "store", preset="wan2.2", pretrained_path=str(tmp_path / "no_weights")))
     with pytest.raises(ValueError, match="4N\\+1"):
