@@ -122,7 +122,7 @@ def _episode_records(store: EpisodeStore, episodes: Sequence[int] | None):
 
 
 def window_starts(store: EpisodeStore, episodes: Sequence[int] | None = None, stride: int = 1) -> torch.Tensor:
-    """Storage rows ``[W]`` of the window starts ``episode start + k*stride`` (``k*stride < length``), in store order.
+    """Storage rows ``[W]`` of the window starts ``episode start + k*stride`` (``k*stride < length``), episode by episode.
 
     Stride 1 is every frame of the selected episodes (``episodes``: ids; None = all); the latent
     cache of ``cache_stride`` s covers ``ceil(length / s)`` starts per episode.

@@ -3,8 +3,8 @@
 The ``compact`` preset of :mod:`fvla_rl.models.tokenizer` has the Wan2.2 VAE geometry with small
 widths; :func:`fit_compact_vae` fits it on uint8 clips ``[B, T, V, 3, R, R]`` and returns a
 :class:`FitResult` (the caller writes reports). :func:`make_train_clips` / :func:`make_eval_clips`
-draw those clips through a :class:`fvla_rl.data.clips.ClipSampler` (passed in: models import no
-data code). :func:`reconstruction_psnr` and :func:`reconstruct` measure and show what a VAE keeps.
+draw those clips through a :class:`fvla_rl.data.clips.ClipSampler` (passed in).
+:func:`reconstruction_psnr` and :func:`reconstruct` measure and show what a VAE keeps.
 """
 
 from __future__ import annotations
@@ -12,13 +12,16 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterable, Iterator
 
 import torch
 from torch import nn
 
 from fvla_rl import keys
 from fvla_rl.models.tokenizer import VideoTokenizer, _import_wan, check_clip_frames, wan_vae_config
+
+if TYPE_CHECKING:  # annotations only: models import no data code at run time
+    from fvla_rl.data.clips import ClipSampler
 
 
 @dataclass
@@ -121,13 +124,13 @@ def fit_compact_vae(
     return FitResult(vae=vae, psnr=psnr, psnr_before=psnr_before, losses=losses)
 
 
-def make_eval_clips(sampler, rows: torch.Tensor, n: int) -> list[torch.Tensor]:
+def make_eval_clips(sampler: ClipSampler, rows: torch.Tensor, n: int) -> list[torch.Tensor]:
     """``n`` full clips ``[1, T, V, 3, R, R]`` at windows evenly spread over ``rows`` (deterministic)."""
     pick = rows[torch.linspace(0, rows.numel() - 1, min(n, rows.numel())).round().long()]
     return [sampler.gather(r.view(1))[keys.CLIP_PIXELS] for r in pick]
 
 
-def make_train_clips(sampler, rows: torch.Tensor, batch_size: int, fit_frames: int | None,
+def make_train_clips(sampler: ClipSampler, rows: torch.Tensor, batch_size: int, fit_frames: int | None,
                      generator: torch.Generator) -> Iterator[torch.Tensor]:
     """Endless uint8 clip batches ``[B, fit_frames, V, 3, R, R]`` at uniformly drawn windows of ``rows``."""
     while True:
