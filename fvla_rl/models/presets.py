@@ -88,7 +88,7 @@ def build_jvpm(preset: ModelPreset, device=None) -> JVPModel:
 
 
 def build_tokenizer_from(preset: ModelPreset):
-    return build_tokenizer(**asdict(preset.tokenizer))
+    return build_tokenizer(preset.tokenizer)
 
 
 def build_student(preset: ModelPreset, device=None) -> StudentVLA:

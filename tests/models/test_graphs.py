@@ -5,7 +5,7 @@ from fvla_rl import keys
 from fvla_rl.models import graphs
 from fvla_rl.models.jvpm import JVPModel
 from fvla_rl.models.teacher import Teacher, pool_tokens
-from fvla_rl.models.tokenizer import build_tokenizer
+from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
 from tests.models.conftest import batch, jvpm, student_batch
 
 
@@ -19,7 +19,7 @@ def test_pretrain_graph_from_cached_tokens_keys():
 
 def test_vae_in_the_loop_graph_equals_the_cached_token_graph():
     torch.manual_seed(0)
-    tok = build_tokenizer("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
     model = jvpm().eval()
     in_loop = graphs.make_pretrain_graph(model, tokenizer=tok)
     assert in_loop.in_keys == [keys.CLIP_PIXELS]
