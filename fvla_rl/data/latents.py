@@ -273,3 +273,21 @@ class CachedClipSampler:
     def __iter__(self):
         while True:
             yield self.sample()
+
+
+def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
+                     tokens: str = "cache", generator: torch.Generator | None = None):
+    """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
+    ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
+    it, when there is none); ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop."""
+    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=tokens == "pixels",
+                          generator=generator, episodes=episodes)
+    if tokens == "pixels":
+        return sampler
+    root = Path(store.path) / "latents"
+    cache = LatentCache(root, cache_fingerprint(tokenizer, sampler.offsets))
+    if not cache.exists:
+        raise FileNotFoundError(f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
+                                f"with `fvla tokenizer store={store.path} horizon={horizon}"
+                                + (f" frames={frames}" if frames else "") + "`, or train with tokens=pixels (VAE in the loop).")
+    return CachedClipSampler(sampler, cache, store)

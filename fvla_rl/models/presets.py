@@ -83,8 +83,9 @@ def get_preset(name: str, head: str = "flow") -> ModelPreset:
     return pre if head == "flow" else pre.with_head(head)
 
 
-def build_jvpm(preset: ModelPreset, device=None) -> JVPModel:
-    return JVPModel(preset.jvpm, preset.layout, TOKEN_DIM, device=device)
+def build_jvpm(preset: ModelPreset, device=None, layout: TokenLayout | None = None) -> JVPModel:
+    """The pretrain model; ``layout`` (the store's resolution and clip length) overrides the preset's."""
+    return JVPModel(preset.jvpm, layout or preset.layout, TOKEN_DIM, device=device)
 
 
 def build_tokenizer_from(preset: ModelPreset):

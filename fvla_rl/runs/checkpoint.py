@@ -34,7 +34,7 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def check_finite(losses: dict[str, torch.Tensor | float], step: int, last_checkpoint: int | None = None) -> None:
-    bad = {k: float(v) for k, v in losses.items() if not math.isfinite(float(v))}
+    bad = {k: float(v) for k, v in ((k, v.detach() if hasattr(v, 'detach') else v) for k, v in losses.items()) if not math.isfinite(float(v))}
     if bad:
         kept = f"the last good checkpoint (step {last_checkpoint}) is kept" if last_checkpoint else "no checkpoint was written yet"
         raise NonFiniteLossError(f"non-finite loss at step {step}: {bad}; the run stopped and {kept}. Lower the learning "

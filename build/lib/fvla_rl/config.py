@@ -45,8 +45,11 @@ def run_stage(stage: str, schema: type, fn: Callable[[Any], Any], argv: list[str
 
     Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C.
     """
+    from hydra import version
     from hydra._internal.utils import _run_hydra, get_args_parser
     from omegaconf import OmegaConf
+
+    version.setbase("1.3")  # what @hydra.main(version_base="1.3") sets: no chdir into the run directory
 
     register_schema(stage, schema)
 

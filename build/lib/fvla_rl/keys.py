@@ -19,7 +19,8 @@ Per-step layout (TorchRL env output and one row of the episode store)::
 
 Clip batch (``fvla_rl.data.clips.ClipSampler``)::
 
-    clip_pixels   [B, T, V, 3, R, R] uint8   frames t .. t+T-1 (after the frame-index strategy)
+    clip_pixels   [B, T, V, 3, R, R] uint8   frames t .. t+T-1 (after the frame-index strategy);
+                                             past the episode end: its last frame repeated
     pixels        [B, V, 3, R, R] uint8      the current frame t (= clip_pixels[:, 0])
     proprio       [B, P]                     at frame t
     ("vla_action", "chunk")  [B, H, A]       actions t .. t+H-1, zero-padded past the episode end
@@ -27,6 +28,7 @@ Clip batch (``fvla_rl.data.clips.ClipSampler``)::
     task_id       [B] ; episode [B] ; step [B]
     language_instruction  list[str] of length B (NonTensorStack)
     clip_tokens   [B, N, C]  and  recon_target [B, N_t, C]   (instead of pixels, from the latent cache)
+    clip_mask     [B, T] bool                True at real frames of clip_pixels, False where padded
 
 Model graph keys (``fvla_rl.models``)::
 
@@ -76,6 +78,7 @@ ACTION_CHUNK = ("vla_action", "chunk")  # torchrl.data.vla.schema.ACTION_CHUNK_K
 ACTION_MASK = "action_mask"
 CLIP_TOKENS = "clip_tokens"
 RECON_TARGET = "recon_target"
+CLIP_MASK = "clip_mask"
 
 # --- model graphs
 VISUAL_EMBEDDING = "visual_embedding"

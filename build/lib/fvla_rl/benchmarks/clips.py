@@ -2,7 +2,7 @@
 
 Compares, in one run and on the same episodes:
 
-1. ``ClipSampler`` (TorchRL ``SliceSampler`` + gathers from the memory-mapped store): windows/s;
+1. ``ClipSampler`` (uniform starts over every frame + gathers from the memory-mapped store): windows/s;
 2. a raw storage gather of the same number of frames (random windows taken straight from the
    memmap tensors with ``index_select``, no sampler, no chunk/mask logic; also with advanced
    indexing ``t[idx]``, which is what a naive gather does) - target ratio sampler/raw >= 0.8;
@@ -104,15 +104,14 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as d:
         store = build_store(Path(d) / "store", a.episodes, length, a.resolution)
         sampler = ClipSampler(store, batch_size=a.batch, horizon=a.horizon, generator=torch.Generator().manual_seed(0))
-        sampler.sample()  # warm the SliceSampler's trajectory cache
+        sampler.sample()  # warm the page cache
         t0 = time.perf_counter()
         for _ in range(a.rounds):
             b = sampler.sample()
         sampler_wps = a.rounds * a.batch / (time.perf_counter() - t0)
         assert b[keys.CLIP_PIXELS].shape[:2] == (a.batch, a.horizon)
 
-        pixels = store.storage._storage[keys.PIXELS].as_subclass(torch.Tensor)
-        actions = store.storage._storage[keys.ACTION].as_subclass(torch.Tensor)
+        pixels, actions = store.column(keys.PIXELS), store.column(keys.ACTION)
         n = store.num_frames
 
         def raw(gather) -> float:
@@ -131,7 +130,7 @@ def main(argv=None) -> None:
         h5_rounds = max(1, a.rounds // 5)
         h5_wps = h5_windows_per_s(h5, a.batch, a.horizon, 16, h5_rounds, [length] * a.episodes)
     print_table(f"clip sampling, [{a.batch}, {a.horizon}] windows of two {a.resolution}x{a.resolution} views", [
-        ("ClipSampler (SliceSampler + memmap store)", sampler_wps, "windows/s"),
+        ("ClipSampler (uniform starts + memmap store)", sampler_wps, "windows/s"),
         ("raw storage gather, same frames (index_select)", raw_wps, "windows/s"),
         ("raw storage gather, same frames (advanced indexing)", fancy_wps, "windows/s"),
         ("h5py from ManiSkill .h5 (gzip-5)", h5_wps, "windows/s"),

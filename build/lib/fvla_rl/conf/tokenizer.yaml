@@ -22,14 +22,14 @@ kl_weight: 1.0e-06
 base_dim: 16
 decoder_base_dim: 16
 num_res_blocks: 1
-holdout_fraction: 0.1
+holdout_fraction: 0.1     # every 1/fraction-th episode id is held out (split_episodes), at least one
 eval_clips: 4
 seed: 0
 force: false
 
 # latent cache
 build_cache: true
-cache_stride: 4
+cache_stride: 4           # a window every 4 frames of each episode to its end: ceil(L/4) distinct training starts
 cache_batch_size: 8
 cache_dtype: float16
 

@@ -1,9 +1,19 @@
 """Clip sampling: ``[B, T]`` windows of both views plus the action chunk FutureVLA trains on.
 
-A window starts at frame ``t`` of an episode and spans ``horizon`` consecutive frames
-``t .. t+horizon-1``; it never crosses an episode boundary (episodes shorter than the horizon are
-never sampled). From the window, the *frame-index strategy* picks the frames given to the
-tokenizer (paper, appendix Tab. 16, for a 17-frame horizon)::
+A window starts at frame ``t`` of an episode and spans ``horizon`` frames ``t .. t+horizon-1``. Every
+frame of every selected episode is a start, the last ones included (a closed-loop policy sees the
+scenes near task completion last, so the student must train on them); frames past the episode's end
+are its last frame repeated (the scene after the end is static) and ``clip_mask`` is False there::
+
+    episode of 7 frames f0..f6, horizon 5, start t = 4 (a window at the end):
+
+    clip_pixels   f4  f5  f6  f6  f6        padded with the last frame
+    clip_mask      T   T   T   F   F
+    action_chunk  a4  a5  a6   0   0 ...    zero past the end, action_mask False there
+
+Windows never cross an episode boundary, and an episode shorter than the horizon yields windows too.
+From the window, the *frame-index strategy* picks the frames given to the tokenizer (paper, appendix
+Tab. 16, for a 17-frame horizon)::
 
     frames=2   -> 1, 1, 17, 17, 17        (two frames, padded to 5 by repetition: 4N+1)
     frames=5   -> 1, 6, 10, 14, 17
@@ -12,21 +22,30 @@ tokenizer (paper, appendix Tab. 16, for a 17-frame horizon)::
 
 (1-based, as in the paper.) For other horizons (9/13/21, Fig. 5) the same number of frames is
 spread with first and last kept (rounded ``linspace``); the paper gives no table for those.
+``clip_mask`` follows the selected frames (``[B, len(strategy)]``).
 
 The action chunk is the ``chunk`` (16) actions starting at the window's first frame, ``t .. t+15``;
-steps past the episode end are zero-padded and ``action_mask`` is False there (this happens when the
-horizon is shorter than the chunk, e.g. horizon 9).
+steps past the episode end are zero-padded and ``action_mask`` is False there.
 
 Why 4N+1: the Wan 3D-VAE encodes the first frame alone and then every 4 frames into one latent
 frame, so a clip must have 1 + 4N frames (diffusers silently drops the rest).
 
-Built on TorchRL's ``SliceSampler`` (trajectory key = ``episode``, ``strict_length=True``,
-``cache_values=True``): it draws the window starts (over an in-memory copy of the episode column);
-the gathers of the selected frames and of the chunk are index arithmetic on the memory-mapped
-storage (uint8 stays uint8). A sampler sees the episodes committed when it was built.
+Weighting: a start is drawn uniformly over the frames of the selected episodes (an episode is drawn
+in proportion to its length; every frame of the selection is equally likely to start a window).
+TorchRL's ``SliceSampler`` draws an episode uniformly first (short episodes' frames oversampled) and,
+with ``strict_length``, never starts in the last ``horizon-1`` frames, so the draw here is its own:
+one ``torch.randint`` over the selection's rows, reproducible with a ``torch.Generator``. The gathers
+of the selected frames and of the chunk are index arithmetic on the memory-mapped storage (uint8
+stays uint8). A sampler sees the episodes committed when it was built.
+
+Held-out episodes: :func:`split_episodes` is the one train / held-out split (by episode id); pass
+``episodes=train`` to a sampler so held-out episodes never reach a batch.
 """
 
 from __future__ import annotations
+
+from fractions import Fraction
+from typing import Sequence
 
 import torch
 from tensordict import NonTensorStack, TensorDict
@@ -40,7 +59,6 @@ PAPER_FRAME_INDICES: dict[int, tuple[int, ...]] = {
     9: (1, 3, 5, 7, 9, 11, 13, 15, 17),
     17: tuple(range(1, 18)),
 }
-HORIZONS = (9, 13, 17, 21)
 
 
 def check_4n1(n: int, what: str = "clip length") -> None:
@@ -68,9 +86,57 @@ def frame_offsets(horizon: int = 17, frames: int | None = None) -> list[int]:
     return torch.linspace(0, horizon - 1, frames).round().long().tolist()
 
 
-def gather_frames(frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-    """``frames[starts[:, None] + offsets]`` as ``[B, len(offsets), ...]``, fast on uint8 memmaps.
+def split_episodes(store: EpisodeStore, holdout_fraction: float = 0.1) -> tuple[list[int], list[int]]:
+    """The train / held-out split of ``store``'s episodes: ``(train ids, held-out ids)``, deterministic.
 
+    Among the first ``n`` episodes in store order, exactly ``floor(n * holdout_fraction)`` are held
+    out, evenly spread (``0.1``: every tenth, ids 9, 19, ...), so episodes collected task by task
+    are held out from every task, and appending episodes never moves an episode from held-out to
+    train or back. A store too small for that to hold one out (fewer than ``1 / holdout_fraction``
+    episodes, at least two) holds out its last episode; a one-episode store has none held out.
+    """
+    if not 0.0 <= holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction must be in [0, 1), got {holdout_fraction}.")
+    ids = [e.id for e in store.meta.episodes]
+    f = Fraction(holdout_fraction).limit_denominator(10**6)  # exact: 0.29 * 100 must be 29, not 28.99..
+    held = [ep for i, ep in enumerate(ids) if (i + 1) * f // 1 > i * f // 1]
+    if not held and len(ids) >= 2 and holdout_fraction > 0:
+        held = ids[-1:]
+    held_set = set(held)
+    return [ep for ep in ids if ep not in held_set], held
+
+
+def _episode_records(store: EpisodeStore, episodes: Sequence[int] | None):
+    if episodes is None:
+        return list(store.meta.episodes)
+    by_id = {e.id: e for e in store.meta.episodes}
+    unknown = [int(e) for e in episodes if int(e) not in by_id]
+    if unknown:
+        raise StoreError(
+            f"episode ids {unknown[:10]} are not in the store at {store.path} (it has {len(by_id)} episodes, ids "
+            f"{min(by_id, default=None)}..{max(by_id, default=None)}); pass ids from split_episodes(store) or store.meta.episodes."
+        )
+    if len(set(map(int, episodes))) != len(episodes):
+        raise ValueError("episodes lists an episode id more than once; pass each id once.")
+    return [by_id[int(e)] for e in episodes]
+
+
+def window_starts(store: EpisodeStore, episodes: Sequence[int] | None = None, stride: int = 1) -> torch.Tensor:
+    """Storage rows ``[W]`` of the window starts ``episode start + k*stride`` (``k*stride < length``), episode by episode.
+
+    Stride 1 is every frame of the selected episodes (``episodes``: ids; None = all); the latent
+    cache of ``cache_stride`` s covers ``ceil(length / s)`` starts per episode.
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}.")
+    rows = [torch.arange(e.start, e.start + e.length, stride) for e in _episode_records(store, episodes)]
+    return torch.cat(rows) if rows else torch.zeros(0, dtype=torch.int64)
+
+
+def gather_frames(frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor, ends: torch.Tensor) -> torch.Tensor:
+    """``frames[min(starts[:, None] + offsets, ends[:, None] - 1)]`` as ``[B, len(offsets), ...]``, fast on uint8 memmaps.
+
+    ``ends [B]`` is each window's episode end (exclusive): frames past it repeat the last frame.
     Tensor advanced indexing of ``[N, V, 3, R, R]`` uint8 runs element by element (~600 windows/s for
     [256, 17] at 64x64 here); a window of consecutive frames is one contiguous block, so copying
     slices into a preallocated batch is ~20x faster, and ``index_select`` ~8x for arbitrary offsets
@@ -80,10 +146,13 @@ def gather_frames(frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Ten
     n = len(offsets)
     if torch.equal(offsets, torch.arange(int(offsets[0]), int(offsets[0]) + n)):
         out = torch.empty((starts.shape[0], n, *frames.shape[1:]), dtype=frames.dtype)
-        for i, s in enumerate((starts + int(offsets[0])).tolist()):
-            out[i].copy_(frames[s : s + n])
+        for i, (s, e) in enumerate(zip((starts + int(offsets[0])).tolist(), ends.tolist())):
+            k = max(0, min(n, e - s))
+            out[i, :k].copy_(frames[s : s + k])
+            if k < n:
+                out[i, k:] = frames[e - 1]
         return out
-    idx = (starts[:, None] + offsets).reshape(-1)
+    idx = torch.minimum(starts[:, None] + offsets, (ends - 1)[:, None]).reshape(-1)
     return torch.index_select(frames, 0, idx).reshape(starts.shape[0], n, *frames.shape[1:])
 
 
@@ -97,7 +166,9 @@ class ClipSampler:
         frames: frame-index strategy (2, 5, 9 or 17; ``None`` = every frame of the window).
         chunk: action-chunk length H.
         pixels: if False, skip the pixel gather (e.g. when a latent cache provides tokens).
-        generator: a ``torch.Generator`` for reproducible draws.
+        generator: a ``torch.Generator`` for reproducible draws (None: torch's global RNG).
+        episodes: the episode ids to draw windows from (None: all), e.g. the train ids of
+            :func:`split_episodes`, so held-out episodes never reach a batch.
     """
 
     def __init__(
@@ -109,71 +180,57 @@ class ClipSampler:
         chunk: int = 16,
         pixels: bool = True,
         generator: torch.Generator | None = None,
+        episodes: Sequence[int] | None = None,
     ):
-        from torchrl.data import LazyTensorStorage, SliceSampler
-
         self.offsets = torch.tensor(frame_offsets(horizon, frames))
         self.store, self.batch_size, self.horizon, self.chunk, self.pixels = store, batch_size, horizon, chunk, pixels
         if not len(store):
             raise StoreError(f"the store at {store.path} has no episodes: collect or import some first.")
-        starts, lengths = store.episode_bounds()
-        if int(lengths.max()) < horizon:
-            raise StoreError(
-                f"no episode of {store.path} is at least {horizon} frames long (longest: {int(lengths.max())}); "
-                "use a shorter horizon or longer episodes."
-            )
-        self._ends = starts + lengths  # indexed by episode id (ids are 0..E-1 in store order)
-        self._sampler = SliceSampler(
-            slice_len=horizon, traj_key=keys.EPISODE, strict_length=True, cache_values=True
-        )
-        # SliceSampler indexes its storage's rows while building indices (to read trajectory ends):
-        # on the frame store that would read every sampled frame's pixels once more. It samples over
-        # an in-memory copy of the episode column instead (8 bytes per frame), measured 2x faster
-        # end to end (docs/benchmarks.md).
-        self._data = store.storage._storage
-        n = store.num_frames
-        self._index_storage = LazyTensorStorage(n)
-        self._index_storage.set(torch.arange(n), TensorDict({keys.EPISODE: self._data[keys.EPISODE][:n].clone()}, [n]))
+        if episodes is not None and not len(episodes):
+            raise ValueError("episodes is empty: pass at least one episode id (or None for every episode).")
+        self.episodes = [e.id for e in _episode_records(store, episodes)]
+        self.starts = window_starts(store, self.episodes)  # every frame of the selection: the draw is uniform over it
+        ends = torch.zeros(max(e.id for e in store.meta.episodes) + 1, dtype=torch.int64)
+        for e in store.meta.episodes:
+            ends[e.id] = e.start + e.length
+        self._ends = ends  # indexed by episode id
+        self._cols = {k: store.column(k) for k in (keys.EPISODE, keys.ACTION, keys.TASK_ID, keys.STEP)}
+        self._proprio = store.column(keys.PROPRIO) if keys.PROPRIO in store.meta.row_schema else None
+        self._pixels = store.column(keys.PIXELS) if pixels else None
         self._generator = generator
         self._instructions = [store.meta.instructions.get(t, t) for t in store.meta.tasks]
 
     def sample_starts(self) -> torch.Tensor:
-        """Storage indices ``[B]`` of window starts."""
-        if self._generator is not None:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(int(torch.randint(2**62, (1,), generator=self._generator)))
-                idx, _ = self._sampler.sample(self._index_storage, self.batch_size * self.horizon)
-        else:
-            idx, _ = self._sampler.sample(self._index_storage, self.batch_size * self.horizon)
-        idx = idx[0] if isinstance(idx, tuple) else idx
-        return torch.as_tensor(idx).reshape(self.batch_size, self.horizon)[:, 0]
+        """Storage rows ``[B]`` of window starts, uniform over the frames of the selected episodes."""
+        return self.starts[torch.randint(self.starts.numel(), (self.batch_size,), generator=self._generator)]
 
     def gather(self, starts: torch.Tensor) -> TensorDict:
         """The clip batch of the windows starting at storage rows ``starts`` ``[B]``."""
-        data = self._data
+        cols = self._cols
         B = starts.shape[0]
-        episode = data[keys.EPISODE][starts]
+        episode = cols[keys.EPISODE][starts]
         end = self._ends[episode]
         chunk_idx = starts[:, None] + torch.arange(self.chunk)
         mask = chunk_idx < end[:, None]
         chunk_idx = torch.minimum(chunk_idx, (end - 1)[:, None])
-        actions = data[keys.ACTION][chunk_idx.reshape(-1)].reshape(B, self.chunk, -1)
+        actions = cols[keys.ACTION][chunk_idx.reshape(-1)].reshape(B, self.chunk, -1)
         actions = actions * mask[..., None]
-        task_id = data[keys.TASK_ID][starts]
+        task_id = cols[keys.TASK_ID][starts]
         out = TensorDict(
             {
                 keys.ACTION_CHUNK: actions,
                 keys.ACTION_MASK: mask,
+                keys.CLIP_MASK: starts[:, None] + self.offsets < end[:, None],
                 keys.TASK_ID: task_id,
                 keys.EPISODE: episode,
-                keys.STEP: data[keys.STEP][starts],
+                keys.STEP: cols[keys.STEP][starts],
             },
             batch_size=[B],
         )
-        if keys.PROPRIO in data.keys():
-            out.set(keys.PROPRIO, data[keys.PROPRIO][starts])
-        if self.pixels:
-            clip = gather_frames(data[keys.PIXELS], starts, self.offsets)
+        if self._proprio is not None:
+            out.set(keys.PROPRIO, self._proprio[starts])
+        if self._pixels is not None:
+            clip = gather_frames(self._pixels, starts, self.offsets, end)
             out.set(keys.CLIP_PIXELS, clip)
             out.set(keys.PIXELS, clip[:, 0])
         out.set(keys.INSTRUCTION, NonTensorStack(*[self._instructions[i] for i in task_id.tolist()], batch_size=[B]))

@@ -22,8 +22,7 @@ def store_statistics(store, mode: str = "quantile", quantiles: tuple[float, floa
     n = store.num_frames
     if not n:
         raise ValueError(f"the store at {store.path} has no frames: collect or import episodes before computing statistics")
-    columns = store.storage._storage
-    actions = columns[keys.ACTION][:n].as_subclass(torch.Tensor).double()
+    actions = store.column(keys.ACTION).double()
     if mode == "quantile":
         # torch.quantile refuses > 16M elements; the column is small enough to sort per dimension
         lo, hi = (torch.from_numpy(_np_quantile(actions, q)) for q in quantiles)
@@ -35,8 +34,8 @@ def store_statistics(store, mode: str = "quantile", quantiles: tuple[float, floa
     out = {"mode": mode, "action": action, "dataset_id": str(store.path.name),
            "control_frequency_hz": store.meta.control_freq, "camera_keys": tuple(keys.VIEWS),
            "action_space": ACTION_SPACE.get(store.meta.control_mode, "unknown")}
-    if keys.PROPRIO in columns.keys():
-        proprio = columns[keys.PROPRIO][:n].as_subclass(torch.Tensor).double()
+    if keys.PROPRIO in store.storage._storage.keys():
+        proprio = store.column(keys.PROPRIO).double()
         out["proprio"] = {"mean": proprio.mean(0).float().tolist(), "std": proprio.std(0).float().tolist()}
     return out
 

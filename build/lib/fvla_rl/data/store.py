@@ -332,6 +332,10 @@ class EpisodeStore:
         lengths = torch.tensor([e.length for e in self.meta.episodes], dtype=torch.int64)
         return starts, lengths
 
+    def column(self, key: str) -> torch.Tensor:
+        """The committed rows ``[num_frames, ...]`` of one column: a plain-tensor view of the memmap (do not write)."""
+        return self.storage._storage[key][: self.num_frames].as_subclass(torch.Tensor)
+
     def seeds_done(self) -> set[tuple[str, int]]:
         return {(e.task, e.seed) for e in self.meta.episodes if e.seed is not None}
 

@@ -10,6 +10,10 @@ them as one macro-step (evaluation and RL do this). Unbatched env outputs (ManiS
 batch size ``[]``) are handled by adding and removing the batch dimension here.
 
 The flow head samples its chunk from noise; ``generator`` makes that reproducible (evaluation seeds it).
+
+The normaliser's statistics are saved inside the student's model directory (``save``: ``config.json``'s
+``extra.normalizer``) and :meth:`FutureVLAPolicy.from_pretrained` restores them with the weights, so a
+checkpoint evaluated on another store acts with the statistics it was trained with.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from tensordict import TensorDictBase
 from torchrl.modules.vla import VLAWrapperBase
 
 from fvla_rl import keys
+from fvla_rl.models.checkpoint import CheckpointError, read_config
 from fvla_rl.models.graphs import student_head_keys
 from fvla_rl.models.heads import FlowMatchingHead
 from fvla_rl.models.normalizer import Normalizer
@@ -37,6 +42,18 @@ class FutureVLAPolicy(VLAWrapperBase):
                          use_state=head.proprio_dim > 0, return_vla_action_container=False)
         self.normalizer, self.generator = normalizer, generator
         self._cond_keys = student_head_keys(student)
+
+    def save(self, directory) -> None:
+        """The student and this policy's normaliser statistics, in one model directory."""
+        self.model.save_pretrained(directory, extra={"normalizer": self.normalizer.to_dict()})
+
+    @classmethod
+    def from_pretrained(cls, directory, execute_steps: int | None = None, generator: torch.Generator | None = None) -> "FutureVLAPolicy":
+        extra = read_config(directory, StudentVLA.KIND).get("extra", {})
+        if "normalizer" not in extra:
+            raise CheckpointError(f"{directory} has no normaliser statistics (config.json extra.normalizer): it was not "
+                                  "saved by a training stage or FutureVLAPolicy.save; a policy cannot act in env units without them.")
+        return cls(StudentVLA.from_pretrained(directory), Normalizer.from_dict(extra["normalizer"]), execute_steps, generator)
 
     @torch.no_grad()
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:

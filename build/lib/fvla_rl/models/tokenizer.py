@@ -14,7 +14,8 @@ is the clip latents' time slice 0 and costs nothing extra. The last latent frame
 
 Presets: ``wan2.2`` is the exact Wan2.2-TI2V-5B VAE config (z_dim 48, 16x spatial, 4x temporal);
 ``compact`` has the same geometry with small widths, fitted on the episode store's frames with
-:func:`fit_compact_vae` and saved with ``save_pretrained`` so one loading path serves both presets.
+:func:`fvla_rl.models.tokenizer_fit.fit_compact_vae` and saved with ``save_pretrained`` so one
+loading path serves both presets.
 The Wan2.2 weights come from a local directory or an offline Hugging Face cache, never the network.
 
 The 4N+1 rule: the VAE encodes frames in causal blocks of 1, 4, 4, ...; diffusers silently drops the
@@ -26,11 +27,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Literal
+from typing import Literal
 
 import torch
 from torch import nn
@@ -97,7 +97,7 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
                 f"Download the Wan2.2 VAE on a machine with network access: `huggingface-cli download {WAN22_REPO} "
                 f"--include 'vae/*' --local-dir {path}`."
                 if preset == "wan2.2"
-                else "Fit one with fvla_rl.models.tokenizer.fit_compact_vae(..., save_dir=...)."
+                else "Fit one with `fvla tokenizer store=STORE` (fvla_rl.models.tokenizer_fit.fit_compact_vae)."
             )
         )
     if preset == "wan2.2":
@@ -113,7 +113,7 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
     if not allow_random:
         raise FileNotFoundError(
             "the compact tokenizer has no weights: fit one on the episode store's frames with "
-            "fvla_rl.models.tokenizer.fit_compact_vae(..., save_dir=DIR) and set pretrained_path=DIR "
+            "`fvla tokenizer store=STORE` (fvla_rl.models.tokenizer_fit.fit_compact_vae) and set pretrained_path=DIR "
             "(allow_random=True builds an unfitted one for tests)."
         )
     log.warning("building an unfitted compact VAE: its tokens carry no meaning")
@@ -122,7 +122,7 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
 
 @dataclass
 class TokenizerConfig:
-    """Config of :func:`build_tokenizer` (field names = its arguments)."""
+    """What :func:`build_tokenizer` builds; validated here, once."""
 
     preset: Literal["wan2.2", "compact"] = "compact"
     pretrained_path: str | None = None
@@ -164,6 +164,7 @@ class VideoTokenizer(nn.Module):
         self.register_buffer("latents_mean", torch.tensor(cfg.latents_mean, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False)
         self.register_buffer("latents_std", torch.tensor(cfg.latents_std, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False)
         self.token_dim = int(cfg.z_dim)
+        self._weights_fp: tuple[tuple, str] | None = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -209,128 +210,32 @@ class VideoTokenizer(nn.Module):
         bv, c = z.shape[:2]
         return z.reshape(batch, bv // batch, c, -1).permute(0, 1, 3, 2).reshape(batch, -1, c)
 
+    def weights_fingerprint(self) -> str:
+        """Hash of the VAE config and weights (not the tokenizer's options), memoised.
+
+        Hashing reads every weight (2.8 GB for Wan2.2), so it runs once; the memo is keyed by each
+        tensor's storage and in-place version counter, so a ``load_state_dict`` or any in-place edit
+        of the weights is seen.
+        """
+        state = self.vae.state_dict()
+        key = tuple((name, t.data_ptr(), t._version) for name, t in state.items())
+        if self._weights_fp is None or self._weights_fp[0] != key:
+            h = hashlib.sha256()
+            h.update(json.dumps({k: v for k, v in dict(self.vae.config).items() if not k.startswith("_")}, sort_keys=True, default=str).encode())
+            for name, tensor in sorted(state.items()):
+                h.update(name.encode())
+                h.update(tensor.detach().float().cpu().numpy().tobytes())
+            self._weights_fp = (key, h.hexdigest()[:20])
+        return self._weights_fp[1]
+
     def fingerprint(self) -> str:
         """Hash of the VAE config, weights and the tokenizer's options: keys the latent cache."""
-        h = hashlib.sha256()
-        h.update(json.dumps({k: v for k, v in dict(self.vae.config).items() if not k.startswith("_")}, sort_keys=True, default=str).encode())
-        h.update(json.dumps([self.clip_frames, self.recon_frame, self.num_views]).encode())
-        for name, tensor in sorted(self.vae.state_dict().items()):
-            h.update(name.encode())
-            h.update(tensor.detach().float().cpu().numpy().tobytes())
-        return h.hexdigest()[:20]
+        options = json.dumps([self.weights_fingerprint(), self.clip_frames, self.recon_frame, self.num_views])
+        return hashlib.sha256(options.encode()).hexdigest()[:20]
 
 
-def build_tokenizer(
-    preset: str = "compact",
-    pretrained_path: str | None = None,
-    clip_frames: int = 17,
-    recon_frame: str = "first",
-    num_views: int = 2,
-    allow_random: bool = False,
-    base_dim: int = 16,
-    decoder_base_dim: int = 16,
-    num_res_blocks: int = 1,
-) -> VideoTokenizer:
-    vae = load_vae(pretrained_path, preset, allow_random, base_dim=base_dim, decoder_base_dim=decoder_base_dim, num_res_blocks=num_res_blocks)
-    return VideoTokenizer(vae, clip_frames, recon_frame, num_views)
-
-
-@dataclass
-class FitResult:
-    vae: nn.Module
-    psnr: float  # dB on [0, 1] pixels, over the last ``eval_batches`` clips, after fitting
-    psnr_before: float
-    losses: list[float] = field(default_factory=list)
-
-
-def _clips_to_video(clip_pixels: torch.Tensor) -> torch.Tensor:
-    """``[B, T, V, 3, R, R] uint8 -> [B*V, 3, T, R, R]`` in [-1, 1]."""
-    b, t, v = clip_pixels.shape[:3]
-    return VideoTokenizer.to_unit_range(clip_pixels.permute(0, 2, 3, 1, 4, 5).reshape(b * v, 3, t, *clip_pixels.shape[-2:]))
-
-
-@torch.no_grad()
-def reconstruct(vae: nn.Module, clip_pixels: torch.Tensor) -> torch.Tensor:
-    """decode(encode(x)) of uint8 clips: ``[B, T, V, 3, R, R] -> [B, T, V, 3, R, R]`` uint8 (for looking at)."""
-    b, t, v = clip_pixels.shape[:3]
-    vae.eval()
-    x = _clips_to_video(clip_pixels)  # [B*V, 3, T, R, R]
-    rec = vae.decode(vae.encode(x).latent_dist.mode()).sample.clamp(-1, 1)
-    rec = ((rec + 1) * 127.5).round().to(torch.uint8)
-    return rec.reshape(b, v, 3, t, *rec.shape[-2:]).permute(0, 3, 1, 2, 4, 5)
-
-
-@torch.no_grad()
-def reconstruction_psnr(vae: nn.Module, clips: list[torch.Tensor]) -> float:
-    """Mean PSNR (dB, pixels in [0, 1]) of decode(encode(x)) over uint8 clips ``[B, T, V, 3, R, R]``."""
-    vae.eval()
-    vals = []
-    for c in clips:
-        x = _clips_to_video(c)
-        rec = vae.decode(vae.encode(x).latent_dist.mode()).sample.clamp(-1, 1)
-        mse01 = ((rec - x) / 2).pow(2).mean().item()
-        vals.append(10 * math.log10(1.0 / max(mse01, 1e-12)))
-    return float(sum(vals) / len(vals))
-
-
-def fit_compact_vae(
-    clip_iter: Iterable[torch.Tensor],
-    steps: int,
-    lr: float = 1e-3,
-    kl_weight: float = 1e-6,
-    base_dim: int = 16,
-    decoder_base_dim: int = 16,
-    num_res_blocks: int = 1,
-    eval_batches: int = 2,
-    save_dir: str | os.PathLike | None = None,
-    seed: int = 0,
-    on_step: Callable[[int, float], None] | None = None,
-) -> FitResult:
-    """Fit a compact ``AutoencoderKLWan`` on uint8 clips ``[B, T, V, 3, R, R]`` (T = 4N+1).
-
-    Loss: pixel MSE of the decoded posterior sample + ``kl_weight`` * KL. After fitting, the
-    per-channel latent mean/std over the last training clips are written into the config
-    (``latents_mean`` / ``latents_std``, as the real Wan2.2 config carries them), and the VAE is saved
-    with ``save_pretrained(save_dir)`` so :func:`load_vae` reads it like the real one. The first
-    ``eval_batches`` clips are held out of training for the reported PSNR (they may have another
-    4N+1 length than the training clips: the VAE is causal-convolutional in time). ``on_step(step, loss)``
-    is called after every optimiser step (the tokenizer stage's progress bar).
-    """
-    AutoencoderKLWan = _import_wan()
-    torch.manual_seed(seed)
-    vae = AutoencoderKLWan(**wan_vae_config("compact", base_dim, decoder_base_dim, num_res_blocks))
-    it = iter(clip_iter)
-    held_out = [next(it) for _ in range(eval_batches)]
-    psnr_before = reconstruction_psnr(vae, held_out)
-    opt = torch.optim.AdamW(vae.parameters(), lr=lr)
-    losses = []
-    recent: list[torch.Tensor] = []  # the last training batches, for the latent statistics
-    vae.train()
-    for step in range(steps):
-        try:
-            clips = next(it)
-        except StopIteration:
-            break
-        check_clip_frames(clips.shape[1])
-        x = _clips_to_video(clips)
-        posterior = vae.encode(x).latent_dist
-        rec = vae.decode(posterior.sample()).sample
-        loss = (rec - x).pow(2).mean() + kl_weight * posterior.kl().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        recent = (recent + [clips])[-max(eval_batches, 1):]
-        if on_step is not None:
-            on_step(step, losses[-1])
-    vae.eval()
-    with torch.no_grad():
-        # statistics from training clips only (held-out clips stay unseen); held-out if no step ran
-        z = torch.cat([vae.encode(_clips_to_video(c)).latent_dist.mode() for c in recent or held_out])
-        zc = z.transpose(0, 1).reshape(z.shape[1], -1)
-        vae.register_to_config(latents_mean=zc.mean(1).tolist(), latents_std=zc.std(1).clamp_min(1e-4).tolist())
-    psnr = reconstruction_psnr(vae, held_out)
-    if save_dir is not None:
-        vae.save_pretrained(save_dir)
-        (Path(save_dir) / "fit_report.json").write_text(json.dumps({"psnr_db": psnr, "psnr_before_db": psnr_before, "steps": len(losses)}, indent=1))
-    return FitResult(vae=vae, psnr=psnr, psnr_before=psnr_before, losses=losses)
+def build_tokenizer(config: TokenizerConfig) -> VideoTokenizer:
+    """The :class:`VideoTokenizer` of ``config`` (validated by :class:`TokenizerConfig`)."""
+    vae = load_vae(config.pretrained_path, config.preset, config.allow_random, base_dim=config.base_dim,
+                   decoder_base_dim=config.decoder_base_dim, num_res_blocks=config.num_res_blocks)
+    return VideoTokenizer(vae, config.clip_frames, config.recon_frame, config.num_views)

@@ -21,6 +21,7 @@ from torchrl.objectives import LossModule
 
 from fvla_rl import keys
 from fvla_rl.models.heads import ActionHead
+from fvla_rl.models.normalizer import Normalizer
 
 
 class AlignLoss(LossModule):
@@ -35,8 +36,9 @@ class AlignLoss(LossModule):
 
     def __init__(self, backbone: TensorDictModuleBase, adapter: TensorDictModuleBase, action_head: ActionHead,
                  teacher: TensorDictModuleBase | None = None, align_weight: float = 1.0,
-                 head_keys: tuple[str, str | None] = (keys.VLM_OUTPUT, keys.VLM_MASK)):
+                 head_keys: tuple[str, str | None] = (keys.VLM_OUTPUT, keys.VLM_MASK), normalizer: Normalizer | None = None):
         super().__init__()
+        self.normalizer = normalizer  # actions (and proprio) in normalised units for L_A
         self.backbone, self.adapter, self.action_head = backbone, adapter, action_head
         self.head_keys = head_keys
         self.teacher = teacher
@@ -47,17 +49,21 @@ class AlignLoss(LossModule):
         self.out_keys = ["loss_align", "loss_action", "align_mse"]
 
     @classmethod
-    def from_student(cls, student, teacher: TensorDictModuleBase | None = None, align_weight: float = 1.0) -> "AlignLoss":
+    def from_student(cls, student, teacher: TensorDictModuleBase | None = None, align_weight: float = 1.0,
+                     normalizer: Normalizer | None = None) -> "AlignLoss":
         from fvla_rl.models import graphs
 
         return cls(graphs.make_backbone_module(student), graphs.make_adapter_module(student), student.head, teacher,
-                   align_weight, graphs.student_head_keys(student))
+                   align_weight, graphs.student_head_keys(student), normalizer)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = self.backbone(tensordict.copy())
+        td = tensordict.copy()
+        if self.normalizer is not None:
+            self.normalizer.normalize_batch(td)
+        td = self.backbone(td)
         cond_key, mask_key = self.head_keys
         cond, mask = td.get(cond_key), (td.get(mask_key) if mask_key is not None else None)
         proprio = td.get(keys.PROPRIO) if self.action_head.proprio_dim > 0 else None

@@ -4,6 +4,9 @@
     L_A = the action head's objective on M_f (``joint_embedding``): masked L1 (OFT, eq. 3) or masked
           flow-matching MSE (GR00T-style, eq. 4); padded chunk steps (``action_mask`` False) are excluded.
 
+With a ``normalizer`` (:class:`~fvla_rl.models.normalizer.Normalizer`), the chunk and proprio are
+normalised before the loss (the rollout policy denormalises with the same statistics).
+
 Returns ``loss_recon`` (= recon_weight * L_I, absent for ablation "motor_only"), ``loss_action`` (= L_A)
 and the unweighted diagnostic ``recon_mse``.
 """
@@ -17,6 +20,7 @@ from torchrl.objectives import LossModule
 
 from fvla_rl import keys
 from fvla_rl.models.heads import ActionHead
+from fvla_rl.models.normalizer import Normalizer
 
 
 class PretrainLoss(LossModule):
@@ -27,9 +31,11 @@ class PretrainLoss(LossModule):
 
     _schedulable_buffers = frozenset({"recon_weight"})
 
-    def __init__(self, representation: TensorDictModuleBase, action_head: ActionHead, recon_weight: float = 1.0):
+    def __init__(self, representation: TensorDictModuleBase, action_head: ActionHead, recon_weight: float = 1.0,
+                 normalizer: Normalizer | None = None):
         super().__init__()
         self.representation = representation
+        self.normalizer = normalizer  # actions (and proprio) of the batch in normalised units for L_A
         self.action_head = action_head
         self.register_buffer("recon_weight", torch.tensor(float(recon_weight)))  # the paper's lambda
         self.has_recon = keys.RECON in representation.out_keys
@@ -42,7 +48,10 @@ class PretrainLoss(LossModule):
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = self.representation(tensordict.copy())
+        td = tensordict.copy()
+        if self.normalizer is not None:
+            self.normalizer.normalize_batch(td)
+        td = self.representation(td)
         proprio = td.get(keys.PROPRIO) if self.action_head.proprio_dim > 0 else None
         out = {"loss_action": self.action_head.loss(td.get(keys.JOINT_EMBEDDING), td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK), None, proprio)}
         if self.has_recon:

@@ -1,0 +1,42 @@
+# Stage `pretrain` (fvla_rl/stages/pretrain.py): Joint Visuomotor Pretraining, L_1 = recon_weight * L_I + L_A.
+# The embedded default is the CPU one: the cpu model preset on the store's latent cache, a few hundred steps.
+defaults:
+  - pretrain_schema
+  - _self_
+
+store: data/store
+name: default             # run directory: <run_root>/pretrain/<name>
+run_root: runs
+experiment: default       # wandb group
+model: cpu                # cpu | paper
+head: flow                # flow (GR00T-style) | oft (OFT-style)
+ablation: full            # full | split_no_gate | motor_only (Table 5 b-d)
+recon_weight: 1.0         # the paper's lambda
+tokens: cache             # cache (from `fvla tokenizer`) | pixels (VAE in the loop)
+tokenizer_dir: null       # null: <store>/tokenizer/compact
+horizon: 17
+frames: null
+recon_frame: first
+steps: 300
+batch_size: 32
+lr: 0.0003
+weight_decay: 0.01
+warmup_steps: 30
+min_lr_ratio: 0.1
+grad_clip: 1.0
+norm_mode: quantile       # quantile (q01/q99 -> [-1, 1]) | mean_std
+holdout_fraction: 0.1
+val_every: 50
+val_batches: 4
+checkpoint_every: 100
+log_every: 10
+seed: 0
+threads: 1
+device: auto
+logger: wandb             # wandb (offline, files in the run directory) | csv | none
+wandb_mode: offline
+progress: true
+
+hydra:
+  run:
+    dir: outputs/pretrain/${now:%Y-%m-%d_%H-%M-%S}

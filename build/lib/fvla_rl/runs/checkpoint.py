@@ -1,0 +1,126 @@
+"""Training checkpoints with exact resume (layout in :mod:`fvla_rl.runs`).
+
+A checkpoint is a directory ``checkpoints/step-XXXXXXXX/`` holding ``state.pt`` (step, optimizer, LR
+scheduler, the global torch / numpy / python RNG states, the state of every named ``torch.Generator`` the
+stage samples with, and stage extras such as the normaliser) and one model directory per trained model
+(:mod:`fvla_rl.models.checkpoint` format). It is written under a ``.partial`` name and renamed when
+complete; ``checkpoints/latest.json`` is then replaced atomically and is the commit point. A kill at any
+instant leaves the previous checkpoint loadable; stale ``.partial`` directories are removed by the next writer.
+
+Exact resume: restoring the weights, optimizer, scheduler and every RNG / generator state at step k makes
+steps k+1.. identical to an uninterrupted run (tests/runs/test_checkpoint.py checks equality of losses).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fvla_rl.atomic import atomic_write_json, fsync_dir
+
+LATEST = "latest.json"
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A NaN or inf loss: the run stops and keeps its last good checkpoint."""
+
+
+def check_finite(losses: dict[str, torch.Tensor | float], step: int, last_checkpoint: int | None = None) -> None:
+    bad = {k: float(v) for k, v in ((k, v.detach() if hasattr(v, 'detach') else v) for k, v in losses.items()) if not math.isfinite(float(v))}
+    if bad:
+        kept = f"the last good checkpoint (step {last_checkpoint}) is kept" if last_checkpoint else "no checkpoint was written yet"
+        raise NonFiniteLossError(f"non-finite loss at step {step}: {bad}; the run stopped and {kept}. Lower the learning "
+                                 "rate or check the data (fvla store-summary), then rerun the same command to resume.")
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str, Any], optimizer=None, scheduler=None,
+                    generators: dict[str, torch.Generator] | None = None, extra: dict | None = None, keep: int = 2) -> Path:
+    """Write the checkpoint of ``step``; ``models`` maps a name to a module with ``save_pretrained(dir)``."""
+    root = Path(checkpoints)
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob("*.partial"):
+        shutil.rmtree(stale, ignore_errors=True)
+    name = f"step-{step:08d}"
+    tmp = root / f"{name}.partial"
+    tmp.mkdir()
+    for model_name, model in models.items():
+        model.save_pretrained(tmp / model_name)
+    state = {"step": step, "rng": rng_state(), "generators": {k: g.get_state() for k, g in (generators or {}).items()},
+             "optimizer": optimizer.state_dict() if optimizer is not None else None,
+             "scheduler": scheduler.state_dict() if scheduler is not None else None, "extra": extra or {}}
+    with open(tmp / "state.pt", "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    final = root / name
+    if final.exists():  # a rerun of the same step (e.g. after a crash right after the rename)
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    fsync_dir(root)
+    atomic_write_json(root / LATEST, {"step": step, "dir": name})
+    done = sorted(p for p in root.glob("step-*") if p.is_dir() and not p.name.endswith(".partial"))
+    for old in done[:-keep] if keep > 0 else []:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    step: int
+    state: dict
+
+    def model_dir(self, name: str) -> Path:
+        return self.path / name
+
+    def restore(self, optimizer=None, scheduler=None, generators: dict[str, torch.Generator] | None = None) -> None:
+        """Optimizer, scheduler, global RNGs and the named generators as they were at ``step``."""
+        if optimizer is not None and self.state.get("optimizer") is not None:
+            optimizer.load_state_dict(self.state["optimizer"])
+        if scheduler is not None and self.state.get("scheduler") is not None:
+            scheduler.load_state_dict(self.state["scheduler"])
+        for k, g in (generators or {}).items():
+            if k not in self.state["generators"]:
+                raise KeyError(f"checkpoint {self.path} has no state for the generator {k!r}")
+            g.set_state(self.state["generators"][k])
+        set_rng_state(self.state["rng"])
+
+
+def load_checkpoint(checkpoints: str | os.PathLike) -> Checkpoint | None:
+    """The last complete checkpoint under ``checkpoints`` (None if there is none)."""
+    import json
+
+    root = Path(checkpoints)
+    latest = root / LATEST
+    if not latest.exists():
+        return None
+    name = json.loads(latest.read_text())["dir"]
+    path = root / name
+    if not (path / "state.pt").exists():
+        raise FileNotFoundError(f"{latest} names {path}, which is incomplete or was deleted: restore it, or delete "
+                                f"{root} to start the run over")
+    state = torch.load(path / "state.pt", map_location="cpu", weights_only=False)
+    return Checkpoint(path, int(state["step"]), state)

@@ -1,0 +1,125 @@
+"""A run directory: config, git revision, metrics, plots, the writer lock (layout in :mod:`fvla_rl.runs`)."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from fvla_rl.atomic import atomic_write_json, atomic_write_text
+
+
+class RunError(RuntimeError):
+    """A run directory that cannot be used as asked (locked, another config, damaged)."""
+
+
+def git_revision(cwd: str | os.PathLike | None = None) -> dict:
+    """``{"commit": sha, "dirty": bool}`` of the checkout the code runs from (``None`` outside git)."""
+    here = Path(cwd or Path(__file__).resolve().parent)
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": sha or None, "dirty": dirty if sha else None}
+
+
+class RunDir:
+    """Open (create or resume) the run directory ``path`` for writing; one writer at a time.
+
+    ``config`` is the resolved stage config (JSON-able). A new run writes it; a resumed run checks that the
+    keys in ``resume_must_match`` (default: all but ``ignore_on_resume``) are unchanged, so ``steps=...`` can
+    be raised to continue training while a changed model or learning rate is refused.
+    """
+
+    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "progress", "logger")):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._lock = open(self.path / ".lock", "a+")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.seek(0)
+            holder = self._lock.read().strip() or "another process"
+            self._lock.close()
+            raise RunError(f"the run directory {self.path} is being written by {holder}; wait for it or use another run name") from None
+        self._lock.seek(0)
+        self._lock.truncate()
+        self._lock.write(f"pid {os.getpid()}\n")
+        self._lock.flush()
+        cfg_path = self.path / "config.json"
+        self.resumed = cfg_path.exists()
+        if self.resumed:
+            old = json.loads(cfg_path.read_text())
+            changed = {k: (old.get(k), config.get(k)) for k in set(old) | set(config)
+                       if k not in ignore_on_resume and old.get(k) != config.get(k)}
+            if changed:
+                raise RunError(f"{self.path} was started with another config ({changed} as (old, new)); resume with the "
+                               "same settings, or start a new run (another run name)")
+            atomic_write_json(cfg_path, {**old, **{k: config[k] for k in ignore_on_resume if k in config}})
+        else:
+            atomic_write_json(cfg_path, config)
+            atomic_write_json(self.path / "git.json", {**git_revision(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        self.config = config
+        self.checkpoints = self.path / "checkpoints"
+        self._metrics = None
+
+    # --- metrics
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    def truncate_metrics(self, step: int) -> None:
+        """Keep the metrics of steps <= ``step`` (a resume from the checkpoint at ``step`` logs the rest again)."""
+        if self._metrics is not None:  # the file is replaced: the next log() reopens the new one
+            self._metrics.close()
+            self._metrics = None
+        if self.metrics_path.exists():
+            keep = [line for line in self.metrics_path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+            atomic_write_text(self.metrics_path, "".join(line + "\n" for line in keep))
+
+    def log(self, metrics: dict[str, Any], step: int) -> None:
+        """Append one line ``{"step": step, **metrics}`` (flushed: a kill loses at most the line being written)."""
+        if self._metrics is None:
+            self._metrics = open(self.metrics_path, "a")
+        self._metrics.write(json.dumps({"step": int(step), **{k: _plain(v) for k, v in metrics.items()}}) + "\n")
+        self._metrics.flush()
+
+    def read_metrics(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        rows = []
+        for line in self.metrics_path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # the line a kill cut short
+                continue
+        return rows
+
+    def write_json(self, name: str, obj: Any) -> Path:
+        return atomic_write_json(self.path / name, obj)
+
+    def close(self) -> None:
+        if self._metrics is not None:
+            self._metrics.close()
+            self._metrics = None
+        if not self._lock.closed:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+
+    def __enter__(self) -> "RunDir":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _plain(v):
+    if hasattr(v, "item") and getattr(v, "numel", lambda: 2)() == 1:
+        return v.item()
+    return v
