@@ -33,6 +33,90 @@ def test_unknown_task_fails_before_any_work():
         CollectConfig(tasks=["PickCube", "NotATask"])
 
 
+@pytest.mark.parametrize("override, message", [
+    (dict(resolution=0), "resolution=0: it must be a positive multiple of 16"),
+    (dict(resolution=40), "resolution=40: it must be a positive multiple of 16"),
+    (dict(workers=100), rf"workers=100 but this machine can schedule {len(os.sched_getaffinity(0))} CPUs"),
+    (dict(tasks=["PickCube", "PickSingleYCB"]),
+     r"no demonstration source for PickSingleYCB-v1: .*PickCube-v1.*fvla import-lerobot.*EpisodeWorker.rollout"),
+])
+def test_bad_config_is_refused_before_anything_is_created(tmp_path, override, message):
+    with pytest.raises(ValueError, match=message):
+        CollectConfig(**{"store": str(tmp_path / "store"), **override})
+    assert not (tmp_path / "store").exists()
+
+
+def test_store_path_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="is a file, not a store directory"):
+        CollectConfig(store=str(tmp_path / "file"))
+
+
+class _OutOfOrderPool:
+    """Stands in for WorkerPool: ``width`` jobs in flight, the newest and the oldest finish in turn; seeds in ``fail``
+    produce nothing; ``interrupt_after`` results, then Ctrl-C."""
+
+    width, fail, interrupt_after = 3, {("PickCube-v1", 1), ("PushCube-v1", 2)}, None
+
+    def __init__(self, num_workers, worker_kwargs, ray_address=None):
+        self.restarts = 0
+
+    def run(self, jobs, method, stop=lambda job: False):
+        from fvla_rl.collectors.workers import EpisodeResult
+        from tests.conftest import synthetic_episode
+
+        jobs, flight, n = iter(jobs), [], 0
+        while True:
+            while len(flight) < self.width and (job := next((j for j in jobs if not stop(j)), None)):
+                flight.append(job)
+            if not flight:
+                return
+            task, seed = flight.pop(-1 if n % 2 == 0 else 0)
+            ok = (task, seed) not in self.fail
+            ep = synthetic_episode(3 + seed, resolution=16, seed=seed) if ok else None
+            yield EpisodeResult(task, seed, 0, ep, ok, dict(length=3 + seed, control_freq=20.0), 0.0)
+            n += 1
+            if n == self.interrupt_after:
+                raise KeyboardInterrupt
+
+    def shutdown(self):
+        pass
+
+
+def _content(path):
+    s = EpisodeStore.open(path)
+    return [(e.id, e.task, e.seed, e.start, e.length) for e in s.meta.episodes], s.meta.failed_seeds
+
+
+def test_store_content_depends_only_on_the_config_not_on_finishing_order(tmp_path, monkeypatch):
+    """Out-of-order finishing, and an interrupted run plus its rerun, give the same store as in-order
+    finishing: each task keeps its lowest successful seeds, committed in job order."""
+    import fvla_rl.collectors.pool as pool
+
+    monkeypatch.setattr(pool, "WorkerPool", _OutOfOrderPool)
+    kw = dict(tasks=["PickCube", "PushCube"], episodes_per_task=3, workers=0, resolution=16, progress=False)
+    monkeypatch.setattr(_OutOfOrderPool, "width", 1)
+    collect(CollectConfig(store=str(tmp_path / "in_order"), **kw))
+    reference = _content(tmp_path / "in_order")
+    assert [(t, s) for _, t, s, _, _ in reference[0]] == [
+        ("PickCube-v1", 0), ("PushCube-v1", 0), ("PushCube-v1", 1), ("PickCube-v1", 2), ("PickCube-v1", 3),
+        ("PushCube-v1", 3)]
+    assert reference[1] == {"PickCube-v1": [1], "PushCube-v1": [2]}
+
+    monkeypatch.setattr(_OutOfOrderPool, "width", 3)
+    collect(CollectConfig(store=str(tmp_path / "out_of_order"), **kw))
+    assert _content(tmp_path / "out_of_order") == reference
+
+    monkeypatch.setattr(_OutOfOrderPool, "interrupt_after", 7)
+    with pytest.raises(KeyboardInterrupt):
+        collect(CollectConfig(store=str(tmp_path / "resumed"), **kw))
+    partial = _content(tmp_path / "resumed")[0]
+    assert 0 < len(partial) < 6 and partial == reference[0][: len(partial)]
+    monkeypatch.setattr(_OutOfOrderPool, "interrupt_after", None)
+    collect(CollectConfig(store=str(tmp_path / "resumed"), **kw))
+    assert _content(tmp_path / "resumed") == reference
+
+
 def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_episode):
     from fvla_rl.data.store import StoreMeta
 
@@ -46,6 +130,7 @@ def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_ep
     assert first == [("PushCube-v1", 10), ("PushCube-v1", 11), ("PickCube-v1", 12), ("PushCube-v1", 12)]
 
 
+@pytest.mark.slow
 def test_demos_of_two_tasks_with_two_ray_workers_end_to_end(tmp_path):
     cfg = CollectConfig(tasks=["PickCube", "PushCube"], episodes_per_task=1, workers=2, resolution=32,
                         store=str(tmp_path / "store"), progress=False)
@@ -96,6 +181,7 @@ def _ray_worker_pids(driver_pid):
     return [int(r[0]) for r in rows if len(r) == 3 and "ray::EpisodeWorker" in r[2] and descends(int(r[0]))]
 
 
+@pytest.mark.slow
 def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     """SIGKILL a Ray worker mid-run (it is replaced, its episode redone), then Ctrl-C the driver;
     the store holds whole episodes only, and rerunning continues to the requested count."""

@@ -1,5 +1,6 @@
 """Policy rollouts on the same ManiSkill workers: in-process episodes and TorchRL's RayCollector."""
 
+import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -22,6 +23,7 @@ def constant_policy():
     return TensorDictModule(_Constant(), in_keys=[keys.PROPRIO], out_keys=[keys.ACTION])
 
 
+@pytest.mark.slow
 def test_worker_rolls_out_a_policy_with_broadcast_weights():
     worker = EpisodeWorker(0, resolution=32)
     state = {"module.value": torch.full((7,), 0.25)}
@@ -34,6 +36,7 @@ def test_worker_rolls_out_a_policy_with_broadcast_weights():
     worker.close()
 
 
+@pytest.mark.slow
 def test_ray_collector_streams_batches_from_two_workers():
     from fvla_rl.collectors.rollouts import make_ray_collector
 
@@ -52,11 +55,50 @@ def test_ray_collector_streams_batches_from_two_workers():
         assert b[keys.ACTION].abs().max() <= 1.0
 
 
+@pytest.mark.slow
 def test_pool_larger_than_running_ray_is_an_error_not_a_hang():
-    import pytest
-
     from fvla_rl.collectors.pool import init_ray
 
     init_ray(num_cpus=2)
     with pytest.raises(RuntimeError, match="already running with 2 CPUs but 3 workers"):
         init_ray(num_cpus=3)
+
+
+def _trajectory(length, terminated_at=None):
+    """A TorchRL-rollout-shaped TensorDict ``[L]`` with flags of t+1 under ``next``."""
+    from tensordict import TensorDict
+
+    term = torch.zeros(length, 1, dtype=torch.bool)
+    if terminated_at is not None:
+        term[terminated_at] = True
+    nxt = TensorDict({keys.DONE: term.clone(), keys.TERMINATED: term, keys.TRUNCATED: torch.zeros_like(term),
+                      keys.SUCCESS: term.clone(), keys.REWARD: torch.zeros(length, 1)}, [length])
+    return TensorDict({keys.PIXELS: torch.zeros(length, 2, 3, 8, 8, dtype=torch.uint8),
+                       keys.PROPRIO: torch.zeros(length, 18), keys.ACTION: torch.zeros(length, 7),
+                       keys.NEXT: nxt}, [length])
+
+
+def test_rollout_cut_at_max_steps_is_truncated_and_done_is_terminated_or_truncated():
+    from fvla_rl.collectors.workers import _rollout_to_rows
+
+    cut = _rollout_to_rows(_trajectory(5))[keys.NEXT]
+    assert cut[keys.TRUNCATED].squeeze(-1).tolist() == [False] * 4 + [True]
+    assert cut[keys.DONE].squeeze(-1).tolist() == [False] * 4 + [True]
+    ended = _rollout_to_rows(_trajectory(5, terminated_at=4))[keys.NEXT]
+    assert not ended[keys.TRUNCATED].any() and ended[keys.TERMINATED].squeeze(-1)[-1]
+    for flags in (cut, ended):
+        assert torch.equal(flags[keys.DONE], flags[keys.TERMINATED] | flags[keys.TRUNCATED])
+
+
+def test_worker_close_closes_its_demo_recorders_and_envs():
+    class Owner:
+        closed = 0
+
+        def close(self):
+            self.closed += 1
+
+    worker = EpisodeWorker(0, resolution=32)
+    rec, env = Owner(), Owner()
+    worker._recorders["PickCube-v1"], worker._envs["PushCube-v1"] = rec, env
+    worker.close()
+    assert (rec.closed, env.closed) == (1, 1) and not worker._recorders and not worker._envs
