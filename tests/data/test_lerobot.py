@@ -11,13 +11,9 @@ import pytest
 import torch
 
 from fvla_rl import keys
-from fvla_rl.data.lerobot import LeRobotFormatError, _ffmpeg_exe, import_lerobot, main, task_name
+from fvla_rl.data.lerobot import LeRobotFormatError, ffmpeg_exe, import_lerobot, main, task_name
 from fvla_rl.data.store import EpisodeStore
-
-try:
-    from lerobot_fixtures import BASE, TASKS, WRIST, colour, make_frames, write_mp4, write_v21, write_v30
-except ImportError:  # tests/ laid out as a package
-    from .lerobot_fixtures import BASE, TASKS, WRIST, colour, make_frames, write_mp4, write_v21, write_v30
+from tests.data.lerobot_fixtures import BASE, TASKS, WRIST, colour, make_frames, write_mp4, write_v21, write_v30
 
 R = 32
 MAE_MAX = 8.0  # mp4v at this size codes solid colours within ~3 grey levels; neighbour frames differ by ~20
@@ -225,21 +221,19 @@ def test_cli(v30, tmp_path, capsys):
 
 
 def _av1_encoder() -> str | None:
-    exe = _ffmpeg_exe()
+    exe = ffmpeg_exe()
     if exe is None:
         return None
     encoders = subprocess.run([exe, "-hide_banner", "-encoders"], capture_output=True, text=True).stdout
     return next((e for e in ("libsvtav1", "libaom-av1") if e in encoders), None)
 
 
-@pytest.mark.skipif(_av1_encoder() is None, reason="needs an ffmpeg with an AV1 encoder (e.g. pip imageio-ffmpeg)")
-def test_av1_videos_decode_through_ffmpeg(tmp_path):
-    """OpenCV 4.11's bundled FFmpeg opens AV1 mp4s but decodes no frame; the importer falls back to ffmpeg."""
-    written = write_v30(tmp_path / "ds", lengths=(6, 8, 7))
+def _reencode_av1(written):
+    """Re-encode every video of a written dataset to AV1 and say so in info.json (as LeRobot writes them)."""
     enc = _av1_encoder()
     for mp4 in sorted((written.root / "videos").rglob("*.mp4")):
         tmp = mp4.with_name("av1.mp4")
-        subprocess.run([_ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y", "-i", str(mp4), "-c:v", enc,
+        subprocess.run([ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y", "-i", str(mp4), "-c:v", enc,
                         "-crf", "20", "-pix_fmt", "yuv420p", str(tmp)], check=True, capture_output=True)
         tmp.replace(mp4)
     info_path = written.root / "meta/info.json"
@@ -247,8 +241,44 @@ def test_av1_videos_decode_through_ffmpeg(tmp_path):
     for k in (BASE, WRIST):
         info["features"][k]["info"]["video.codec"] = "av1"
     info_path.write_text(json.dumps(info))
+    return written
+
+
+needs_av1 = pytest.mark.skipif(_av1_encoder() is None, reason="needs an ffmpeg with an AV1 encoder (pip imageio-ffmpeg)")
+
+
+@needs_av1
+def test_av1_videos_decode_through_ffmpeg(tmp_path):
+    """OpenCV 4.11's bundled FFmpeg opens AV1 mp4s but decodes no frame; the importer falls back to ffmpeg."""
+    written = _reencode_av1(write_v30(tmp_path / "ds", lengths=(6, 8, 7)))
     store = _import(written.root, tmp_path / "store")
     _check_store(store, written)
+
+
+@needs_av1
+def test_corrupted_av1_video_is_fatal_and_names_file_and_frames(tmp_path):
+    """Zeroed bytes inside an AV1 stream: libdav1d reports errors but ffmpeg exits 0. The episode must not
+    be imported; the error names the file and where decoding stopped; the episodes before stay committed."""
+    written = _reencode_av1(write_v30(tmp_path / "ds", lengths=(20, 25, 20)))
+    victim = written.root / "videos" / WRIST / "chunk-000" / "file-001.mp4"  # episodes 1 and 2 of the wrist camera
+    data = bytearray(victim.read_bytes())
+    mdat, moov = data.find(b"mdat"), data.find(b"moov")
+    mid = (mdat + moov) // 2
+    data[mid : mid + 300] = bytes(300)
+    victim.write_bytes(bytes(data))
+    with pytest.raises(LeRobotFormatError, match=rf"{victim} is damaged .*ffmpeg stopped at frame \d+ while "
+                                                 r"decoding frames 0\.\.24"):
+        _import(written.root, tmp_path / "store")
+    store = EpisodeStore.open(tmp_path / "store")
+    assert [e.seed for e in store.meta.episodes] == [0]
+
+
+def test_full_store_hint_names_the_imports_own_option(v21, tmp_path, capsys):
+    assert main([str(v21.root), str(tmp_path / "store"), "--resolution", str(R), "--max-frames", "10",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "is full" in err and "fixed when a store is created" in err and "--max-frames N" in err
+    assert "store_max_frames" not in err
 
 
 def test_next_success_and_reward_columns_are_used(v21, tmp_path):
