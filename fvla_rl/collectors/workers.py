@@ -115,4 +115,6 @@ def ray_worker_class(num_cpus: float = 1.0):
     """The Ray actor class of :class:`EpisodeWorker` (Ray imported only when needed)."""
     import ray
 
+    # WorkerPool replaces dead actors itself, so the driver sees (logs, counts) every restart;
+    # Ray's max_restarts/max_task_retries would hide them (docs/stack.md).
     return ray.remote(num_cpus=num_cpus, max_restarts=0)(EpisodeWorker)
