@@ -328,7 +328,7 @@ def test_kill_9_of_a_writer_at_random_moments_always_leaves_an_openable_store(tm
     import time
 
     path, rng = tmp_path / "s", random.Random(0)
-    for _ in range(12):
+    for _ in range(20):  # the reproduction: 20 rounds, 2 stores would not open
         proc = subprocess.Popen([sys.executable, "-c", _WRITE_FOREVER, str(path)], stderr=subprocess.PIPE)
         t0 = time.time()
         while not (path / "meta.json").exists() and time.time() - t0 < 60:
