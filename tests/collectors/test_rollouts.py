@@ -2,25 +2,10 @@
 
 import pytest
 import torch
-from tensordict.nn import TensorDictModule
-from torch import nn
 
 from fvla_rl import keys
-from fvla_rl.collectors.policies import random_policy
+from fvla_rl.collectors.policies import constant_policy
 from fvla_rl.collectors.workers import EpisodeWorker
-
-
-class _Constant(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.value = nn.Parameter(torch.zeros(7))
-
-    def forward(self, proprio):
-        return self.value.expand(*proprio.shape[:-1], 7)
-
-
-def constant_policy():
-    return TensorDictModule(_Constant(), in_keys=[keys.PROPRIO], out_keys=[keys.ACTION])
 
 
 @pytest.mark.slow
@@ -37,14 +22,16 @@ def test_worker_rolls_out_a_policy_with_broadcast_weights():
 
 
 @pytest.mark.slow
-def test_ray_collector_streams_batches_from_two_workers():
+def test_ray_collector_streams_batches_from_two_workers_with_pushed_weights():
     from fvla_rl.collectors.rollouts import make_ray_collector
 
-    policy = random_policy()
+    policy = constant_policy()  # the workers get a copy with value 0
     collector = make_ray_collector("PickCube", policy, frames_per_batch=16, total_frames=32, num_workers=2,
                                    resolution=32)
     try:
-        collector.update_policy_weights_(policy)
+        with torch.no_grad():
+            policy.module.value.fill_(0.3)
+        collector.update_policy_weights_(policy)  # what RL does after every update
         batches = [b for b in collector]  # not list(): RayCollector.__len__ is broken in torchrl 0.15
     finally:
         collector.shutdown()
@@ -52,7 +39,7 @@ def test_ray_collector_streams_batches_from_two_workers():
     for b in batches:
         assert b.numel() == 16
         assert b[keys.PIXELS].shape[-4:] == (2, 3, 32, 32)
-        assert b[keys.ACTION].abs().max() <= 1.0
+        assert torch.allclose(b[keys.ACTION], torch.full_like(b[keys.ACTION], 0.3))  # the pushed weights acted
 
 
 @pytest.mark.slow
