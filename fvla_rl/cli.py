@@ -3,6 +3,7 @@
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
     fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
     fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
+    fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
     fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
@@ -79,6 +80,7 @@ COMMANDS = {
     "collect": _main_of("fvla_rl.stages.collect"),
     "tokenizer": _main_of("fvla_rl.stages.tokenizer"),
     "pretrain": _main_of("fvla_rl.stages.pretrain"),
+    "align": _main_of("fvla_rl.stages.align"),
     "store-summary": _store_summary,
     "export-video": _export_video,
     "import-lerobot": _main_of("fvla_rl.data.lerobot"),

@@ -276,13 +276,15 @@ class CachedClipSampler:
 
 
 def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
-                     tokens: str = "cache", generator: torch.Generator | None = None):
+                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False):
     """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
     ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
-    it, when there is none); ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop."""
-    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=tokens == "pixels",
+    it, when there is none); ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop;
+    ``tokens="none"`` neither (e.g. the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the
+    frames (the student's current views)."""
+    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
                           generator=generator, episodes=episodes)
-    if tokens == "pixels":
+    if tokens in ("pixels", "none"):
         return sampler
     root = Path(store.path) / "latents"
     cache = LatentCache(root, cache_fingerprint(tokenizer, sampler.offsets))

@@ -26,3 +26,18 @@ class _Uniform(nn.Module):
 def random_policy(action_dim: int = 7, low: float = -1.0, high: float = 1.0) -> TensorDictModule:
     """Uniform actions in ``[low, high]`` (pd_ee_delta_pose actions are normalised to [-1, 1])."""
     return TensorDictModule(_Uniform(action_dim, low, high), in_keys=[keys.PROPRIO], out_keys=[keys.ACTION])
+
+
+class _Constant(nn.Module):
+    def __init__(self, action_dim: int, value: float):
+        super().__init__()
+        self.value = nn.Parameter(torch.full((action_dim,), float(value)))
+
+    def forward(self, proprio: torch.Tensor) -> torch.Tensor:
+        return self.value.expand(*proprio.shape[:-1], self.value.shape[0])
+
+
+def constant_policy(action_dim: int = 7, value: float = 0.0) -> TensorDictModule:
+    """The same action every step, from a learnable parameter (``module.value``): a policy whose weights
+    are visible in its actions, for checking that weight updates reach the workers."""
+    return TensorDictModule(_Constant(action_dim, value), in_keys=[keys.PROPRIO], out_keys=[keys.ACTION])

@@ -24,20 +24,19 @@ def init_ray(num_cpus: int | None = None, address: str | None = None) -> None:
     """
     import ray
 
-    if ray.is_initialized():
-        have = ray.cluster_resources().get("CPU", 0)
-        if num_cpus and have < num_cpus:
-            raise RuntimeError(
-                f"Ray is already running with {have:g} CPUs but {num_cpus} workers need one each: "
-                "call fvla_rl.collectors.pool.init_ray(num_cpus=N) with the largest worker count first, "
-                "or ray.shutdown() before starting more workers."
-            )
-        return
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(num_cpus=num_cpus, log_to_driver=False, include_dashboard=False,
-                 configure_logging=True, logging_level=logging.WARNING)
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, log_to_driver=False, include_dashboard=False,
+                     configure_logging=True, logging_level=logging.WARNING)
+    have = ray.cluster_resources().get("CPU", 0)
+    if num_cpus and have < num_cpus:
+        raise RuntimeError(
+            f"Ray is already running with {have:g} CPUs but {num_cpus} workers need one each: "
+            "call fvla_rl.collectors.pool.init_ray(num_cpus=N) with the largest worker count first, "
+            "ray.shutdown() before starting more workers, or join a cluster with enough CPUs."
+        )
 
 
 class WorkerPool:

@@ -91,8 +91,9 @@ class EpisodeWorker:
         return EpisodeResult(task, seed, self.worker_id, episode, True, info, time.perf_counter() - t0)
 
     def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
+        """Close every env this worker owns: rollout envs and the demo recorders' SAPIEN envs."""
+        for owner in (*self._envs.values(), *self._recorders.values()):
+            owner.close()
         self._envs.clear()
         self._recorders.clear()
 
@@ -102,7 +103,9 @@ def _rollout_to_rows(traj):
     rows = traj.select(keys.PIXELS, keys.PROPRIO, keys.ACTION).clone()
     nxt = traj[keys.NEXT]
     flags = nxt.select(keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS, keys.REWARD).clone()
-    flags[keys.DONE][-1] = True  # an episode cut at max_steps still ends here in the store
+    # An episode cut at max_steps ends here in the store, as a truncation: done = terminated | truncated.
+    flags[keys.TRUNCATED][-1] |= ~flags[keys.TERMINATED][-1]
+    flags[keys.DONE][-1] = True
     rows.set(keys.NEXT, flags)
     rows.set(keys.STEP, torch.arange(rows.batch_size[0]))
     return rows
@@ -112,4 +115,6 @@ def ray_worker_class(num_cpus: float = 1.0):
     """The Ray actor class of :class:`EpisodeWorker` (Ray imported only when needed)."""
     import ray
 
+    # WorkerPool replaces dead actors itself, so the driver sees (logs, counts) every restart;
+    # Ray's max_restarts/max_task_retries would hide them (docs/stack.md).
     return ray.remote(num_cpus=num_cpus, max_restarts=0)(EpisodeWorker)

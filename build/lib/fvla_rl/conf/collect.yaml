@@ -6,13 +6,13 @@ defaults:
 
 tasks: [PickCube, PushCube]
 episodes_per_task: 2
-workers: 2
+workers: 2                # Ray actors, one CPU each (at most the CPUs this machine can schedule); 0 = in-process
 store: data/store
-resolution: 64
+resolution: 64            # a positive multiple of 16 (the tokenizer VAE's factor)
 control_mode: pd_ee_delta_pose
 lite_wrist_camera: null   # null: on under software rendering (no CUDA)
 seed: 0
-store_max_frames: 200000
+store_max_frames: 200000  # capacity, fixed when the store is created
 ray_address: null
 progress: true
 

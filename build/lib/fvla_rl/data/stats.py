@@ -34,7 +34,7 @@ def store_statistics(store, mode: str = "quantile", quantiles: tuple[float, floa
     out = {"mode": mode, "action": action, "dataset_id": str(store.path.name),
            "control_frequency_hz": store.meta.control_freq, "camera_keys": tuple(keys.VIEWS),
            "action_space": ACTION_SPACE.get(store.meta.control_mode, "unknown")}
-    if keys.PROPRIO in store.storage._storage.keys():
+    if keys.PROPRIO in store.meta.row_schema:
         proprio = store.column(keys.PROPRIO).double()
         out["proprio"] = {"mean": proprio.mean(0).float().tolist(), "std": proprio.std(0).float().tolist()}
     return out

@@ -1,27 +1,39 @@
-"""The episode store: a TorchRL ``LazyMemmapStorage`` on disk plus a JSON metadata file.
+"""The episode store: memory-mapped frame columns on disk plus a JSON metadata file.
 
 Layout of a store directory::
 
     <store>/meta.json      metadata and the commit point (see below)
-    <store>/frames/        the LazyMemmapStorage (one memmap file per key, sparse on disk)
+    <store>/frames/        one memmap file per column, ``<key>.memmap`` ``[max_frames, *shape]`` (sparse)
+    <store>/writer.lock    the writer's ``flock`` (holds its pid); readers never touch it
     <store>/latents/       latent caches of tokenizers (fvla_rl.models), keyed by fingerprint
 
 Rows are frames in the per-step layout of :mod:`fvla_rl.keys`; an episode is a contiguous run of
-rows with one ``episode`` id. The writer is a single process (the collect driver): it writes an
-episode's rows after the last committed frame, then rewrites ``meta.json`` atomically (write to a
-temporary file, then rename). ``meta.json`` is the commit point: rows past its ``num_frames`` are
-leftovers of an interrupted write, invisible to readers and overwritten by the next append. So a
-Ctrl-C or a killed process at any moment leaves whole episodes only.
+rows with one ``episode`` id. One writer at a time (an exclusive lock; a second writer is refused
+with the holder's pid): it reserves the disk blocks of an episode's rows, writes them after the
+last committed frame, flushes them, then rewrites ``meta.json`` atomically (temporary file, fsync,
+rename). ``meta.json`` is the commit point and the only metadata file: the frame layout (columns,
+shapes, dtypes, capacity) is derived from its ``row_schema`` and ``max_frames``. Rows past its
+``num_frames`` are leftovers of an interrupted write, invisible to readers and overwritten by the
+next append. So a crash at any moment leaves whole episodes only, and a store that always opens.
 
-Readers (training, inspection) open the store read-only in any process; the storage is exposed as
-``store.storage`` and ``store.buffer`` (a ``TensorDictReplayBuffer``) for TorchRL samplers.
+Opening checks every frame file against the committed rows (missing or truncated files are an
+error naming them) and the ``episode``/``step`` columns against the episode table. Readers open the
+store read-only in any process, without a lock, and create, grow or write no file; they get
+:meth:`EpisodeStore.column` (one column as a tensor), :meth:`EpisodeStore.episode`, and
+``store.storage`` / ``store.buffer`` (a TorchRL ``TensorStorage`` / ``TensorDictReplayBuffer``).
+Failure modes and what is guaranteed after each: docs/data-engine.md.
 """
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
+import errno
 import json
+import math
+import mmap
 import os
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -33,6 +45,8 @@ from fvla_rl import keys
 FORMAT_VERSION = 1
 META = "meta.json"
 FRAMES = "frames"
+LOCK = "writer.lock"
+MB = 1e6
 
 
 class StoreError(RuntimeError):
@@ -111,6 +125,13 @@ class StoreMeta:
     provenance: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 
+    def validate(self) -> None:
+        """Settings a store cannot be created with (checked before anything is written)."""
+        if not isinstance(self.resolution, int) or self.resolution <= 0:
+            raise StoreError(f"resolution must be a positive number of pixels, got {self.resolution!r}.")
+        if not isinstance(self.max_frames, int) or self.max_frames <= 0:
+            raise StoreError(f"max_frames (the store's capacity) must be a positive integer, got {self.max_frames!r}.")
+
     def to_json(self) -> dict:
         d = asdict(self)
         d["action_stats_summary"] = self.action_stats.summary() if self.action_stats.count else None
@@ -145,40 +166,127 @@ def _row_schema(row) -> dict[str, list]:
     }
 
 
-class EpisodeStore:
-    """An appendable, persistent store of whole episodes. Use :meth:`create` or :meth:`open`."""
+def _column_key(name: str) -> str | tuple[str, ...]:
+    parts = tuple(name.split("/"))
+    return parts[0] if len(parts) == 1 else parts
 
-    def __init__(self, path: Path, meta: StoreMeta, storage, writable: bool):
-        self.path, self.meta, self.storage, self.writable = path, meta, storage, writable
+
+def _key_name(key) -> str:
+    return "/".join(key) if isinstance(key, tuple) else key
+
+
+@dataclass(frozen=True)
+class _Column:
+    """One key of the row schema and its memmap file ``frames/<key>.memmap`` (``[max_frames, *shape]``)."""
+
+    key: str | tuple[str, ...]
+    file: Path
+    shape: tuple[int, ...]
+    dtype: torch.dtype
+
+    @property
+    def row_bytes(self) -> int:
+        return math.prod(self.shape) * torch.empty((), dtype=self.dtype).element_size()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _disk_full(path: Path, needed: int, committed: int) -> StoreError:
+    free = shutil.disk_usage(path).free
+    return StoreError(
+        f"disk full: {needed / MB:.1f} MB needed at {path}, {free / MB:.1f} MB free. The {committed} committed "
+        "episodes are intact; free some space (or write into a store on a larger disk) and rerun."
+    )
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``path`` as a whole or not at all: temporary file in the same directory, fsync, rename."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+class StoreFullError(StoreError):
+    """An append that does not fit the store's capacity (fixed when the store is created)."""
+
+
+class EpisodeStore:
+    """An appendable, persistent store of whole episodes. Use :meth:`create` or :meth:`open`.
+
+    A writable store holds the store's writer lock until :meth:`close` (or the process ends).
+    """
+
+    def __init__(self, path: Path, meta: StoreMeta, lock=None):
+        self.path, self.meta = path, meta
+        self._lock = lock  # open lock file while this object is the store's writer
+        self._frames = None  # TensorDict of plain tensors over the memmap files ([max_frames] for the writer)
+        self._mmaps: dict[str, mmap.mmap] = {}
+        self._storage = None
         self._buffer = None
+
+    @property
+    def writable(self) -> bool:
+        return self._lock is not None
 
     # ------------------------------------------------------------------ opening
     @classmethod
     def create(cls, path: str | os.PathLike, meta: StoreMeta, *, exist_ok: bool = False) -> EpisodeStore:
-        """Create a new store, or open an existing one when ``exist_ok`` and it is compatible."""
+        """Create a new store, or open an existing one when ``exist_ok`` and it is compatible.
+
+        An existing store that holds nothing yet (no episode, no failed seed) takes the requested
+        settings, so a command corrected after a failed first run is not refused.
+        """
         path = Path(path)
+        meta.validate()
+        _refuse_file(path)
         if (path / META).exists():
             if not exist_ok:
                 raise StoreError(f"a store already exists at {path}; open it, or choose another path.")
             store = cls.open(path, writable=True)
-            store._check_compatible(meta)
+            try:
+                store._check_compatible(meta)
+            except BaseException:
+                store.close()
+                raise
             return store
-        if path.exists() and any(path.iterdir()):
+        if path.exists() and any(p.name != LOCK for p in path.iterdir()):
             raise StoreError(
                 f"{path} exists, is not empty and has no {META}: refusing to write a store into it. "
                 "Choose an empty or new directory."
             )
-        path.mkdir(parents=True, exist_ok=True)
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"cannot create the store directory {path} ({exc.strerror}).") from exc
+        lock = _acquire_writer_lock(path)
+        if (path / META).exists():  # another process created it meanwhile
+            lock.close()
+            return cls.create(path, meta, exist_ok=exist_ok)
         meta.provenance.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
         meta.provenance.setdefault("versions", package_versions())
-        store = cls(path, meta, cls._make_storage(path, meta.max_frames), writable=True)
+        store = cls(path, meta, lock)
         store._commit()
         return store
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, writable: bool = False) -> EpisodeStore:
-        """Open an existing store; raises :class:`StoreError` saying what is wrong and what to do."""
+        """Open an existing store; raises :class:`StoreError` saying what is wrong and what to do.
+
+        Checks that every frame file holds the committed rows and that the ``episode``/``step``
+        columns agree with ``meta.json``. A read-only open creates, grows or writes no file.
+        """
         path = Path(path)
+        _refuse_file(path)
         meta_file = path / META
         if not meta_file.exists():
             hint = (
@@ -188,45 +296,37 @@ class EpisodeStore:
                 f"no episode store at {path} ({hint}). Create one with `fvla collect store={path}` "
                 "or import a dataset with `fvla import-lerobot`."
             )
+        lock = _acquire_writer_lock(path) if writable else None
         try:
-            meta = StoreMeta.from_json(json.loads(meta_file.read_text()))
-        except (json.JSONDecodeError, TypeError, KeyError) as exc:
-            raise StoreError(
-                f"{meta_file} is corrupted ({type(exc).__name__}: {exc}). The frames may be intact; "
-                "restore meta.json from a backup, or re-collect into a new store."
-            ) from exc
-        if meta.format_version != FORMAT_VERSION:
-            raise StoreError(f"{path} has store format {meta.format_version}, this fvla_rl reads {FORMAT_VERSION}.")
-        total = sum(e.length for e in meta.episodes)
-        if total != meta.num_frames:
-            raise StoreError(
-                f"{meta_file} is inconsistent: episodes hold {total} frames but num_frames is {meta.num_frames}. "
-                "Restore meta.json or re-collect."
-            )
-        storage = cls._make_storage(path, meta.max_frames)
-        if meta.num_frames:
-            frames = path / FRAMES
-            try:
-                storage.loads(frames)
-            except Exception as exc:  # noqa: BLE001
-                raise StoreError(
-                    f"the frames of {path} cannot be loaded ({type(exc).__name__}: {exc}); "
-                    "the store is corrupted: re-collect into a new store."
-                ) from exc
-            have = min(int(v.shape[0]) for v in storage._storage.values(True, True))
-            if have < meta.num_frames:
-                raise StoreError(f"{frames} holds {have} rows but meta.json commits {meta.num_frames}: corrupted store.")
-            # meta.json is the commit point: rows written after it are an interrupted append.
-            storage._len = meta.num_frames
-        return cls(path, meta, storage, writable=writable)
+            store = cls(path, _read_meta(meta_file), lock)
+            store._attach_frames()
+            store._check_rows()
+        except BaseException:
+            if lock is not None:
+                lock.close()
+            raise
+        return store
 
-    @staticmethod
-    def _make_storage(path: Path, max_frames: int):
-        from torchrl.data import LazyMemmapStorage
+    def close(self) -> None:
+        """Release the writer lock (the store stays readable)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
-        return LazyMemmapStorage(max_frames, scratch_dir=path / FRAMES, existsok=True)
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _check_compatible(self, meta: StoreMeta) -> None:
+        if not self.meta.episodes and not self.meta.failed_seeds and not self.meta.num_frames:
+            for name in ("resolution", "control_mode", "max_frames", "views"):
+                setattr(self.meta, name, getattr(meta, name))
+            self.meta.row_schema = {}
+            self._frames = None
+            self._commit()
+            return
         for name in ("resolution", "control_mode"):
             mine, theirs = getattr(self.meta, name), getattr(meta, name)
             if mine != theirs:
@@ -234,6 +334,99 @@ class EpisodeStore:
                     f"the store at {self.path} has {name}={mine!r} but {theirs!r} was requested: "
                     "use a new store path for a different setting."
                 )
+
+    # ------------------------------------------------------------------ frame files
+    def _columns(self) -> list[_Column]:
+        cols = []
+        for name, (shape, dtype) in self.meta.row_schema.items():
+            tdtype = getattr(torch, dtype, None)
+            if not isinstance(tdtype, torch.dtype):
+                raise StoreError(f"{self.path / META} gives column {name!r} an unknown dtype {dtype!r}.")
+            cols.append(_Column(_column_key(name), self.path / FRAMES / f"{name}.memmap", tuple(shape), tdtype))
+        return cols
+
+    def _attach_frames(self) -> None:
+        """Map every column's file; the writer maps the whole capacity, a reader the committed rows only.
+
+        The frame layout comes from ``meta.json`` (``row_schema``, ``max_frames``) alone, so no other
+        metadata file has to survive a crash.
+        """
+        n, cap = self.meta.num_frames, self.meta.max_frames
+        cols = self._columns()
+        if n and not cols:
+            raise StoreError(f"{self.path / META} commits {n} frames but has no row_schema: corrupted meta.json.")
+        problems = []
+        if n and not (self.path / FRAMES).is_dir():
+            problems.append(f"the directory {FRAMES}/ is missing")
+        for c in cols if not problems else ():
+            name = c.file.relative_to(self.path)
+            if not c.file.exists():
+                if n:
+                    problems.append(f"{name} is missing")
+                continue
+            rows = c.file.stat().st_size // c.row_bytes
+            if rows < n:
+                problems.append(f"{name} holds {rows} whole rows but meta.json commits {n} (truncated)")
+        if problems:
+            raise StoreError(
+                f"the frames of {self.path} are damaged: " + "; ".join(problems) + ". Every committed frame is "
+                "needed: restore these files from a backup, or re-collect into a new store (the other frame "
+                "files and meta.json are untouched)."
+            )
+        if not cols or (not n and not self.writable):
+            self._frames = None
+        else:
+            self._frames = self._map(cols, cap if self.writable else n)
+        self._storage = self._buffer = None
+
+    def _map(self, cols: list[_Column], rows: int):
+        from tensordict import TensorDict
+
+        self._mmaps = {}
+        data = {}
+        for c in cols:
+            if self.writable:
+                want = rows * c.row_bytes
+                if not c.file.exists():
+                    c.file.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = c.file.with_name(c.file.name + ".tmp")
+                    with open(tmp, "wb") as f:  # sparse: blocks are reserved per episode by _reserve
+                        f.truncate(want)
+                        os.fsync(f.fileno())
+                    os.replace(tmp, c.file)
+                    _fsync_dir(c.file.parent)
+                elif c.file.stat().st_size < want:  # committed rows are intact (checked): extend the tail
+                    os.truncate(c.file, want)
+            if rows == 0:
+                data[c.key] = torch.empty((0, *c.shape), dtype=c.dtype)
+                continue
+            with open(c.file, "r+b" if self.writable else "rb") as f:
+                # ACCESS_COPY: a reader's mapping is private, so nothing it does reaches the file
+                mm = mmap.mmap(f.fileno(), rows * c.row_bytes,
+                               access=mmap.ACCESS_WRITE if self.writable else mmap.ACCESS_COPY)
+            self._mmaps[_key_name(c.key)] = mm
+            data[c.key] = torch.frombuffer(mm, dtype=c.dtype).view(rows, *c.shape)
+        return TensorDict(data, batch_size=[rows])
+
+    def _check_rows(self) -> None:
+        """The ``episode``/``step`` columns must spell out meta.json's episode table."""
+        n = self.meta.num_frames
+        if not n:
+            return
+        starts, lengths = self.episode_bounds()
+        ids = torch.tensor([e.id for e in self.meta.episodes], dtype=torch.int64)
+        want_ep = torch.repeat_interleave(ids, lengths)
+        want_step = torch.arange(n) - torch.repeat_interleave(starts, lengths)
+        have_ep, have_step = self.column(keys.EPISODE), self.column(keys.STEP)
+        bad = (have_ep != want_ep) | (have_step != want_step)
+        if bad.any():
+            r = int(bad.nonzero()[0])
+            raise StoreError(
+                f"meta.json of {self.path} disagrees with its frames: row {r} should be step {int(want_step[r])} of "
+                f"episode {int(want_ep[r])}, the frames hold step {int(have_step[r])} of episode {int(have_ep[r])} "
+                f"({int(bad.sum())} of {n} committed rows disagree). meta.json was edited or comes from another "
+                "store; the frames are untouched: restore the store's own meta.json from a backup."
+            )
 
     # ------------------------------------------------------------------ writing
     def task_id(self, task: str, instruction: str | None = None) -> int:
@@ -254,41 +447,83 @@ class EpisodeStore:
         worker: int | None = None,
         source: str = "unknown",
     ) -> EpisodeRecord:
-        """Write one whole episode (a TensorDict ``[L]`` in the per-step layout) and commit it."""
+        """Write one whole episode (a TensorDict ``[L]`` in the per-step layout) and commit it.
+
+        On any error the store and this object are as before the call.
+        """
         self._require_writable()
         length = int(episode.batch_size[0]) if episode.batch_dims else 0
         if episode.batch_dims != 1 or length == 0:
             raise StoreError(f"an episode must be a TensorDict of batch size [L>0], got {episode.batch_size}.")
         start = self.meta.num_frames
         if start + length > self.meta.max_frames:
-            raise StoreError(
-                f"the store at {self.path} is full: {start} + {length} frames exceed max_frames="
-                f"{self.meta.max_frames}. Collect into a new store with a larger `store_max_frames`."
+            raise StoreFullError(
+                f"the store at {self.path} is full: {start} + {length} frames exceed its capacity of "
+                f"{self.meta.max_frames} frames, which is fixed when a store is created. Write into a new store "
+                "created with a larger capacity."
             )
-        ep_id = self.meta.episodes[-1].id + 1 if self.meta.episodes else 0
-        tid = self.task_id(task, instruction)
         rows = episode.clone(False).exclude(keys.INSTRUCTION, (keys.NEXT, keys.INSTRUCTION))
-        rows.set(keys.EPISODE, torch.full((length,), ep_id, dtype=torch.int64))
-        rows.set(keys.TASK_ID, torch.full((length,), tid, dtype=torch.int64))
         if keys.STEP not in rows.keys():
             rows.set(keys.STEP, torch.arange(length, dtype=torch.int64))
-        schema = _row_schema(rows[0])
-        if not self.meta.row_schema:
-            self.meta.row_schema = schema
-        elif schema != self.meta.row_schema:
-            diff = {k: (self.meta.row_schema.get(k), schema.get(k)) for k in set(schema) | set(self.meta.row_schema)
-                    if self.meta.row_schema.get(k) != schema.get(k)}
-            raise StoreError(f"episode layout differs from the store's (key: (store, episode)): {diff}")
-        self.storage.set(torch.arange(start, start + length), rows)
-        success = bool(rows[keys.NEXT, keys.SUCCESS].any()) if (keys.NEXT, keys.SUCCESS) in rows.keys(True) else False
-        rec = EpisodeRecord(ep_id, task, start, length, seed, worker, source, success)
-        self.meta.episodes.append(rec)
-        self.meta.num_frames = start + length
-        self.meta.action_stats.update(rows[keys.ACTION])
-        if keys.PROPRIO in rows.keys():
-            self.meta.proprio_stats.update(rows[keys.PROPRIO])
-        self._commit()
+        elif not torch.equal(rows[keys.STEP].reshape(-1).long(), torch.arange(length)):
+            raise StoreError(f"an episode's `{keys.STEP}` must count 0..{length - 1} (a whole episode).")
+        before = copy.deepcopy(self.meta)
+        try:
+            ep_id = self.meta.episodes[-1].id + 1 if self.meta.episodes else 0
+            tid = self.task_id(task, instruction)
+            rows.set(keys.EPISODE, torch.full((length,), ep_id, dtype=torch.int64))
+            rows.set(keys.TASK_ID, torch.full((length,), tid, dtype=torch.int64))
+            schema = _row_schema(rows[0])
+            if not self.meta.row_schema or self._frames is None:
+                self.meta.row_schema = schema
+                self._attach_frames()  # creates the frame files of a store's first episode
+            elif schema != self.meta.row_schema:
+                diff = {k: (self.meta.row_schema.get(k), schema.get(k)) for k in set(schema) | set(self.meta.row_schema)
+                        if self.meta.row_schema.get(k) != schema.get(k)}
+                raise StoreError(f"episode layout differs from the store's (key: (store, episode)): {diff}")
+            self._reserve(start, length)
+            self._frames[start : start + length] = rows
+            self._flush(start, length)
+            success = bool(rows[keys.NEXT, keys.SUCCESS].any()) if (keys.NEXT, keys.SUCCESS) in rows.keys(True) else False
+            rec = EpisodeRecord(ep_id, task, start, length, seed, worker, source, success)
+            self.meta.episodes.append(rec)
+            self.meta.num_frames = start + length
+            self.meta.action_stats.update(rows[keys.ACTION])
+            if keys.PROPRIO in rows.keys():
+                self.meta.proprio_stats.update(rows[keys.PROPRIO])
+            self._commit()
+        except BaseException:
+            self.meta = before
+            self._storage = self._buffer = None
+            raise
         return rec
+
+    def _reserve(self, start: int, length: int) -> None:
+        """Allocate the disk blocks of rows ``start..start+length`` before writing them through the memmap.
+
+        A memmap page written on a full filesystem kills the process with SIGBUS; with the blocks
+        allocated first, a full disk is an error here and the committed episodes stay intact.
+        """
+        cols = self._columns()
+        frames = self.path / FRAMES
+        needed = length * sum(c.row_bytes for c in cols) + 2 * len(json.dumps(self.meta.to_json()))
+        if shutil.disk_usage(frames).free < needed:
+            raise _disk_full(frames, needed, len(self.meta.episodes))
+        for c in cols:
+            with open(c.file, "r+b") as f:
+                try:
+                    os.posix_fallocate(f.fileno(), start * c.row_bytes, length * c.row_bytes)
+                except OSError as exc:
+                    if exc.errno == errno.ENOSPC:
+                        raise _disk_full(frames, needed, len(self.meta.episodes)) from exc
+                    if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # no fallocate: free-space check only
+                        raise
+
+    def _flush(self, start: int, length: int) -> None:
+        for c in self._columns():
+            mm = self._mmaps[_key_name(c.key)]
+            lo = start * c.row_bytes // mmap.PAGESIZE * mmap.PAGESIZE
+            mm.flush(lo, (start + length) * c.row_bytes - lo)
 
     def mark_failed(self, task: str, seed: int) -> None:
         """Remember a seed that produced no episode (planner/conversion failure) so reruns skip it."""
@@ -302,12 +537,14 @@ class EpisodeStore:
         self._commit()
 
     def _commit(self) -> None:
-        if self.meta.num_frames:
-            self.storage.dumps(self.path / FRAMES)  # refresh the memmap metadata in place (no copy)
-        tmp = self.path / (META + ".tmp")
-        tmp.write_text(json.dumps(self.meta.to_json(), indent=1))
-        os.replace(tmp, self.path / META)
-        self._buffer = None
+        """``meta.json`` is the commit point and the only metadata file a commit writes."""
+        try:
+            atomic_write(self.path / META, json.dumps(self.meta.to_json(), indent=1).encode())
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                raise _disk_full(self.path, len(json.dumps(self.meta.to_json())), len(self.meta.episodes)) from exc
+            raise StoreError(f"cannot commit {self.path / META} ({exc.strerror}).") from exc
+        self._storage = self._buffer = None
 
     def _require_writable(self) -> None:
         if not self.writable:
@@ -321,10 +558,29 @@ class EpisodeStore:
     def num_frames(self) -> int:
         return self.meta.num_frames
 
+    def _rows(self):
+        """The committed rows as one TensorDict ``[num_frames]`` of plain-tensor views."""
+        if self._frames is None:
+            raise StoreError(f"the store at {self.path} holds no frames yet.")
+        return self._frames[: self.meta.num_frames]
+
+    def column(self, key: str) -> torch.Tensor:
+        """The committed rows ``[num_frames, ...]`` of one column: a plain-tensor view of the memmap (do not write)."""
+        name = _key_name(key)
+        if name not in self.meta.row_schema:
+            raise StoreError(
+                f"the store at {self.path} has no column {name!r}"
+                + (f"; its columns: {sorted(self.meta.row_schema)}." if self.meta.row_schema else " (no frames yet).")
+            )
+        if self._frames is None:
+            shape, dtype = self.meta.row_schema[name]
+            return torch.empty((0, *shape), dtype=getattr(torch, dtype))
+        return self._frames.get(key)[: self.meta.num_frames]
+
     def episode(self, index: int):
         """Rows of the ``index``-th episode, as a TensorDict ``[L]`` (memory-mapped)."""
         rec = self.meta.episodes[index]
-        return self.storage[rec.start : rec.start + rec.length]
+        return self._rows()[rec.start : rec.start + rec.length]
 
     def episode_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(start, length) per episode, int64 tensors ``[E]``."""
@@ -332,12 +588,17 @@ class EpisodeStore:
         lengths = torch.tensor([e.length for e in self.meta.episodes], dtype=torch.int64)
         return starts, lengths
 
-    def column(self, key: str) -> torch.Tensor:
-        """The committed rows ``[num_frames, ...]`` of one column: a plain-tensor view of the memmap (do not write)."""
-        return self.storage._storage[key][: self.num_frames].as_subclass(torch.Tensor)
-
     def seeds_done(self) -> set[tuple[str, int]]:
         return {(e.task, e.seed) for e in self.meta.episodes if e.seed is not None}
+
+    @property
+    def storage(self):
+        """A TorchRL ``TensorStorage`` over the committed rows (for TorchRL samplers and buffers)."""
+        if self._storage is None:
+            from torchrl.data import TensorStorage
+
+            self._storage = TensorStorage(self._rows()) if self.meta.num_frames else TensorStorage(None, max_size=1)
+        return self._storage
 
     @property
     def buffer(self):
@@ -379,6 +640,67 @@ class EpisodeStore:
             "disk_bytes": disk,
             "tasks": per_task,
         }
+
+
+def _refuse_file(path: Path) -> None:
+    if path.exists() and not path.is_dir():
+        raise StoreError(f"{path} is a file, not a store directory: choose a directory path for the store.")
+
+
+def _read_meta(meta_file: Path) -> StoreMeta:
+    try:
+        meta = StoreMeta.from_json(json.loads(meta_file.read_text()))
+    except (json.JSONDecodeError, TypeError, KeyError, ValueError) as exc:
+        raise StoreError(
+            f"{meta_file} is corrupted ({type(exc).__name__}: {exc}). The frames may be intact; "
+            "restore meta.json from a backup, or re-collect into a new store."
+        ) from exc
+    if meta.format_version != FORMAT_VERSION:
+        raise StoreError(f"{meta_file.parent} has store format {meta.format_version}, this fvla_rl reads {FORMAT_VERSION}.")
+    end = 0
+    for e in meta.episodes:
+        if e.start != end or e.length <= 0:
+            raise StoreError(
+                f"{meta_file} is inconsistent: episode {e.id} starts at {e.start} (length {e.length}) but the "
+                f"previous episodes end at {end}. Restore meta.json or re-collect."
+            )
+        end += e.length
+    if end != meta.num_frames:
+        raise StoreError(
+            f"{meta_file} is inconsistent: episodes hold {end} frames but num_frames is {meta.num_frames}. "
+            "Restore meta.json or re-collect."
+        )
+    if meta.num_frames > meta.max_frames:
+        raise StoreError(f"{meta_file} is inconsistent: num_frames {meta.num_frames} > max_frames {meta.max_frames}.")
+    return meta
+
+
+def _acquire_writer_lock(path: Path):
+    """Exclusive ``flock`` on ``<store>/writer.lock``, holding the writer's pid; the writability check too."""
+    import fcntl
+
+    lock = path / LOCK
+    try:
+        f = open(lock, "a+b", buffering=0)
+    except OSError as exc:
+        raise StoreError(
+            f"the store at {path} cannot be written ({exc.strerror}): open it read-only to read it, or copy it "
+            "to a writable location to add to it."
+        ) from exc
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read(32).decode(errors="replace").strip() or "unknown"
+        f.close()
+        raise StoreError(
+            f"the store at {path} is being written by process {holder} (lock {lock}): a store has one writer at "
+            "a time. Wait for that process to finish (or stop it), or write into another store; readers need "
+            "no lock."
+        ) from None
+    f.truncate(0)
+    f.write(f"{os.getpid()}\n".encode())
+    return f
 
 
 def format_summary(summary: dict) -> str:

@@ -183,6 +183,26 @@ def _set_wristcam_urdf(lite: bool) -> None:
     PandaWristCam.urdf_path = str(lite_wristcam_urdf() if lite else _stock_urdf())
 
 
+_KNOWN_HARMLESS = ("panda_wristcam is not in the task's list of supported robots",)
+
+
+def _drop_known_harmless(record) -> bool:
+    return not any(m in record.getMessage() for m in _KNOWN_HARMLESS)
+
+
+@functools.lru_cache(maxsize=None)
+def _say_what_is_used(software: bool) -> None:
+    """Once per process, in our words, instead of ManiSkill's warnings about the same choices."""
+    import logging
+
+    from mani_skill.utils.logging_utils import logger as ms_logger
+
+    ms_logger.addFilter(_drop_known_harmless)
+    logging.getLogger(__name__).info(
+        "ManiSkill: robot panda_wristcam (Panda with a wrist camera) on every task, also where a task does "
+        "not list it; rendering %s", "in software (lavapipe on the CPU, no CUDA)" if software else "on the GPU")
+
+
 def make_gym_env(
     task: str,
     *,
@@ -208,6 +228,7 @@ def make_gym_env(
     _set_wristcam_urdf(lite_wrist_camera)
     if sim_backend is None:
         sim_backend = "cpu" if num_envs == 1 else "gpu"
+    _say_what_is_used(software_rendering())
     kwargs = dict(
         obs_mode=obs_mode,
         robot_uids="panda_wristcam",
@@ -216,6 +237,8 @@ def make_gym_env(
         sim_backend=sim_backend,
         render_mode="rgb_array",
     )
+    if software_rendering():  # ask for the CPU renderer instead of falling back to it with a warning
+        kwargs["render_backend"] = "sapien_cpu"
     if obs_mode != "state":
         kwargs["sensor_configs"] = dict(width=resolution, height=resolution)
     if max_episode_steps is not None:

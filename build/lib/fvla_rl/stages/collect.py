@@ -6,22 +6,30 @@ Run (defaults in ``conf/collect.yaml``: PickCube + PushCube, 2 workers, 64x64)::
     fvla collect tasks=[StackCube] episodes_per_task=20 workers=2 resolution=128 store=data/stack
 
 Seeds: the k-th demonstration attempt of a task uses seed ``seed + k`` whatever the number of
-workers or the order in which they finish, so a store's content depends only on the config.
+workers or the order in which they finish. Episodes are committed in that job order (a result that
+finishes early waits for the jobs before it), so a task keeps its lowest successful seeds and a
+store's content depends only on the config, also across an interrupted run and its rerun.
 Re-running the same command continues up to ``episodes_per_task`` (seeds already stored or known
 to fail are skipped): no duplicates. Ctrl-C or a killed worker leaves whole episodes only (the
 store commits an episode by rewriting meta.json atomically); a dead worker is replaced and its
 episode redone. ``workers=0`` runs one worker in this process without Ray.
+
+The config is checked before anything is created: tasks (known, with a demonstration source),
+resolution, workers against the CPUs this machine can schedule, and the store path.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
+from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator
 
-from fvla_rl.data.store import EpisodeStore, StoreMeta, format_summary
+from fvla_rl.data.store import EpisodeStore, StoreError, StoreFullError, StoreMeta, format_summary
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +53,40 @@ class CollectConfig:
         from fvla_rl.envs.maniskill import canonical_task
 
         self.tasks = [canonical_task(t) for t in self.tasks]  # unknown task -> clear error now
+        self.validate()
+
+    def validate(self) -> None:
+        """Every setting that would fail later (in a worker, or at the first commit), refused now."""
+        from fvla_rl.data.demos import SUPPORTED_DEMO_TASKS
+        from fvla_rl.models.tokenizer import SPATIAL_FACTOR
+
         if self.episodes_per_task < 0 or self.workers < 0:
             raise ValueError("episodes_per_task and workers must be >= 0.")
+        no_demos = [t for t in self.tasks if t not in SUPPORTED_DEMO_TASKS]
+        if no_demos:
+            raise ValueError(
+                f"no demonstration source for {', '.join(no_demos)}: `fvla collect` records ManiSkill's "
+                f"motion-planning demos, which exist for {', '.join(sorted(SUPPORTED_DEMO_TASKS))}. To bring "
+                "episodes of other tasks into a store, import a LeRobot dataset (`fvla import-lerobot ROOT "
+                "STORE`) or roll out a policy (`EpisodeWorker.rollout`) and append its episodes."
+            )
+        if not isinstance(self.resolution, int) or self.resolution <= 0 or self.resolution % SPATIAL_FACTOR:
+            raise ValueError(
+                f"resolution={self.resolution!r}: it must be a positive multiple of {SPATIAL_FACTOR} (the "
+                f"tokenizer's VAE downsamples frames {SPATIAL_FACTOR}x), e.g. 64 or 128."
+            )
+        cpus = len(os.sched_getaffinity(0))
+        if self.ray_address is None and self.workers > cpus:
+            raise ValueError(
+                f"workers={self.workers} but this machine can schedule {cpus} CPUs, and each worker needs one "
+                f"(renderer and physics are single-threaded): use workers<={cpus}, or ray_address=... to "
+                "join a larger Ray cluster."
+            )
+        if self.store_max_frames <= 0:
+            raise ValueError(f"store_max_frames must be positive, got {self.store_max_frames}.")
+        store = Path(self.store)
+        if store.exists() and not store.is_dir():
+            raise ValueError(f"store={self.store} is a file, not a store directory: choose a directory path.")
 
 
 def plan_jobs(store: EpisodeStore, cfg: CollectConfig) -> tuple[Iterator[tuple[str, int]], dict[str, int]]:
@@ -67,38 +107,70 @@ def plan_jobs(store: EpisodeStore, cfg: CollectConfig) -> tuple[Iterator[tuple[s
 
 
 def collect(cfg: CollectConfig) -> EpisodeStore:
-    """Collect demonstrations into ``cfg.store`` until every task has ``episodes_per_task``."""
-    from tqdm.auto import tqdm
+    """Collect demonstrations into ``cfg.store`` until every task has ``episodes_per_task``.
 
-    from fvla_rl.collectors.pool import WorkerPool
-    from fvla_rl.envs.maniskill import instruction_for
-
+    Returns the store with its writer lock released (readable).
+    """
     store = EpisodeStore.create(
         cfg.store,
         StoreMeta(resolution=cfg.resolution, control_mode=cfg.control_mode, max_frames=cfg.store_max_frames),
         exist_ok=True,
     )
+    try:
+        _collect_into(store, cfg)
+    except StoreFullError as exc:
+        raise StoreFullError(f"{exc} With `fvla collect`: a new `store=` path and a larger `store_max_frames`.") from exc
+    finally:
+        store.close()
+    return store
+
+
+def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
+    from tqdm.auto import tqdm
+
+    from fvla_rl.collectors.pool import WorkerPool
+    from fvla_rl.envs.maniskill import instruction_for
+
     jobs, need = plan_jobs(store, cfg)
     remaining = dict(need)
     total = sum(need.values())
     if not total:
         log.info("store %s already holds %d episodes per task", cfg.store, cfg.episodes_per_task)
-        return store
+        return
+    # Commit in dispatch order: a result waits in `finished` until every job dispatched before it is done.
+    dispatched: deque = deque()
+    finished: dict[tuple[str, int], object] = {}
+    waiting_ok: Counter = Counter()  # finished successes not committed yet, per task
+
+    def stop(job) -> bool:
+        # every waiting success has a lower seed than `job`: enough of them already complete the task
+        if remaining[job[0]] <= waiting_ok[job[0]]:
+            return True
+        dispatched.append(job)
+        return False
+
     pool = WorkerPool(cfg.workers, dict(resolution=cfg.resolution, control_mode=cfg.control_mode,
                                         lite_wrist_camera=cfg.lite_wrist_camera), ray_address=cfg.ray_address)
     bar = tqdm(total=total, desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     t0, frames, attempts = time.perf_counter(), 0, 0
     try:
-        for res in pool.run(jobs, "demo", stop=lambda job: remaining[job[0]] == 0):
+        for res in pool.run(jobs, "demo", stop=stop):
             attempts += 1
-            if not res.ok:
-                store.mark_failed(res.task, res.seed)
-            elif remaining[res.task] > 0:  # an in-flight job may finish after its task completed
-                store.meta.control_freq = store.meta.control_freq or res.info["control_freq"]
-                store.append_episode(res.episode, task=res.task, instruction=instruction_for(res.task),
-                                     seed=res.seed, worker=res.worker, source="motion_planning")
-                remaining[res.task] -= 1
-                frames += res.info["length"]
+            finished[(res.task, res.seed)] = res
+            waiting_ok[res.task] += int(res.ok)
+            while dispatched and dispatched[0] in finished:
+                r = finished.pop(dispatched.popleft())
+                waiting_ok[r.task] -= int(r.ok)
+                if not remaining[r.task]:  # a surplus job of a complete task: not part of the content
+                    continue
+                if not r.ok:
+                    store.mark_failed(r.task, r.seed)
+                    continue
+                store.meta.control_freq = store.meta.control_freq or r.info["control_freq"]
+                store.append_episode(r.episode, task=r.task, instruction=instruction_for(r.task),
+                                     seed=r.seed, worker=r.worker, source="motion_planning")
+                remaining[r.task] -= 1
+                frames += r.info["length"]
                 bar.update(1)
             dt = time.perf_counter() - t0
             bar.set_postfix(ep_s=f"{bar.n / dt:.2f}", fr_s=f"{frames / dt:.1f}", tried=attempts,
@@ -120,7 +192,6 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
         dict(tasks=cfg.tasks, workers=cfg.workers, seed=cfg.seed, seconds=round(time.perf_counter() - t0, 1),
              frames=frames, attempts=attempts, worker_restarts=pool.restarts))
     store.commit()
-    return store
 
 
 def collect_and_report(cfg: CollectConfig) -> None:

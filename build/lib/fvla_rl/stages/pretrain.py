@@ -171,7 +171,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             sched.step()
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {f"train/{k}": float(v) for k, v in out.items()}
+                metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
                 metrics.update({"train/loss": float(total), "train/lr": opt.param_groups[0]["lr"], "train/grad_norm": float(grad_norm),
                                 "time/samples_per_s": seen / (time.perf_counter() - t0)})
                 if model.encoder.has_gate:

@@ -1,0 +1,5 @@
+import sys
+
+from fvla_rl.data.lerobot.importer import main
+
+sys.exit(main())

@@ -1,0 +1,42 @@
+# Stage `align` (fvla_rl/stages/align.py): L_2 = align_weight * ||M_f - F_a||^2 + L_A, teacher frozen.
+# align_weight=0 trains the wo/ JVPM baseline. beta decays along a cosine from align_weight to align_weight_end.
+defaults:
+  - align_schema
+  - _self_
+
+store: data/store
+teacher: runs/pretrain/default/model   # a pretrain model directory (unused when align_weight=0)
+name: default
+run_root: runs
+experiment: default
+model: cpu   # student preset: cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path)
+pretrained_path: null   # local Qwen3-VL-4B-Instruct directory for model=paper
+head: flow   # the student's head: flow | oft
+align_weight: 1.0   # beta at step 0
+align_weight_end: 0.0   # beta at the last step (cosine decay)
+tokens: cache   # the teacher's input: cache | pixels
+horizon: 17
+frames: null
+steps: 300
+batch_size: 16
+lr: 3e-4
+weight_decay: 0.01
+warmup_steps: 30
+min_lr_ratio: 0.1
+grad_clip: 1.0
+norm_mode: quantile
+holdout_fraction: 0.1
+val_every: 50
+val_batches: 2
+checkpoint_every: 100
+log_every: 10
+seed: 0
+threads: 1
+device: auto
+logger: wandb
+wandb_mode: offline
+progress: true
+
+hydra:
+  run:
+    dir: outputs/align/${now:%Y-%m-%d_%H-%M-%S}

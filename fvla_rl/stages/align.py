@@ -1,0 +1,228 @@
+"""Stage `align`: Joint Visuomotor Embedding Guided VLA Post-training (paper section 3.2, eq. 7).
+
+    L_2 = beta * ||M_f - F_a||^2 + L_A        (beta = ``align_weight``, cosine-decayed over training)
+
+The frozen teacher (the `pretrain` stage's model directory) gives M_f of the window's *future* clip (from
+the store's latent cache of the teacher's tokenizer); the student VLA (Qwen3-VL: the tiny random config on
+the CPU preset, a local Qwen3-VL-4B-Instruct directory with ``model=paper pretrained_path=DIR``) reads only
+the window's current frame (both views) and the instruction: F_a from its align layer through the adapter,
+the chunk from its action head on the last layer. ``align_weight=0`` trains the paper's "wo/ JVPM" baseline
+with everything else identical (same windows, seeds, student and schedule; no teacher is loaded).
+
+Run (defaults in ``conf/align.yaml``)::
+
+    fvla align store=data/store teacher=runs/pretrain/default/model           # w/ JVPM
+    fvla align store=data/store align_weight=0 name=wo_jvpm                    # the baseline
+
+Writes ``runs/align/<name>/`` (:mod:`fvla_rl.runs`): train/loss_align, train/loss_action, train/align_mse,
+train/beta, train/lr, train/grad_norm, val/*, checkpoints, plots, and ``model/``: the student with its
+normaliser statistics, which `evaluate` loads (:class:`fvla_rl.models.policy.FutureVLAPolicy`).
+
+beta: the paper gives no value; our default starts at 1.0 and decays along a cosine to 0 at the last step
+(``align_weight_end``), as the paper describes ("progressively reducing the strength of latent supervision").
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass
+class AlignConfig:
+    store: str = "data/store"
+    teacher: str = "runs/pretrain/default/model"  # a pretrain model directory (unused when align_weight=0)
+    name: str = "default"
+    run_root: str = "runs"
+    experiment: str = "default"
+    model: str = "cpu"  # student preset: cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path)
+    pretrained_path: str | None = None  # local Qwen3-VL-4B-Instruct directory for model=paper
+    head: str = "flow"  # the student's head: flow | oft
+    align_weight: float = 1.0  # beta at step 0
+    align_weight_end: float = 0.0  # beta at the last step (cosine decay)
+    tokens: str = "cache"  # the teacher's input: cache | pixels
+    horizon: int = 17
+    frames: int | None = None
+    steps: int = 300
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 30
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    norm_mode: str = "quantile"
+    holdout_fraction: float = 0.1
+    val_every: int = 50
+    val_batches: int = 2
+    checkpoint_every: int = 100
+    log_every: int = 10
+    seed: int = 0
+    threads: int = 1
+    device: str = "auto"
+    logger: str = "wandb"
+    wandb_mode: str = "offline"
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.align_weight < 0 or self.align_weight_end < 0:
+            raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
+        if self.tokens not in ("cache", "pixels"):
+            raise ValueError(f"tokens must be 'cache' or 'pixels', got {self.tokens!r}")
+        if self.steps < 1 or self.batch_size < 1 or min(self.checkpoint_every, self.val_every, self.log_every) < 1:
+            raise ValueError("steps, batch_size, checkpoint_every, val_every and log_every must be >= 1")
+
+
+@dataclass
+class AlignResult:
+    run_dir: Path
+    model_dir: Path
+    final: dict
+
+
+def align(cfg: AlignConfig) -> AlignResult:
+    from dataclasses import replace
+
+    from tqdm.auto import tqdm
+
+    from fvla_rl import keys
+    from fvla_rl.data.clips import frame_offsets, split_episodes
+    from fvla_rl.data.latents import make_clip_source
+    from fvla_rl.data.stats import store_statistics
+    from fvla_rl.data.store import EpisodeStore
+    from fvla_rl.models import graphs, presets
+    from fvla_rl.models.checkpoint import load_weights, read_config
+    from fvla_rl.models.gating import TokenLayout
+    from fvla_rl.models.normalizer import Normalizer
+    from fvla_rl.models.policy import FutureVLAPolicy
+    from fvla_rl.models.teacher import Teacher
+    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
+    from fvla_rl.objectives import AlignLoss
+    from fvla_rl.objectives.schedules import cosine_decay, make_lr_scheduler
+    from fvla_rl.runs import RunDir, check_finite, load_checkpoint, save_checkpoint
+    from fvla_rl.runs.logging import RunLogger
+    from fvla_rl.runs.plots import plot_metrics
+
+    # --- 1. data and teacher
+    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else "cpu" if cfg.device == "auto" else cfg.device)
+    if device.type == "cpu" and cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    store = EpisodeStore.open(cfg.store)
+    train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
+    preset = presets.get_preset(cfg.model, head=cfg.head)
+    if cfg.pretrained_path:
+        preset = replace(preset, student=replace(preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)))
+    use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0
+    teacher, tokenizer = None, None
+    # F_a has one token per motor token of M_f (N_a = N/2 of the store's clip geometry; 980 at the paper's),
+    # so the baseline's student is the same network as the aligned one
+    n_motor = TokenLayout.from_clip(len(frame_offsets(cfg.horizon, cfg.frames)), store.meta.resolution).num_tokens // 2
+    preset = replace(preset, student=replace(preset.student, adapter=replace(preset.student.adapter, num_queries=n_motor)))
+    if use_teacher:
+        extra = read_config(cfg.teacher, "jvpm").get("extra", {})
+        teacher = Teacher.from_pretrained(cfg.teacher, target_tokens=n_motor).to(device)
+        width = teacher.encoder.config.width
+        if preset.student.adapter.out_dim != width:
+            raise ValueError(f"the student's adapter outputs width {preset.student.adapter.out_dim} but the teacher's M_f has width "
+                             f"{width}: use the same model preset for pretrain and align")
+        tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=extra.get("tokenizer_dir"),
+                                                    clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
+                                                    recon_frame=extra.get("recon_frame", "first")))
+    tokens = cfg.tokens if use_teacher else "none"
+    gen = torch.Generator().manual_seed(cfg.seed)
+    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True)
+    held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens,
+                            torch.Generator().manual_seed(cfg.seed + 1), pixels=True)
+    val_batches = [held.sample() for _ in range(cfg.val_batches)]
+    normalizer = Normalizer.from_stats(**store_statistics(store, cfg.norm_mode))
+
+    # --- 2. student, loss, optimizer, run directory
+    student = presets.build_student(preset).to(device)
+    teacher_graph = None
+    if teacher is not None:
+        teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
+    loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
+    opt = torch.optim.AdamW([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+    run = RunDir(Path(cfg.run_root) / "align" / cfg.name, asdict(cfg))
+    run.write_json("normalizer.json", normalizer.to_dict())
+    run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
+    start = 0
+    ckpt = load_checkpoint(run.checkpoints)
+    if ckpt is not None:
+        load_weights(student, ckpt.model_dir("student"))
+        ckpt.restore(opt, sched, {"sampler": gen})
+        start = ckpt.step
+        run.truncate_metrics(start)
+        print(f"resuming {run.path} from step {start}")
+    logger = RunLogger(run, "align", cfg.experiment, cfg.logger, cfg.wandb_mode)
+
+    def batch_to(td):
+        return td.exclude(keys.CLIP_PIXELS).to(device) if cfg.tokens == "cache" or not use_teacher else td.to(device)
+
+    def evaluate(beta: float) -> dict:
+        student.eval()
+        with torch.no_grad():
+            loss_fn.align_weight = beta
+            outs = [loss_fn(batch_to(b)) for b in val_batches]
+        student.train()
+        return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
+
+    # --- 3. the loop
+    last_ckpt, final = (start or None), {}
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"align {cfg.name}", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    t0, seen = time.perf_counter(), 0
+    student.train()
+    try:
+        for step in range(start + 1, cfg.steps + 1):
+            beta = cosine_decay(step - 1, cfg.steps - 1, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
+            loss_fn.align_weight = beta
+            batch = batch_to(train.sample())
+            out = loss_fn(batch)
+            losses = {k: v for k, v in out.items() if k.startswith("loss_")}
+            check_finite(losses, step, last_ckpt)
+            total = sum(losses.values())
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            seen += batch.batch_size[0]
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
+                metrics.update({"train/loss": float(total), "train/beta": beta, "train/lr": opt.param_groups[0]["lr"],
+                                "train/grad_norm": float(grad_norm), "time/samples_per_s": seen / (time.perf_counter() - t0)})
+                if step % cfg.val_every == 0 or step == cfg.steps:
+                    metrics.update(evaluate(beta))
+                logger.log(metrics, step)
+                final = metrics
+                bar.set_postfix(loss=f"{float(total):.4f}")
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                save_checkpoint(run.checkpoints, step, {"student": student}, opt, sched, {"sampler": gen})
+                last_ckpt = step
+            bar.update(1)
+    finally:
+        bar.close()
+        logger.close()
+        plot_metrics(run.read_metrics(), run.path / "plots")
+    model_dir = run.path / "model"
+    FutureVLAPolicy(student, normalizer).save(model_dir)
+    run.close()
+    print(f"align {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
+    return AlignResult(run.path, model_dir, final)
+
+
+SCHEMA = AlignConfig  # what conf/align.yaml is checked against (tests/test_config.py)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from fvla_rl.config import run_stage
+
+    run_stage("align", SCHEMA, align, argv)
+
+
+if __name__ == "__main__":
+    main()
