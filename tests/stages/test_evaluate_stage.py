@@ -1,0 +1,63 @@
+"""The `evaluate` stage on the real simulator: a saved policy directory, closed-loop episodes with chunked
+execution, results with intervals, videos, determinism for the same seeds, and the seed-overlap guard."""
+
+import json
+
+import pytest
+
+from fvla_rl.data.store import EpisodeStore, StoreMeta
+from fvla_rl.models.policy import FutureVLAPolicy
+from fvla_rl.stages.evaluate import EvaluateConfig, evaluate, wilson_interval
+from tests.models.conftest import tiny_student
+from tests.models.test_policy import env_units
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("policy") / "model"
+    norm, *_ = env_units()
+    FutureVLAPolicy(tiny_student("flow").eval(), norm).save(d)  # a flow head: its sampling noise must be seeded
+    return d
+
+
+def cfg(policy_dir, run_root, **kw):
+    base = dict(policy=str(policy_dir), store=None, tasks=["PushCube"], resolution=32, episodes_per_task=2, execute_steps=4,
+                max_steps=12, workers=0, videos_per_task=1, run_root=str(run_root), progress=False)
+    return EvaluateConfig(**{**base, **kw})
+
+
+def test_wilson_interval_is_sensible_at_the_extremes():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0 and 0.2 < hi < 0.35
+    lo, hi = wilson_interval(5, 10)
+    assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
+
+
+@pytest.mark.slow
+def test_evaluation_is_reproducible_and_writes_results_and_videos(policy_dir, tmp_path):
+    a = evaluate(cfg(policy_dir, tmp_path / "a"))
+    b = evaluate(cfg(policy_dir, tmp_path / "b"))
+    runs = a["tasks"]["PushCube-v1"]["runs"]
+    assert [r["seed"] for r in runs] == [100000, 100001]
+    assert runs == b["tasks"]["PushCube-v1"]["runs"]  # same seeds and settings: same episodes
+    assert all(r["length"] == 12 or r["success"] for r in runs)  # cut at max_steps unless it succeeded
+    assert runs[0]["ret"] != runs[1]["ret"]  # other seeds, other scenes
+    saved = json.loads((tmp_path / "a" / "evaluate" / "default" / "results.json").read_text())
+    assert saved["overall"]["episodes"] == 2 and len(saved["overall"]["ci95"]) == 2
+    videos = list((tmp_path / "a" / "evaluate" / "default" / "videos").glob("*.mp4"))
+    assert [v.name for v in videos] == ["PushCube-v1_seed100000.mp4"] and videos[0].stat().st_size > 1000
+
+
+def test_seeds_of_the_training_store_are_refused_unless_asked_for(policy_dir, tmp_path, make_episode):
+    store = EpisodeStore.create(tmp_path / "store", StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=100))
+    store.append_episode(make_episode(10, resolution=32), task="PushCube-v1", seed=100001)
+    store.close()
+    with pytest.raises(ValueError, match="overlap.*100001"):
+        evaluate(cfg(policy_dir, tmp_path, store=str(tmp_path / "store"), tasks=[]))
+
+
+def test_a_directory_that_is_not_a_policy_is_refused_before_any_worker_starts(tmp_path):
+    from fvla_rl.models.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="no fvla_rl model"):
+        evaluate(cfg(tmp_path / "nothing", tmp_path))
