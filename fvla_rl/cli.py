@@ -1,5 +1,7 @@
 """The ``fvla`` command: one entry point for the stages and the store tools.
 
+    fvla pipeline [hydra overrides...]       the whole recipe at CPU scale: collect -> tokenizer -> pretrain ->
+                                             align w/ and wo/ JVPM -> evaluate both (conf/pipeline.yaml)
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
     fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
     fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
@@ -78,6 +80,7 @@ def _bench(argv):
 
 
 COMMANDS = {
+    "pipeline": _main_of("fvla_rl.stages.pipeline"),
     "collect": _main_of("fvla_rl.stages.collect"),
     "tokenizer": _main_of("fvla_rl.stages.tokenizer"),
     "pretrain": _main_of("fvla_rl.stages.pretrain"),

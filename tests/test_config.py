@@ -1,28 +1,19 @@
 """Every stage config composes with Hydra from the installed package and builds its stage's schema."""
 
-import importlib
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 
-from fvla_rl.config import CONF_PACKAGE, conf_dir, register_schema
+from fvla_rl.config import CONF_PACKAGE, compose_stage, conf_dir
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = sorted(p.stem for p in (REPO / "conf").glob("*.yaml"))
 
 
-def compose_stage(name, overrides=()):
-    """The stage's composed config, built into its schema dataclass (which validates it)."""
-    schema = importlib.import_module(f"fvla_rl.stages.{name}").SCHEMA
-    register_schema(name, schema)
-    with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
-        cfg = compose(name, overrides=list(overrides))
-    return schema(**OmegaConf.to_container(cfg, resolve=True))
 
 
 def test_the_installed_configs_are_the_repositorys():

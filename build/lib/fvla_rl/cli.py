@@ -1,9 +1,12 @@
 """The ``fvla`` command: one entry point for the stages and the store tools.
 
+    fvla pipeline [hydra overrides...]       the whole recipe at CPU scale: collect -> tokenizer -> pretrain ->
+                                             align w/ and wo/ JVPM -> evaluate both (conf/pipeline.yaml)
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
     fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
     fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
     fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
+    fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
     fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
@@ -77,10 +80,12 @@ def _bench(argv):
 
 
 COMMANDS = {
+    "pipeline": _main_of("fvla_rl.stages.pipeline"),
     "collect": _main_of("fvla_rl.stages.collect"),
     "tokenizer": _main_of("fvla_rl.stages.tokenizer"),
     "pretrain": _main_of("fvla_rl.stages.pretrain"),
     "align": _main_of("fvla_rl.stages.align"),
+    "evaluate": _main_of("fvla_rl.stages.evaluate"),
     "store-summary": _store_summary,
     "export-video": _export_video,
     "import-lerobot": _main_of("fvla_rl.data.lerobot"),

@@ -31,6 +31,30 @@ def register_schema(stage: str, schema: type) -> None:
     ConfigStore.instance().store(name=f"{stage}_schema", node=schema)
 
 
+def compose_stage(stage: str, overrides: list[str] | tuple[str, ...] = ()):
+    """The schema dataclass of ``conf/<stage>.yaml`` with ``overrides``: the config ``fvla <stage> overrides``
+    would run with (the pipeline composes its stages this way, so their defaults are the CLI's)."""
+    import importlib
+
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    schema = importlib.import_module(f"fvla_rl.stages.{stage}").SCHEMA
+    register_schema(stage, schema)
+    outer = GlobalHydra.instance().is_initialized()
+    if outer:  # inside a running Hydra app (the pipeline's own): compose with a fresh instance
+        hydra_state = GlobalHydra.instance().hydra
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
+            cfg = compose(stage, overrides=list(overrides))
+    finally:
+        if outer:
+            GlobalHydra.instance().initialize(hydra_state)
+    return schema(**OmegaConf.to_container(cfg, resolve=True))
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors that are the user's to fix: printed as one ``error:`` line (exit 2), not a traceback."""
     from fvla_rl.data.store import StoreError

@@ -44,6 +44,7 @@ class EpisodeWorker:
         self.env_kwargs = dict(resolution=resolution, control_mode=control_mode, lite_wrist_camera=lite_wrist_camera)
         self._recorders: dict = {}
         self._envs: dict = {}
+        self._policies: dict = {}  # (model directory, execute_steps) -> a loaded policy (evaluation)
         torch.set_num_threads(1)  # one core per worker: the renderer and physics are single-threaded
 
     def pid(self) -> int:
@@ -81,14 +82,49 @@ class EpisodeWorker:
         if policy_state is not None:
             policy.load_state_dict(policy_state)
         steps = max_steps or env.max_episode_steps
-        env.set_seed(seed)
         with torch.no_grad():
-            traj = env.rollout(steps, policy=policy, break_when_any_done=True)
+            traj = env.rollout(steps, policy=policy, break_when_any_done=True, auto_reset=False, tensordict=seeded_reset(env, seed))
         episode = _rollout_to_rows(traj)
         success = bool(episode[keys.NEXT, keys.SUCCESS].any())
         info = dict(length=episode.batch_size[0], success=success,
                     ret=float(episode[keys.NEXT, keys.REWARD].sum()))
         return EpisodeResult(task, seed, self.worker_id, episode, True, info, time.perf_counter() - t0)
+
+    def evaluate(self, task: str, seed: int, policy_dir: str, execute_steps: int, max_steps: int | None = None,
+                 video: bool = False) -> EpisodeResult:
+        """One closed-loop episode of the policy saved in ``policy_dir`` (:class:`FutureVLAPolicy`): every
+        ``execute_steps`` env steps the policy replans, and TorchRL's ``MultiAction`` runs the k steps of the
+        chunk as one macro-step. ``seed`` seeds the scene and the flow head's noise, so a job is reproducible.
+        ``info``: success, length (env steps), return; ``episode``: the frames at every replanning step
+        (for videos) when ``video``.
+        """
+        from torchrl.envs.transforms import MultiAction
+
+        from fvla_rl.envs.maniskill import make_env
+        from fvla_rl.models.policy import FutureVLAPolicy
+
+        t0 = time.perf_counter()
+        env = self._envs.get(("eval", task, execute_steps))
+        if env is None:
+            env = make_env(task, **self.env_kwargs)
+            env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))
+            self._envs[("eval", task, execute_steps)] = env
+        from fvla_rl.models.checkpoint import read_config
+
+        key = (policy_dir, execute_steps, read_config(policy_dir)["weights"])  # a rewritten directory is reloaded
+        policy = self._policies.get(key)
+        if policy is None:
+            policy = self._policies[key] = FutureVLAPolicy.from_pretrained(policy_dir, execute_steps, generator=torch.Generator())
+        policy.generator.manual_seed(seed)
+        steps = max_steps or env.max_episode_steps
+        with torch.no_grad():
+            traj = env.rollout(-(-steps // execute_steps), policy=policy, break_when_any_done=True, auto_reset=False,
+                               tensordict=seeded_reset(env, seed))
+        length = int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])
+        success = bool(traj[keys.NEXT, keys.SUCCESS].any())
+        info = dict(length=length, success=success, ret=float(traj[keys.NEXT, keys.REWARD].sum()), replans=traj.batch_size[0])
+        frames = torch.cat([traj[keys.PIXELS], traj[keys.NEXT, keys.PIXELS][-1:]]) if video else None
+        return EpisodeResult(task, seed, self.worker_id, frames, True, info, time.perf_counter() - t0)
 
     def close(self) -> None:
         """Close every env this worker owns: rollout envs and the demo recorders' SAPIEN envs."""
@@ -96,6 +132,16 @@ class EpisodeWorker:
             owner.close()
         self._envs.clear()
         self._recorders.clear()
+
+
+def seeded_reset(env, seed: int):
+    """``env.reset(seed=seed)``: the scene (object and goal placement) of ``seed``.
+
+    TorchRL's ``env.set_seed(seed)`` followed by a plain reset does not give ManiSkill's reset that seed:
+    the robot's start matches but the objects land elsewhere on every fresh env (measured: PushCube's cube
+    at two positions for one seed), so rollouts were not reproducible. The seed must reach ManiSkill's reset.
+    """
+    return env.reset(seed=seed)
 
 
 def _rollout_to_rows(traj):

@@ -1,0 +1,24 @@
+# Stage `evaluate` (fvla_rl/stages/evaluate.py): closed-loop ManiSkill episodes of a trained policy on Ray workers.
+defaults:
+  - evaluate_schema
+  - _self_
+
+policy: runs/align/default/model   # a model directory written by `fvla align`
+store: data/store                  # the training store: default tasks, resolution, seeds to avoid
+tasks: []                          # empty: the store's tasks
+episodes_per_task: 10
+seed: 100000                       # seeds seed .. seed+episodes_per_task-1, disjoint from the store's
+allow_seed_overlap: false
+execute_steps: 8                   # env steps per chunk before replanning (of the 16-step chunk)
+max_steps: null                    # null: the task's max_episode_steps
+resolution: null                   # null: the store's
+workers: 2
+videos_per_task: 2
+name: default
+run_root: runs
+ray_address: null
+progress: true
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,0 +1,126 @@
+"""Stage `pipeline`: the whole FutureVLA recipe at CPU scale, every artifact in one directory (the README's
+main job).
+
+    collect demos (Ray workers) -> fit the compact tokenizer + latent cache -> pretrain (JVPM)
+      -> align with JVPM (beta > 0) and without (beta = 0, the paper's baseline)
+      -> evaluate both on held-out seeds -> the table of success rates
+
+Run (defaults in ``conf/pipeline.yaml``)::
+
+    fvla pipeline                                   # or: python -m fvla_rl.stages.pipeline
+    fvla pipeline root=runs/big episodes_per_task=100 pretrain_steps=3000 align_steps=2000 eval_episodes=50
+
+Layout of ``root``: ``store/`` (episodes, ``tokenizer/``, ``latents/``), ``pretrain/default``,
+``align/jvpm``, ``align/wo_jvpm``, ``evaluate/jvpm``, ``evaluate/wo_jvpm`` (run directories of the stages,
+:mod:`fvla_rl.runs`), ``stages.json`` (which stages finished, with the settings they ran with) and
+``summary.json``. Each stage is composed from its own ``conf/<stage>.yaml`` plus the overrides below, so it
+runs exactly as ``fvla <stage> ...`` would; a rerun skips the stages that finished with the same settings
+and resumes the one that was interrupted (collect, tokenizer and the training stages all resume).
+Low success at this scale is expected and reported as measured.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class PipelineConfig:
+    root: str = "runs/pipeline"
+    tasks: list[str] = field(default_factory=lambda: ["PickCube", "PushCube"])
+    episodes_per_task: int = 10
+    workers: int = 2
+    resolution: int = 64
+    tokenizer_steps: int | None = None  # None: conf/tokenizer.yaml's
+    pretrain_steps: int = 300
+    align_steps: int = 200
+    align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
+    head: str = "flow"
+    eval_episodes: int = 10
+    execute_steps: int = 8
+    seed: int = 0
+    logger: str = "wandb"
+    progress: bool = True
+
+
+def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
+    """Each stage's Hydra overrides: what the pipeline runs, written as the equivalent CLI command."""
+    root = Path(cfg.root)
+    store = root / "store"
+    common = [f"run_root={root}", f"logger={cfg.logger}", f"progress={str(cfg.progress).lower()}", f"seed={cfg.seed}"]
+    tasks = "[" + ",".join(cfg.tasks) + "]"
+    teacher = root / "pretrain" / "default" / "model"
+    align = [f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}"] + common
+    evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
+                f"workers={cfg.workers}", f"run_root={root}", f"progress={str(cfg.progress).lower()}"]
+    return {
+        "collect": [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.episodes_per_task}", f"workers={cfg.workers}",
+                    f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"],
+        "tokenizer": [f"store={store}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"]
+                     + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else []),
+        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}"] + common,
+        "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
+        "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
+        "evaluate_jvpm": evaluate + ["name=jvpm", f"policy={root / 'align' / 'jvpm' / 'model'}"],
+        "evaluate_wo_jvpm": evaluate + ["name=wo_jvpm", f"policy={root / 'align' / 'wo_jvpm' / 'model'}"],
+    }
+
+
+def pipeline(cfg: PipelineConfig) -> dict:
+    from fvla_rl.atomic import atomic_write_json
+    from fvla_rl.config import compose_stage
+    from fvla_rl.stages.align import align
+    from fvla_rl.stages.collect import collect
+    from fvla_rl.stages.evaluate import evaluate, format_results
+    from fvla_rl.stages.pretrain import pretrain
+    from fvla_rl.stages.tokenizer import tokenizer_stage
+
+    root = Path(cfg.root)
+    root.mkdir(parents=True, exist_ok=True)
+    marker = root / "stages.json"
+    done = json.loads(marker.read_text()) if marker.exists() else {}
+    run_fn = {"collect": collect, "tokenizer": tokenizer_stage, "pretrain": pretrain, "align": align, "evaluate": evaluate}
+    results, timings = {}, {}
+    for step, overrides in stage_overrides(cfg).items():
+        stage = step.split("_")[0]
+        if done.get(step, {}).get("overrides") == overrides:
+            print(f"[pipeline] {step}: done earlier with the same settings, reused")
+            if stage == "evaluate":
+                results[step.removeprefix("evaluate_")] = json.loads((root / "evaluate" / step.removeprefix("evaluate_") / "results.json").read_text())
+            continue
+        print(f"\n[pipeline] {step}: fvla {stage} {' '.join(overrides)}", flush=True)
+        t0 = time.perf_counter()
+        out = run_fn[stage](compose_stage(stage, overrides))
+        timings[step] = round(time.perf_counter() - t0, 1)
+        if stage == "evaluate":
+            results[step.removeprefix("evaluate_")] = out
+        done[step] = {"overrides": overrides, "seconds": timings[step]}
+        atomic_write_json(marker, done)
+    summary = {"config": asdict(cfg), "seconds": {k: v["seconds"] for k, v in done.items()},
+               "success": {name: {t: r["tasks"][t]["success_rate"] for t in r["tasks"]} | {"overall": r["overall"]["success_rate"]}
+                           for name, r in results.items()},
+               "ci95": {name: r["overall"]["ci95"] for name, r in results.items()}}
+    atomic_write_json(root / "summary.json", summary)
+    print("\n[pipeline] closed-loop success on held-out seeds")
+    for name, r in results.items():
+        print(f"\n{name}  ({'beta = 0, the baseline' if name == 'wo_jvpm' else f'beta = {cfg.align_weight} -> 0'})")
+        print(format_results(r))
+    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
+          f"evaluate/{{jvpm,wo_jvpm}} (results.json, videos/), summary.json")
+    return summary
+
+
+SCHEMA = PipelineConfig  # what conf/pipeline.yaml is checked against (tests/test_config.py)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from fvla_rl.config import run_stage
+
+    run_stage("pipeline", SCHEMA, pipeline, argv)
+
+
+if __name__ == "__main__":
+    main()

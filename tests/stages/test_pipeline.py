@@ -1,0 +1,31 @@
+"""The whole chain through the real entry points on the real simulator, at the smallest scale that runs
+every stage: collect (ManiSkill demos) -> tokenizer -> pretrain -> align w/ and wo/ JVPM -> evaluate both.
+A rerun reuses every finished stage."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def args(root):
+    return [sys.executable, "-m", "fvla_rl.stages.pipeline", f"root={root}", "tasks=[PushCube]", "episodes_per_task=3",
+            "workers=0", "resolution=32", "tokenizer_steps=4", "pretrain_steps=4", "align_steps=2", "eval_episodes=1",
+            "execute_steps=8", "logger=none", "progress=false", f"hydra.run.dir={root}/hydra"]
+
+
+@pytest.mark.slow
+def test_pipeline_chains_every_stage_through_real_checkpoints_and_a_rerun_reuses_them(tmp_path):
+    root = tmp_path / "pipe"
+    first = subprocess.run(args(root), capture_output=True, text=True, timeout=1800)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    summary = json.loads((root / "summary.json").read_text())
+    assert set(summary["success"]) == {"jvpm", "wo_jvpm"} and "overall" in summary["success"]["jvpm"]
+    for path in ("store/meta.json", "pretrain/default/model/config.json", "align/jvpm/model/config.json",
+                 "align/wo_jvpm/model/config.json", "evaluate/jvpm/results.json", "evaluate/wo_jvpm/results.json"):
+        assert (root / path).exists(), path
+    assert "closed-loop success" in first.stdout and "wo_jvpm" in first.stdout
+    again = subprocess.run(args(root), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("reused") == 7
