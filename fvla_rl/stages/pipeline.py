@@ -95,6 +95,11 @@ def pipeline(cfg: PipelineConfig) -> dict:
         t0 = time.perf_counter()
         out = run_fn[stage](compose_stage(stage, overrides))
         timings[step] = round(time.perf_counter() - t0, 1)
+        if stage == "collect":
+            from fvla_rl.data.store import format_summary
+
+            print(format_summary(out.summary()))
+        print(f"[pipeline] {step}: {timings[step]:.0f} s", flush=True)
         if stage == "evaluate":
             results[step.removeprefix("evaluate_")] = out
         done[step] = {"overrides": overrides, "seconds": timings[step]}
