@@ -88,9 +88,9 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
     if pretrained_path is not None:
         path = Path(pretrained_path)
         if (path / "config.json").exists():
-            return AutoencoderKLWan.from_pretrained(path)
+            return AutoencoderKLWan.from_pretrained(path, low_cpu_mem_usage=False)  # no `accelerate` nag
         if (path / "vae" / "config.json").exists():
-            return AutoencoderKLWan.from_pretrained(path, subfolder="vae")
+            return AutoencoderKLWan.from_pretrained(path, subfolder="vae", low_cpu_mem_usage=False)
         raise FileNotFoundError(
             f"no AutoencoderKLWan at {path} (expected {path}/config.json or {path}/vae/config.json). "
             + (
@@ -102,7 +102,7 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
         )
     if preset == "wan2.2":
         try:
-            return AutoencoderKLWan.from_pretrained(WAN22_REPO, subfolder="vae", local_files_only=True)
+            return AutoencoderKLWan.from_pretrained(WAN22_REPO, subfolder="vae", local_files_only=True, low_cpu_mem_usage=False)
         except Exception as e:
             raise FileNotFoundError(
                 f"the wan2.2 tokenizer needs the Wan2.2 VAE weights and none were found in the offline Hugging Face "
