@@ -16,6 +16,9 @@ Per-step layout (TorchRL env output and one row of the episode store)::
     step          [] int64               0-based frame index within the episode
     ("next", done|terminated|truncated|success)  [1] bool ; ("next", reward) [1] float32
     instruction   str (NonTensorData, env output only; the store keeps instructions in metadata)
+    privileged_state [S] float32         optional: the task's scene state (TCP, object and goal poses,
+                                         S = 28, NaN past the task's fields); per-task layout in the
+                                         store's metadata (fvla_rl.envs.privileged); absent in imported data
 
 Clip batch (``fvla_rl.data.clips.ClipSampler``)::
 
@@ -56,6 +59,7 @@ TERMINATED = "terminated"
 TRUNCATED = "truncated"
 REWARD = "reward"
 SUCCESS = "success"
+PRIVILEGED_STATE = "privileged_state"
 
 # --- clip batch
 CLIP_PIXELS = "clip_pixels"

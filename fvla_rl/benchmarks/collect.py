@@ -57,7 +57,8 @@ def pool_throughput(task: str, resolution: int, episodes: int, max_steps: int) -
                 jobs = [(task, i, random_policy, None, max_steps) for i in range(episodes)]
                 t0, frames = time.perf_counter(), 0
                 for res in pool.run(jobs, "rollout", parallel=parallel):
-                    store.append_episode(res.episode, task=res.task, seed=res.seed, worker=res.worker, source="random")
+                    store.append_episode(res.episode, task=res.task, seed=res.seed, worker=res.worker, source="random",
+                                       privileged_layout=res.info["privileged_layout"])
                     frames += res.info["length"]
                 fps.append(frames / (time.perf_counter() - t0))
         return fps[0], fps[1]

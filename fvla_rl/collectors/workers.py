@@ -15,6 +15,7 @@ from typing import Callable
 import torch
 
 from fvla_rl import keys
+from fvla_rl.envs.privileged import state_layout
 
 
 @dataclass
@@ -60,7 +61,7 @@ class EpisodeWorker:
         res = rec.record(seed)
         info = dict(planner_success=res.planner_success, converted_success=res.converted_success,
                     length=res.length, plan_seconds=res.plan_seconds, total_seconds=res.total_seconds,
-                    control_freq=rec.control_freq)
+                    control_freq=rec.control_freq, privileged_layout=state_layout(rec.task))
         ok = res.episode is not None
         return EpisodeResult(task, seed, self.worker_id, res.episode, ok, info, time.perf_counter() - t0)
 
@@ -87,7 +88,7 @@ class EpisodeWorker:
         episode = _rollout_to_rows(traj)
         success = bool(episode[keys.NEXT, keys.SUCCESS].any())
         info = dict(length=episode.batch_size[0], success=success,
-                    ret=float(episode[keys.NEXT, keys.REWARD].sum()))
+                    ret=float(episode[keys.NEXT, keys.REWARD].sum()), privileged_layout=state_layout(env.task))
         return EpisodeResult(task, seed, self.worker_id, episode, True, info, time.perf_counter() - t0)
 
     def close(self) -> None:
@@ -99,7 +100,7 @@ class EpisodeWorker:
 
 def _rollout_to_rows(traj):
     """A TorchRL rollout ``[L]`` -> store rows (observation at t, action at t, flags of t+1)."""
-    rows = traj.select(keys.PIXELS, keys.PROPRIO, keys.ACTION).clone()
+    rows = traj.select(keys.PIXELS, keys.PROPRIO, keys.ACTION, keys.PRIVILEGED_STATE, strict=False).clone()
     nxt = traj[keys.NEXT]
     flags = nxt.select(keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS, keys.REWARD).clone()
     flags[keys.DONE][-1] = True  # an episode cut at max_steps still ends here in the store

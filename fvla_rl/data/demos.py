@@ -13,8 +13,9 @@ passes, each in its own long-lived env:
    envs are reset with the seed and set to the captured initial state, then ManiSkill's
    ``from_pd_joint_pos`` steps the planning env with each joint target and the target env with
    the equivalent end-effector action(s) (it re-steps up to 4 times when an action had to be
-   clipped). A wrapper on the target env records observation, action, reward and success at every
-   step it takes. For ``control_mode="pd_joint_pos"`` the planned actions are replayed as they are.
+   clipped). A wrapper on the target env records observation, privileged state (TCP, object and goal
+   poses from the scene, :mod:`fvla_rl.envs.privileged`), action, reward and success at every step it
+   takes. For ``control_mode="pd_joint_pos"`` the planned actions are replayed as they are.
 
 Why a separate state-only planning env (measured on the shared 2-core CPU box, 64x64, lite wrist
 camera; ``python -m fvla_rl.benchmarks.demos --compare-planning``): a 74-step PickCube plan takes
@@ -59,12 +60,13 @@ import numpy as np
 from fvla_rl import keys
 from fvla_rl.envs.maniskill import (
     PROPRIO_DIM,
-    _set_wristcam_urdf,
-    _two_views,
     canonical_task,
     make_gym_env,
+    set_wristcam_urdf,
     software_rendering,
+    two_views,
 )
+from fvla_rl.envs.privileged import read_state_np
 
 _SOLUTIONS_PKG = "mani_skill.examples.motionplanning.panda.solutions"
 _NO_LIMIT = 100_000  # max_episode_steps for both envs: demos often outlast a task's limit
@@ -203,24 +205,27 @@ def _frame_recorder_cls():
     gym = _gym()
 
     class FrameRecorder(gym.Wrapper):
-        """Records (obs, action, reward, success) on every step of the target env.
+        """Records (obs, privileged state, action, reward, success) on every step of the target env.
 
         ``start(obs)`` sets the first frame's observation; each ``step`` appends the action taken at
         the current frame and its outcome, then the next observation. Raises :class:`_DemoComplete`
         after the first successful step.
         """
 
+        task: str = ""  # canonical id: picks the fields of the privileged state
+
         def start(self, obs):
-            self.pixels, self.proprio = [], []
+            self.pixels, self.proprio, self.states = [], [], []
             self.actions, self.rewards, self.successes = [], [], []
             self._add_obs(obs)
 
         def _add_obs(self, obs):
             import torch
 
-            pixels, proprio = _two_views(obs, torch)
+            pixels, proprio = two_views(obs, torch)
             self.pixels.append(pixels.reshape(pixels.shape[-4:]).cpu().numpy())
             self.proprio.append(proprio.reshape(-1).cpu().numpy())
+            self.states.append(read_state_np(self.env.unwrapped, self.task))
 
         def step(self, action):
             obs, reward, terminated, truncated, info = super().step(action)
@@ -286,6 +291,7 @@ class DemoRecorder:
                 max_episode_steps=_NO_LIMIT,
             )
         )
+        self._target.task = self.task
         self.make_seconds = time.perf_counter() - t0
 
     @property
@@ -321,7 +327,7 @@ class DemoRecorder:
             )
 
         if self.reconfigure:  # a reconfigure rebuilds the robot from the class-wide URDF path: pin ours
-            _set_wristcam_urdf(self.lite_wrist_camera)
+            set_wristcam_urdf(self.lite_wrist_camera)
         # ---- 1. plan (state-only env, pd_joint_pos)
         error = None
         try:
@@ -369,6 +375,7 @@ class DemoRecorder:
             {
                 keys.PIXELS: torch.from_numpy(np.stack(rec.pixels)),
                 keys.PROPRIO: torch.from_numpy(np.stack(rec.proprio).astype(np.float32)),
+                keys.PRIVILEGED_STATE: torch.from_numpy(np.stack(rec.states).astype(np.float32)),
                 keys.ACTION: torch.from_numpy(np.stack(rec.actions).astype(np.float32)),
                 keys.STEP: torch.arange(n, dtype=torch.int64),
                 keys.NEXT: {

@@ -7,7 +7,9 @@ Layout of a store directory::
     <store>/latents/       latent caches of tokenizers (fvla_rl.models), keyed by fingerprint
 
 Rows are frames in the per-step layout of :mod:`fvla_rl.keys`; an episode is a contiguous run of
-rows with one ``episode`` id. The writer is a single process (the collect driver): it writes an
+rows with one ``episode`` id. The optional ``privileged_state`` column (collected stores) comes with
+its per-task layout in ``meta.json`` (``privileged_state``; null when the frames have none, e.g.
+imported data): read it with :meth:`EpisodeStore.privileged_layout` / :meth:`EpisodeStore.privileged_state`. The writer is a single process (the collect driver): it writes an
 episode's rows after the last committed frame, then rewrites ``meta.json`` atomically (write to a
 temporary file, then rename). ``meta.json`` is the commit point: rows past its ``num_frames`` are
 leftovers of an interrupted write, invisible to readers and overwritten by the next append. So a
@@ -108,6 +110,9 @@ class StoreMeta:
     proprio_stats: RunningStats = field(default_factory=RunningStats)
     failed_seeds: dict[str, list[int]] = field(default_factory=dict)  # task -> seeds that gave no episode
     row_schema: dict[str, list] = field(default_factory=dict)  # key -> [shape, dtype]
+    # None: the frames carry no privileged state (e.g. imported LeRobot data). Else {"dim": S, "tasks":
+    # {task: {field: [start, stop)}}}, each field a pose (p xyz, q wxyz) (fvla_rl.envs.privileged).
+    privileged_state: dict | None = None
     provenance: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 
@@ -253,8 +258,13 @@ class EpisodeStore:
         seed: int | None = None,
         worker: int | None = None,
         source: str = "unknown",
+        privileged_layout: dict[str, list[int]] | None = None,
     ) -> EpisodeRecord:
-        """Write one whole episode (a TensorDict ``[L]`` in the per-step layout) and commit it."""
+        """Write one whole episode (a TensorDict ``[L]`` in the per-step layout) and commit it.
+
+        An episode with ``privileged_state`` needs the task's ``privileged_layout`` (field -> [start, stop))
+        once per task; it is kept in the metadata.
+        """
         self._require_writable()
         length = int(episode.batch_size[0]) if episode.batch_dims else 0
         if episode.batch_dims != 1 or length == 0:
@@ -279,6 +289,7 @@ class EpisodeStore:
             diff = {k: (self.meta.row_schema.get(k), schema.get(k)) for k in set(schema) | set(self.meta.row_schema)
                     if self.meta.row_schema.get(k) != schema.get(k)}
             raise StoreError(f"episode layout differs from the store's (key: (store, episode)): {diff}")
+        self._record_privileged_layout(rows, task, privileged_layout)
         self.storage.set(torch.arange(start, start + length), rows)
         success = bool(rows[keys.NEXT, keys.SUCCESS].any()) if (keys.NEXT, keys.SUCCESS) in rows.keys(True) else False
         rec = EpisodeRecord(ep_id, task, start, length, seed, worker, source, success)
@@ -289,6 +300,25 @@ class EpisodeStore:
             self.meta.proprio_stats.update(rows[keys.PROPRIO])
         self._commit()
         return rec
+
+    def _record_privileged_layout(self, rows, task: str, layout: dict[str, list[int]] | None) -> None:
+        if keys.PRIVILEGED_STATE not in rows.keys():
+            if layout is not None:
+                raise StoreError(f"a privileged_layout was given for {task} but the episode has no {keys.PRIVILEGED_STATE!r}.")
+            return
+        dim = int(rows[keys.PRIVILEGED_STATE].shape[-1])
+        known = (self.meta.privileged_state or {}).get("tasks", {}).get(task)
+        layout = layout or known
+        if layout is None:
+            raise StoreError(f"the episode of {task} has {keys.PRIVILEGED_STATE!r} but no privileged_layout was given: "
+                             "pass privileged_layout=fvla_rl.envs.privileged.state_layout(task).")
+        layout = {k: [int(a), int(b)] for k, (a, b) in layout.items()}
+        if known is not None and known != layout:
+            raise StoreError(f"the privileged_layout of {task} differs from the store's: {layout} vs {known}.")
+        if any(not 0 <= a < b <= dim for a, b in layout.values()):
+            raise StoreError(f"the privileged_layout of {task} {layout} does not fit a {dim}-float state.")
+        self.meta.privileged_state = self.meta.privileged_state or {"dim": dim, "tasks": {}}
+        self.meta.privileged_state["tasks"][task] = layout
 
     def mark_failed(self, task: str, seed: int) -> None:
         """Remember a seed that produced no episode (planner/conversion failure) so reruns skip it."""
@@ -331,6 +361,21 @@ class EpisodeStore:
         starts = torch.tensor([e.start for e in self.meta.episodes], dtype=torch.int64)
         lengths = torch.tensor([e.length for e in self.meta.episodes], dtype=torch.int64)
         return starts, lengths
+
+    def privileged_layout(self) -> dict[str, dict[str, list[int]]]:
+        """Task -> field -> ``[start, stop)`` in ``privileged_state``; a :class:`StoreError` if none is recorded."""
+        if self.meta.privileged_state is None:
+            raise StoreError(
+                f"the store at {self.path} has no {keys.PRIVILEGED_STATE!r} (meta.json: privileged_state is null; "
+                "imported datasets carry none, nor do stores collected before it was recorded). "
+                f"Collect a store with `fvla collect store=...` (ManiSkill records it with every frame)."
+            )
+        return self.meta.privileged_state["tasks"]
+
+    def privileged_state(self, rows: torch.Tensor) -> torch.Tensor:
+        """``privileged_state`` of storage rows ``[W]`` as float32 ``[W, S]`` (StoreError if the store has none)."""
+        self.privileged_layout()
+        return self.storage._storage[keys.PRIVILEGED_STATE][rows].as_subclass(torch.Tensor).clone()
 
     def seeds_done(self) -> set[tuple[str, int]]:
         return {(e.task, e.seed) for e in self.meta.episodes if e.seed is not None}

@@ -2,7 +2,8 @@
 
 Each step yields the per-step layout of :mod:`fvla_rl.keys`: ``pixels`` ``[V=2, 3, R, R]`` uint8
 (third-person ``base_camera`` then wrist ``hand_camera``, robot ``panda_wristcam``), ``proprio``
-``[18]`` (qpos then qvel), ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
+``[18]`` (qpos then qvel), ``privileged_state`` ``[28]`` (TCP, object and goal poses read from the
+scene, :mod:`fvla_rl.envs.privileged`), ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
 
 Paths:
 
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from fvla_rl import keys
+from fvla_rl.envs import privileged
 
 PROPRIO_DIM = 18  # panda qpos (9) + qvel (9)
 
@@ -177,7 +179,7 @@ def _stock_urdf() -> Path:
     return Path(PACKAGE_ASSET_DIR) / "robots" / "panda" / "panda_v3.urdf"
 
 
-def _set_wristcam_urdf(lite: bool) -> None:
+def set_wristcam_urdf(lite: bool) -> None:
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
     PandaWristCam.urdf_path = str(lite_wristcam_urdf() if lite else _stock_urdf())
@@ -205,7 +207,7 @@ def make_gym_env(
     check_assets(task)
     if lite_wrist_camera is None:
         lite_wrist_camera = software_rendering()
-    _set_wristcam_urdf(lite_wrist_camera)
+    set_wristcam_urdf(lite_wrist_camera)
     if sim_backend is None:
         sim_backend = "cpu" if num_envs == 1 else "gpu"
     kwargs = dict(
@@ -223,7 +225,7 @@ def make_gym_env(
     return gym.make(task, **kwargs)
 
 
-def _two_views(obs: dict, xp) -> tuple:
+def two_views(obs: dict, xp) -> tuple:
     """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., 18] float32)."""
     views = [obs["sensor_data"][cam]["rgb"] for cam in keys.VIEWS]
     stack = xp.stack(views, axis=-4) if xp is np else xp.stack(views, dim=-4)
@@ -239,27 +241,31 @@ def _obs_wrapper_cls():
     import gymnasium as gym
 
     class TwoViewObservation(gym.ObservationWrapper):
-        """ManiSkill's nested obs -> {pixels, proprio}; works on numpy (CPU) and torch (GPU)."""
+        """ManiSkill's nested obs -> {pixels, proprio, privileged_state}; numpy (CPU) or torch (GPU)."""
 
-        def __init__(self, env, resolution: int, batched: bool):
+        def __init__(self, env, resolution: int, batched: bool, task: str):
             super().__init__(env)
             lead = (env.unwrapped.num_envs,) if batched else ()
             self.observation_space = gym.spaces.Dict(
                 {
                     keys.PIXELS: gym.spaces.Box(0, 255, lead + (len(keys.VIEWS), 3, resolution, resolution), np.uint8),
                     keys.PROPRIO: gym.spaces.Box(-np.inf, np.inf, lead + (PROPRIO_DIM,), np.float32),
+                    keys.PRIVILEGED_STATE: gym.spaces.Box(-np.inf, np.inf, lead + (privileged.STATE_DIM,), np.float32),
                 }
             )
-            self._np = not batched
+            self._np, self.task = not batched, task
 
         def observation(self, obs):
+            # the scene holds the state of the frame being observed (obs comes right after reset/step)
             if self._np:
-                pixels, proprio = _two_views(obs, np)
-                return {keys.PIXELS: np.ascontiguousarray(pixels), keys.PROPRIO: proprio}
+                pixels, proprio = two_views(obs, np)
+                return {keys.PIXELS: np.ascontiguousarray(pixels), keys.PROPRIO: proprio,
+                        keys.PRIVILEGED_STATE: privileged.read_state_np(self.env.unwrapped, self.task)}
             import torch
 
-            pixels, proprio = _two_views(obs, torch)
-            return {keys.PIXELS: pixels.contiguous(), keys.PROPRIO: proprio}
+            pixels, proprio = two_views(obs, torch)
+            return {keys.PIXELS: pixels.contiguous(), keys.PROPRIO: proprio,
+                    keys.PRIVILEGED_STATE: privileged.read_state(self.env.unwrapped, self.task)}
 
     return TwoViewObservation
 
@@ -289,12 +295,12 @@ def make_env(
     if num_envs == 1:
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
-        env = _obs_wrapper_cls()(CPUGymWrapper(raw), resolution, batched=False)
+        env = _obs_wrapper_cls()(CPUGymWrapper(raw), resolution, batched=False, task=canonical_task(task))
         wrapped = cpu_cls(env, device=device or "cpu")
     else:  # GPU physics + rendering: the ManiSkill env itself is batched (torch tensors on the sim
         # device), so it stays a gym.Env under the observation wrapper; TorchRL resets all sub-envs
         # together (no partial resets). Written for CUDA machines, not run on the CPU machines.
-        env = _obs_wrapper_cls()(raw, resolution, batched=True)
+        env = _obs_wrapper_cls()(raw, resolution, batched=True, task=canonical_task(task))
         wrapped = gpu_cls(env, device=device or "cuda", num_envs=num_envs)
     wrapped.set_info_dict_reader(_success_reader(wrapped))
     task_name = canonical_task(task)

@@ -96,7 +96,8 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
             elif remaining[res.task] > 0:  # an in-flight job may finish after its task completed
                 store.meta.control_freq = store.meta.control_freq or res.info["control_freq"]
                 store.append_episode(res.episode, task=res.task, instruction=instruction_for(res.task),
-                                     seed=res.seed, worker=res.worker, source="motion_planning")
+                                     seed=res.seed, worker=res.worker, source="motion_planning",
+                                     privileged_layout=res.info.get("privileged_layout"))
                 remaining[res.task] -= 1
                 frames += res.info["length"]
                 bar.update(1)

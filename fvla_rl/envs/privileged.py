@@ -1,0 +1,78 @@
+"""Privileged task state: the poses of the TCP, the task's objects and its goal, read from the scene.
+
+ManiSkill's rgb observation holds no object poses (e.g. PickCube's ``_get_obs_extra`` adds
+``obj_pose`` only when "state" is in the obs mode), so the state is read from the task's scene
+objects instead, whatever the obs mode. Every field is a pose of 7 floats, position xyz then
+quaternion wxyz (ManiSkill's ``raw_pose``), in the world frame. A frame's vector has
+:data:`STATE_DIM` floats whatever the task (one row layout per store, tasks mixed); the fields of a
+task fill it from the start and the rest is NaN (not zeros: a reader that ignores the layout sees it).
+
+The layout of a task (field -> ``[start, stop)``) is :func:`state_layout`; the store keeps it per
+task in its metadata. Field names are shared across tasks where the object plays the same role
+(``cube`` in PickCube and PushCube, ``goal`` for the goal marker or region), so a probe or a critic
+can pool tasks by field.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+POSE_DIM = 7  # p xyz, q wxyz
+MAX_FIELDS = 4
+STATE_DIM = POSE_DIM * MAX_FIELDS
+TCP = "tcp"
+
+# Task -> (field name, attribute of the unwrapped ManiSkill env holding an Actor or a Pose), TCP excluded.
+TASK_FIELDS: dict[str, tuple[tuple[str, str], ...]] = {
+    "PickCube-v1": (("cube", "cube"), ("goal", "goal_site")),
+    "PushCube-v1": (("cube", "obj"), ("goal", "goal_region")),
+    "PullCube-v1": (("cube", "obj"), ("goal", "goal_region")),
+    "StackCube-v1": (("cube", "cubeA"), ("cube_b", "cubeB")),
+    "LiftPegUpright-v1": (("peg", "peg"),),
+    "PlugCharger-v1": (("charger", "charger"), ("receptacle", "receptacle"), ("goal", "goal_pose")),
+    "PullCubeTool-v1": (("cube", "cube"), ("tool", "l_shape_tool")),
+    "StackPyramid-v1": (("cube", "cubeA"), ("cube_b", "cubeB"), ("cube_c", "cubeC")),
+    "PlaceSphere-v1": (("sphere", "obj"), ("goal", "bin")),
+    "PegInsertionSide-v1": (("peg", "peg"), ("goal", "box_hole_pose")),
+    "PokeCube-v1": (("cube", "cube"), ("peg", "peg"), ("goal", "goal_region")),
+    "RollBall-v1": (("ball", "ball"), ("goal", "goal_region")),
+    "PushT-v1": (("tee", "tee"), ("goal", "goal_tee")),
+}
+"""Tasks without an entry record the TCP pose only (their layout says so)."""
+
+
+def state_layout(task: str) -> dict[str, list[int]]:
+    """Field -> ``[start, stop)`` in the :data:`STATE_DIM` vector of ``task`` (canonical id), TCP first."""
+    names = [TCP] + [name for name, _ in TASK_FIELDS.get(task, ())]
+    return {name: [i * POSE_DIM, (i + 1) * POSE_DIM] for i, name in enumerate(names)}
+
+
+def position_slices(layout: dict[str, list[int]]) -> dict[str, slice]:
+    """``<field>_pos`` -> the slice of its xyz position, for every field of a layout."""
+    return {f"{name}_pos": slice(start, start + 3) for name, (start, _) in layout.items()}
+
+
+def _raw_pose(obj):
+    pose = obj.pose if hasattr(obj, "pose") else obj  # an Actor/Link, or a Pose (PlugCharger's goal_pose)
+    return pose.raw_pose
+
+
+def read_state(env, task: str):
+    """The privileged state of a (batched) ManiSkill env: torch float32 ``[num_envs, STATE_DIM]``.
+
+    ``env`` is the unwrapped ManiSkill env; ``task`` its canonical id (picks the fields).
+    """
+    import torch
+
+    objs = [env.agent.tcp] + [getattr(env, attr) for _, attr in TASK_FIELDS.get(task, ())]
+    poses = [_raw_pose(o).reshape(-1, POSE_DIM).float() for o in objs]
+    n = max(p.shape[0] for p in poses)
+    out = torch.full((n, STATE_DIM), float("nan"), dtype=torch.float32, device=poses[0].device)
+    for i, p in enumerate(poses):
+        out[:, i * POSE_DIM : (i + 1) * POSE_DIM] = p  # a static Pose ([1, 7]) broadcasts over envs
+    return out
+
+
+def read_state_np(env, task: str) -> np.ndarray:
+    """:func:`read_state` of a single (CPU) env as numpy ``[STATE_DIM]``."""
+    return read_state(env, task)[0].cpu().numpy()

@@ -1,0 +1,75 @@
+"""Privileged task state: per-task layouts, and the state through collect and the store (real simulator)."""
+
+import math
+
+import pytest
+import torch
+
+from fvla_rl import keys
+from fvla_rl.envs.privileged import MAX_FIELDS, POSE_DIM, STATE_DIM, TASK_FIELDS, position_slices, state_layout
+
+
+def test_layout_names_cube_and_goal_positions_of_the_embedded_suite():
+    for task in ("PickCube-v1", "PushCube-v1"):
+        layout = state_layout(task)
+        assert layout == {"tcp": [0, 7], "cube": [7, 14], "goal": [14, 21]}
+        assert position_slices(layout)["cube_pos"] == slice(7, 10)
+
+
+def test_every_task_layout_fits_the_state_vector():
+    for task in TASK_FIELDS:
+        stops = [b for _, b in state_layout(task).values()]
+        assert len(stops) <= MAX_FIELDS and max(stops) <= STATE_DIM
+    assert state_layout("SomeOtherTask-v1") == {"tcp": [0, POSE_DIM]}  # unknown task: TCP only, said so
+
+
+@pytest.mark.slow  # ~40 s on 2 CPU cores: one PickCube demo rendered at 32x32, in-process worker
+def test_state_round_trips_through_collect_and_the_store(tmp_path):
+    from fvla_rl.data.store import EpisodeStore
+    from fvla_rl.stages.collect import CollectConfig, collect
+
+    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=1, workers=0, resolution=32,
+                          store=str(tmp_path / "s"), progress=False))
+    store = EpisodeStore.open(tmp_path / "s")
+    layout = store.privileged_layout()["PickCube-v1"]
+    assert store.meta.row_schema[keys.PRIVILEGED_STATE] == [[STATE_DIM], "float32"]
+    ep = store.episode(0)
+    state = ep[keys.PRIVILEGED_STATE]
+    rec = store.meta.episodes[0]
+    torch.testing.assert_close(store.privileged_state(torch.arange(rec.start, rec.start + rec.length)), state,
+                               rtol=0, atol=0, equal_nan=True)
+    assert torch.isnan(state[:, 21:]).all() and not torch.isnan(state[:, :21]).any()
+    cube = state[:, slice(*layout["cube"])]
+    goal = state[:, slice(*layout["goal"])]
+    tcp = state[:, slice(*layout["tcp"])]
+    # cube of half size 0.02 resting on the table at the start; quaternions are unit
+    assert math.isclose(float(cube[0, 2]), 0.02, abs_tol=2e-3)
+    assert torch.allclose(cube[:, 3:].norm(dim=-1), torch.ones(len(cube)), atol=1e-4)
+    # PickCube succeeds with the cube within 2.5 cm of the goal, held by the gripper: the demo's last frame
+    # (the observation before the successful step) has them close, the first has them apart
+    assert float((cube[-1, :3] - goal[-1, :3]).norm()) < 0.05 < float((cube[0, :3] - goal[0, :3]).norm())
+    assert float((tcp[-1, :3] - cube[-1, :3]).norm()) < 0.03
+    assert (goal == goal[0]).all()  # the goal does not move within an episode
+
+
+def test_store_without_state_says_so(tmp_path, make_episode):
+    from fvla_rl.data.store import EpisodeStore, StoreError, StoreMeta
+
+    store = EpisodeStore.create(tmp_path / "s", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
+    store.append_episode(make_episode(5), task="PickCube-v1")
+    assert EpisodeStore.open(tmp_path / "s").meta.privileged_state is None
+    with pytest.raises(StoreError, match="has no 'privileged_state'.*fvla collect"):
+        store.privileged_layout()
+
+
+def test_state_without_layout_is_refused(tmp_path, make_episode):
+    from fvla_rl.data.store import EpisodeStore, StoreError, StoreMeta
+
+    store = EpisodeStore.create(tmp_path / "s", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
+    ep = make_episode(5)
+    ep.set(keys.PRIVILEGED_STATE, torch.zeros(5, STATE_DIM))
+    with pytest.raises(StoreError, match="no privileged_layout"):
+        store.append_episode(ep, task="PickCube-v1")
+    store.append_episode(ep, task="PickCube-v1", privileged_layout=state_layout("PickCube-v1"))
+    store.append_episode(ep, task="PickCube-v1")  # known for the task from now on
+    assert EpisodeStore.open(tmp_path / "s").privileged_layout() == {"PickCube-v1": state_layout("PickCube-v1")}
