@@ -18,6 +18,9 @@ steps: 300
 batch_size: 4
 fit_frames: 5             # train on the first 5 of each clip's frames (~3x cheaper; see the stage docstring)
 lr: 0.002
+lr_schedule: constant     # constant | cosine (linear warm-up over warmup_steps, cosine to 5% of lr)
+warmup_steps: 0
+object_weight: 0.0        # extra loss weight on pixels that differ from the batch background (cube, goal, arm)
 kl_weight: 1.0e-06
 base_dim: 16
 decoder_base_dim: 16
@@ -32,6 +35,10 @@ build_cache: true
 cache_stride: 4
 cache_batch_size: 8
 cache_dtype: float16
+
+# probe (fvla_rl/stages/probe.py): ridge from a window's first latent frame to the object positions, held out
+probe: true
+probe_stride: 2
 
 plots: true
 threads: 1                # torch intra-op threads (0: torch default); 2 under contention measured 10x slower

@@ -2,6 +2,7 @@
 
     fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
     fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
+    fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
     fvla store-summary STORE                 episodes / frames per task, sizes, success
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.1 / v3.0)
@@ -89,6 +90,7 @@ def _bench(argv):
 COMMANDS = {
     "collect": _module("fvla_rl.stages.collect"),
     "tokenizer": _module("fvla_rl.stages.tokenizer"),
+    "probe": lambda argv: __import__("fvla_rl.stages.probe", fromlist=["main"]).main(argv),
     "store-summary": _store_summary,
     "export-video": _export_video,
     "import-lerobot": _lerobot,

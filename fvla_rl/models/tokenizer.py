@@ -273,6 +273,39 @@ def reconstruction_psnr(vae: nn.Module, clips: list[torch.Tensor]) -> float:
     return float(sum(vals) / len(vals))
 
 
+def lr_factor(schedule: str, steps: int, warmup_steps: int = 0) -> Callable[[int], float]:
+    """Multiplier of the base learning rate at a step (``LambdaLR``): constant, or warm-up + cosine to 5%."""
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {schedule!r}")
+
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if schedule == "constant":
+            return 1.0
+        t = min(1.0, (step - warmup_steps) / max(1, steps - warmup_steps))
+        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
+
+    return factor
+
+
+def object_weights(video: torch.Tensor, batch: int, weight: float, threshold: float = 0.05) -> torch.Tensor:
+    """Per-pixel loss weights ``[B*V, 1, T, R, R]``: 1 + ``weight`` where a pixel differs from the background.
+
+    ``video`` is ``[B*V, 3, T, R, R]`` in [-1, 1] (view-minor, as :func:`_clips_to_video` lays it out); the
+    background of a view is its per-pixel median over the batch's clips and frames. A pixel is foreground
+    when a channel differs by more than ``threshold`` of the pixel range (5%), dilated by one pixel.
+    """
+    bv, c, t, h, w = video.shape
+    v = bv // batch
+    per_view = video.reshape(batch, v, c, t, h, w).permute(1, 2, 0, 3, 4, 5).reshape(v, c, batch * t, h, w)
+    background = per_view.median(dim=2).values  # [V, 3, R, R]
+    diff = (video.reshape(batch, v, c, t, h, w) - background[None, :, :, None]).abs().amax(2)  # [B, V, T, R, R]
+    mask = (diff > 2 * threshold).float().reshape(bv * t, 1, h, w)
+    mask = torch.nn.functional.max_pool2d(mask, 3, stride=1, padding=1).reshape(bv, t, 1, h, w).transpose(1, 2)
+    return 1.0 + weight * mask
+
+
 def fit_compact_vae(
     clip_iter: Iterable[torch.Tensor],
     steps: int,
@@ -285,6 +318,9 @@ def fit_compact_vae(
     save_dir: str | os.PathLike | None = None,
     seed: int = 0,
     on_step: Callable[[int, float], None] | None = None,
+    lr_schedule: Literal["constant", "cosine"] = "constant",
+    warmup_steps: int = 0,
+    object_weight: float = 0.0,
 ) -> FitResult:
     """Fit a compact ``AutoencoderKLWan`` on uint8 clips ``[B, T, V, 3, R, R]`` (T = 4N+1).
 
@@ -295,6 +331,12 @@ def fit_compact_vae(
     ``eval_batches`` clips are held out of training for the reported PSNR (they may have another
     4N+1 length than the training clips: the VAE is causal-convolutional in time). ``on_step(step, loss)``
     is called after every optimiser step (the tokenizer stage's progress bar).
+
+    ``lr_schedule="cosine"``: linear warm-up over ``warmup_steps``, then cosine decay to 5% of ``lr`` at
+    ``steps``. ``object_weight`` > 0 up-weights the pixels that differ from the batch's background (the
+    per-view median over the batch's clips and frames: the static table and wall), i.e. the cube, the
+    goal marker and the arm, which a plain MSE blurs away because they cover a few percent of the frame
+    (:func:`object_weights`).
     """
     AutoencoderKLWan = _import_wan()
     torch.manual_seed(seed)
@@ -303,6 +345,7 @@ def fit_compact_vae(
     held_out = [next(it) for _ in range(eval_batches)]
     psnr_before = reconstruction_psnr(vae, held_out)
     opt = torch.optim.AdamW(vae.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(lr_schedule, steps, warmup_steps))
     losses = []
     recent: list[torch.Tensor] = []  # the last training batches, for the latent statistics
     vae.train()
@@ -315,10 +358,15 @@ def fit_compact_vae(
         x = _clips_to_video(clips)
         posterior = vae.encode(x).latent_dist
         rec = vae.decode(posterior.sample()).sample
-        loss = (rec - x).pow(2).mean() + kl_weight * posterior.kl().mean()
+        err = (rec - x).pow(2)
+        if object_weight > 0:
+            w = object_weights(x, clips.shape[0], object_weight)
+            err = err * w / w.mean()
+        loss = err.mean() + kl_weight * posterior.kl().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sched.step()
         losses.append(loss.item())
         recent = (recent + [clips])[-max(eval_batches, 1):]
         if on_step is not None:

@@ -76,6 +76,9 @@ class TokenizerStageConfig:
     batch_size: int = 4  # clips per step (each has 2 views)
     fit_frames: int | None = 5  # train on the first fit_frames of each clip's frames; None: all (see docstring)
     lr: float = 2e-3
+    lr_schedule: str = "constant"  # "constant" or "cosine" (warm-up, then cosine to 5% of lr)
+    warmup_steps: int = 0
+    object_weight: float = 0.0  # extra loss weight on pixels that differ from the background (cube, goal, arm)
     kl_weight: float = 1e-6
     base_dim: int = 16  # compact widths
     decoder_base_dim: int = 16
@@ -89,6 +92,8 @@ class TokenizerStageConfig:
     cache_stride: int = 4  # a window every cache_stride frames of each episode (cost ~ frames / stride)
     cache_batch_size: int = 8
     cache_dtype: str = "float16"
+    probe: bool = True  # linear probe tokens -> object positions on held-out episodes (fvla_rl.stages.probe)
+    probe_stride: int = 2
     plots: bool = True
     threads: int = 1  # torch intra-op threads (0: torch default); 2 threads on the shared 2-core box ran 10x slower
     progress: bool = True
@@ -112,7 +117,8 @@ class TokenizerStageConfig:
 
     def fit_key(self) -> dict:
         """The fields that determine the fitted weights (with the store's identity): equal keys -> reuse."""
-        names = ("preset", "horizon", "frames", "steps", "batch_size", "fit_frames", "lr", "kl_weight", "base_dim",
+        names = ("preset", "horizon", "frames", "steps", "batch_size", "fit_frames", "lr", "lr_schedule", "warmup_steps",
+                 "object_weight", "kl_weight", "base_dim",
                  "decoder_base_dim", "num_res_blocks", "holdout_fraction", "eval_clips", "seed")
         return {k: getattr(self, k) for k in names}
 
@@ -307,7 +313,9 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
             try:
                 res = fit_compact_vae(clips(), cfg.steps, lr=cfg.lr, kl_weight=cfg.kl_weight, base_dim=cfg.base_dim,
                                       decoder_base_dim=cfg.decoder_base_dim, num_res_blocks=cfg.num_res_blocks,
-                                      eval_batches=len(eval_clips), save_dir=out, seed=cfg.seed, on_step=on_step)
+                                      eval_batches=len(eval_clips), save_dir=out, seed=cfg.seed, on_step=on_step,
+                                      lr_schedule=cfg.lr_schedule, warmup_steps=cfg.warmup_steps,
+                                      object_weight=cfg.object_weight)
             finally:
                 bar.close()
             seconds = time.perf_counter() - t0
@@ -336,6 +344,11 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
                 "config": asdict(cfg),
                 "fit_config": fit_key,
             }
+            if cfg.probe:
+                from fvla_rl.stages.probe import probe_section
+
+                report["probe"] = probe_section(store, VideoTokenizer(res.vae, clip_frames, cfg.recon_frame), train_eps,
+                                                held_eps, stride=cfg.probe_stride, seed=cfg.seed, out=out, plots=cfg.plots)
             if cfg.plots:
                 save_loss_png(out / "loss.png", res.losses)
                 save_recon_png(out / "recon.png", eval_clips, [reconstruct(res.vae, c) for c in eval_clips])
@@ -419,6 +432,12 @@ def format_result(r: TokenizerStageResult) -> str:
     how = (f"fitted {rep.get('steps')} steps in {rep.get('seconds')} s" if r.fitted
            else "reused" if rep.get("preset") == "compact" else "pretrained")
     lines = [f"tokenizer {rep.get('preset')} in {r.out}: {how}; {psnr}; fingerprint {r.tokenizer.fingerprint()}"]
+    if "r2_held_out" in rep.get("probe", {}):
+        from fvla_rl.stages.probe import format_probe_table
+
+        lines.append(format_probe_table(rep["probe"]))
+    elif "probe" in rep:
+        lines.append(f"probe skipped: {rep['probe']['skipped']}")
     if r.cache is not None:
         meta = json.loads((r.cache.path / "meta.json").read_text())
         size = sum(f.stat().st_size for f in r.cache.path.iterdir() if f.is_file())
