@@ -25,7 +25,7 @@ kl_weight: 1.0e-06
 base_dim: 16
 decoder_base_dim: 16
 num_res_blocks: 1
-holdout_fraction: 0.1
+holdout_fraction: 0.25      # last quarter of the episodes (by id) held out for PSNR and the probe
 eval_clips: 4
 seed: 0
 force: false

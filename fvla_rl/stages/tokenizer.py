@@ -83,7 +83,7 @@ class TokenizerStageConfig:
     base_dim: int = 16  # compact widths
     decoder_base_dim: int = 16
     num_res_blocks: int = 1
-    holdout_fraction: float = 0.1  # last fraction of the eligible episodes (at least one) held out for PSNR
+    holdout_fraction: float = 0.25  # last fraction of the eligible episodes (at least one) held out for PSNR
     eval_clips: int = 4  # held-out clips (full length) for PSNR and recon.png
     seed: int = 0
     force: bool = False  # refit even if out holds a tokenizer fitted with this config
