@@ -227,8 +227,9 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="compact", choices=("compact", "wan2.2"))
     p.add_argument("--out", default=None, help="where probe.json and probe.png go (default: the tokenizer directory)")
     p.add_argument("--stride", type=int, default=2, help="probe every stride-th frame of each episode (default 2)")
-    p.add_argument("--holdout-fraction", type=float, default=0.25,
-                   help="held-out episodes when the tokenizer's fit_report.json names no split (default 0.25)")
+    p.add_argument("--holdout-fraction", type=float, default=None,
+                   help="hold out the last fraction of the store's episodes (default: the split named by the "
+                        "tokenizer's fit_report.json, else 0.25)")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
     from fvla_rl.models.tokenizer import build_tokenizer
@@ -243,10 +244,10 @@ def main(argv=None) -> int:
         tokenizer = build_tokenizer(a.preset, pretrained_path=str(tok_dir))
         fit = tok_dir / "fit_report.json"
         split = json.loads(fit.read_text()) if fit.exists() else {}
-        if split.get("train_episodes") and split.get("held_out_episodes"):
+        if a.holdout_fraction is None and split.get("train_episodes") and split.get("held_out_episodes"):
             train, held = split["train_episodes"], split["held_out_episodes"]
         else:
-            train, held = make_split(store, 1, a.holdout_fraction)
+            train, held = make_split(store, 1, a.holdout_fraction or 0.25)
         out = Path(a.out) if a.out else tok_dir
         out.mkdir(parents=True, exist_ok=True)
         report = run_probe(store, tokenizer, train, held, stride=a.stride, out=out)

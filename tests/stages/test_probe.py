@@ -76,3 +76,6 @@ def test_cli_writes_the_table_with_the_fit_split(store, tmp_path, capsys):
     rep = json.loads((vae_dir / "probe.json").read_text())
     assert rep["held_out_episodes"] == [3, 4, 5] and rep["stride"] == 3
     assert "random_vae" in capsys.readouterr().out
+    assert main([str(store.path), "--tokenizer", str(vae_dir), "--holdout-fraction", "0.34", "--out", str(tmp_path / "o")]) == 0
+    rep = json.loads((tmp_path / "o" / "probe.json").read_text())  # the store's last third, not the fit's split
+    assert rep["held_out_episodes"] == [4, 5] and rep["train_episodes"] == [0, 1, 2, 3]

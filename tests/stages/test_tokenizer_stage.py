@@ -146,3 +146,8 @@ def test_wan22_preset_loads_pretrained_weights_evaluates_and_shares_the_cache(fi
     assert not res.fitted and (tmp_path / "wan" / "recon.png").exists()
     assert report["psnr_held_out_db"] == pytest.approx(fitted.report["psnr_held_out_db"], abs=1e-2)
     assert res.cache.path == fitted.cache.path and not res.cache_built  # same weights and options: same cache
+
+
+def test_probe_section_says_why_a_store_without_state_is_not_probed(fitted):
+    assert "no 'privileged_state'" in fitted.report["probe"]["skipped"]
+    assert json.loads((fitted.out / "fit_report.json").read_text())["probe"] == fitted.report["probe"]
