@@ -1,6 +1,7 @@
 # Stage `tokenizer` (fvla_rl/stages/tokenizer.py): fit the compact VAE on the store's frames (or load
 # wan2.2), report reconstruction PSNR, build the latent cache under <store>/latents/.
-# The embedded default is the CPU one: compact widths 16, 300 steps of 4 five-frame clips at 64x64.
+# The embedded default is the CPU one: compact widths 16, 300 steps of 4 five-frame clips at 64x64, object-weighted
+# loss (measured in docs/stages/tokenizer.md).
 defaults:
   - tokenizer_schema
   - _self_
@@ -20,7 +21,7 @@ fit_frames: 5             # train on the first 5 of each clip's frames (~3x chea
 lr: 0.002
 lr_schedule: constant     # constant | cosine (linear warm-up over warmup_steps, cosine to 5% of lr)
 warmup_steps: 0
-object_weight: 0.0        # extra loss weight on pixels that differ from the batch background (cube, goal, arm)
+object_weight: 3.0        # extra loss weight on pixels that differ from the batch background (cube, goal, arm)
 kl_weight: 1.0e-06
 base_dim: 16
 decoder_base_dim: 16

@@ -78,7 +78,7 @@ class TokenizerStageConfig:
     lr: float = 2e-3
     lr_schedule: str = "constant"  # "constant" or "cosine" (warm-up, then cosine to 5% of lr)
     warmup_steps: int = 0
-    object_weight: float = 0.0  # extra loss weight on pixels that differ from the background (cube, goal, arm)
+    object_weight: float = 3.0  # extra loss weight on pixels that differ from the background (cube, goal, arm)
     kl_weight: float = 1e-6
     base_dim: int = 16  # compact widths
     decoder_base_dim: int = 16
