@@ -73,3 +73,22 @@ def test_state_without_layout_is_refused(tmp_path, make_episode):
     store.append_episode(ep, task="PickCube-v1", privileged_layout=state_layout("PickCube-v1"))
     store.append_episode(ep, task="PickCube-v1")  # known for the task from now on
     assert EpisodeStore.open(tmp_path / "s").privileged_layout() == {"PickCube-v1": state_layout("PickCube-v1")}
+
+
+@pytest.mark.slow  # ~15 s: one PushCube env at 32x32, 4 random steps
+def test_env_steps_and_rollout_rows_carry_the_state():
+    from fvla_rl.collectors.workers import _rollout_to_rows
+    from fvla_rl.envs.maniskill import make_env
+
+    env = make_env("PushCube", resolution=32)
+    try:
+        env.set_seed(0)
+        rows = _rollout_to_rows(env.rollout(4))
+    finally:
+        env.close()
+    state = rows[keys.PRIVILEGED_STATE]
+    assert state.shape == (4, STATE_DIM) and state.dtype == torch.float32
+    cube, goal = state[:, 7:14], state[:, 14:21]
+    assert torch.allclose(cube[:, 2], torch.full((4,), 0.02), atol=2e-3)  # resting on the table
+    assert torch.allclose(goal, goal[0].expand_as(goal), atol=1e-5)  # the goal region does not move
+    assert float((cube[0, :2] - goal[0, :2]).norm()) > 0.05
