@@ -23,6 +23,8 @@ What it does, top to bottom:
    on the same store reuses the saved VAE (``force=true`` refits); a changed fit config refits.
    ``wan2.2``: load it and report the held-out PSNR and ``recon.png`` into ``out``
    (default ``<store>/tokenizer/wan2.2``).
+   ``probe``: a linear probe from the fitted tokens to the object positions of the held-out episodes
+   (:mod:`fvla_rl.stages.probe`), its table in ``fit_report.json`` and ``probe.png``.
 3. ``build_cache``: tokenize every ``cache_stride``-th window of every episode into
    ``<store>/latents/latents-<tokenizer fingerprint>-<frame-strategy hash>/`` (``build_store_cache``).
    A cache that already covers those windows is reused; a new tokenizer (refit, other weights, other
