@@ -168,7 +168,8 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
                     continue
                 store.meta.control_freq = store.meta.control_freq or r.info["control_freq"]
                 store.append_episode(r.episode, task=r.task, instruction=instruction_for(r.task),
-                                     seed=r.seed, worker=r.worker, source="motion_planning")
+                                     seed=r.seed, worker=r.worker, source="motion_planning",
+                                     privileged_layout=r.info.get("privileged_layout"))
                 remaining[r.task] -= 1
                 frames += r.info["length"]
                 bar.update(1)

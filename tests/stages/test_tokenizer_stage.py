@@ -69,7 +69,7 @@ def test_fitted_tokenizer_loads_through_the_wan22_path_with_identical_latents(fi
 def test_fit_report_holds_psnr_and_held_out_psnr_improves(fitted):
     report = json.loads((fitted.out / "fit_report.json").read_text())
     assert fitted.fitted and report["steps"] == 40 and report["store_frames"] == EPISODES * LENGTH
-    assert report["held_out_episodes"] == [EPISODES - 1] and EPISODES - 1 not in report["train_episodes"]
+    assert report["held_out_episodes"] == [3] and 3 not in report["train_episodes"]  # every 4th id (split_episodes, 0.25)
     # measured 8.9 -> 11.9 dB held out (train 15.7 dB): four training episodes generalise only coarsely
     assert report["psnr_held_out_db"] > report["psnr_held_out_before_db"] + 1.5, report
     assert report["psnr_train_db"] > report["psnr_held_out_before_db"]
@@ -142,3 +142,8 @@ def test_wan22_preset_loads_pretrained_weights_evaluates_and_shares_the_cache(fi
     assert not res.fitted and (tmp_path / "wan" / "recon.png").exists()
     assert report["psnr_held_out_db"] == pytest.approx(fitted.report["psnr_held_out_db"], abs=1e-2)
     assert res.cache.path == fitted.cache.path and not res.cache_built  # same weights and options: same cache
+
+
+def test_probe_section_says_why_a_store_without_state_is_not_probed(fitted):
+    assert "no 'privileged_state'" in fitted.report["probe"]["skipped"]
+    assert json.loads((fitted.out / "fit_report.json").read_text())["probe"] == fitted.report["probe"]

@@ -100,7 +100,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.teacher import Teacher
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import AlignLoss
-    from fvla_rl.objectives.schedules import cosine_decay, make_lr_scheduler
+    from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import RunDir, check_finite, load_checkpoint, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics

@@ -98,7 +98,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.models.normalizer import Normalizer
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import PretrainLoss
-    from fvla_rl.objectives.schedules import make_lr_scheduler
+    from fvla_rl.schedules import make_lr_scheduler
     from fvla_rl.runs import RunDir, check_finite, load_checkpoint, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics

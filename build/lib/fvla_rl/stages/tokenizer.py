@@ -29,6 +29,8 @@ What it does, top to bottom (:func:`tokenizer_stage`):
    tokenizer (refit, other weights, other ``recon_frame`` / ``horizon`` / ``frames``) has another
    fingerprint, so it gets a new cache and the caches of the weights it replaced in ``out`` are deleted
    (``prune_replaced_caches``). ``CachedClipSampler`` reads it.
+   ``probe``: a linear probe from the fitted tokens to the object positions of the held-out episodes
+   (:mod:`fvla_rl.stages.probe`), its table in ``fit_report.json`` and ``probe.png``.
 
 Deviation (CPU cost, measured in docs/stages/tokenizer.md): the compact VAE trains on the first
 ``fit_frames`` (5) of each clip's frames rather than all 17. The VAE is causal-convolutional in time
@@ -40,8 +42,6 @@ full clips.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -50,10 +50,12 @@ from pathlib import Path
 import torch
 
 from fvla_rl import keys
+from fvla_rl.atomic import atomic_write_json
+from fvla_rl.runs.rundir import git_revision
 from fvla_rl.data.clips import ClipSampler, frame_offsets, split_episodes, window_starts
 from fvla_rl.data.latents import LatentCache, build_store_cache, prune_replaced_caches
 from fvla_rl.data.store import EpisodeStore
-from fvla_rl.models.tokenizer import SPATIAL_FACTOR, TokenizerConfig, build_tokenizer, check_clip_frames
+from fvla_rl.models.tokenizer import SPATIAL_FACTOR, TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames
 from fvla_rl.models.tokenizer_fit import fit_compact_vae, make_eval_clips, make_train_clips, reconstruct, reconstruction_psnr
 from fvla_rl.plots import save_loss_png, save_recon_png
 
@@ -75,11 +77,14 @@ class TokenizerStageConfig:
     batch_size: int = 4  # clips per step (each has 2 views)
     fit_frames: int | None = 5  # train on the first fit_frames of each clip's frames; None: all (see docstring)
     lr: float = 2e-3
+    lr_schedule: str = "constant"  # "constant" or "cosine" (warm-up, then cosine to 5% of lr)
+    warmup_steps: int = 0
+    object_weight: float = 3.0  # extra loss weight on pixels that differ from the background (cube, goal, arm)
     kl_weight: float = 1e-6
     base_dim: int = 16  # compact widths
     decoder_base_dim: int = 16
     num_res_blocks: int = 1
-    holdout_fraction: float = 0.1  # held-out episodes for PSNR: every 1/fraction-th (split_episodes)
+    holdout_fraction: float = 0.25  # held-out episodes (every 1/fraction-th, split_episodes): PSNR and the probe
     eval_clips: int = 4  # held-out clips (full length) for PSNR and recon.png
     seed: int = 0
     force: bool = False  # refit even if out holds a tokenizer fitted with this config
@@ -91,6 +96,8 @@ class TokenizerStageConfig:
     cache_stride: int = 4
     cache_batch_size: int = 8
     cache_dtype: str = "float16"
+    probe: bool = True  # linear probe tokens -> object positions on held-out episodes (fvla_rl.stages.probe)
+    probe_stride: int = 2
     plots: bool = True
     threads: int = 1  # torch intra-op threads (0: torch default); 2 threads on the shared 2-core box ran 10x slower
     progress: bool = True
@@ -114,7 +121,8 @@ class TokenizerStageConfig:
 
     def fit_key(self) -> dict:
         """The fields that determine the fitted weights (with the store's identity): equal keys -> reuse."""
-        names = ("preset", "horizon", "frames", "steps", "batch_size", "fit_frames", "lr", "kl_weight", "base_dim",
+        names = ("preset", "horizon", "frames", "steps", "batch_size", "fit_frames", "lr", "lr_schedule", "warmup_steps",
+                 "object_weight", "kl_weight", "base_dim",
                  "decoder_base_dim", "num_res_blocks", "holdout_fraction", "eval_clips", "seed")
         return {k: getattr(self, k) for k in names}
 
@@ -213,7 +221,8 @@ def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSam
     try:
         res = fit_compact_vae(clips(), cfg.steps, lr=cfg.lr, kl_weight=cfg.kl_weight, base_dim=cfg.base_dim,
                               decoder_base_dim=cfg.decoder_base_dim, num_res_blocks=cfg.num_res_blocks,
-                              eval_batches=len(eval_clips), save_dir=out, seed=cfg.seed, on_step=on_step)
+                              eval_batches=len(eval_clips), save_dir=out, seed=cfg.seed, on_step=on_step,
+                              lr_schedule=cfg.lr_schedule, warmup_steps=cfg.warmup_steps, object_weight=cfg.object_weight)
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
@@ -242,10 +251,15 @@ def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSam
         "config": asdict(cfg),
         "fit_config": fit_key,
     }
+    if cfg.probe:
+        from fvla_rl.stages.probe import probe_section
+
+        report["probe"] = probe_section(store, VideoTokenizer(res.vae, len(sampler.offsets), cfg.recon_frame), train_eps,
+                                        held_eps, stride=cfg.probe_stride, seed=cfg.seed, out=out, plots=cfg.plots)
     if cfg.plots:
         save_loss_png(out / "loss.png", res.losses)
         save_recon_png(out / "recon.png", eval_clips, [reconstruct(res.vae, c) for c in eval_clips])
-    write_json(out / REPORT, report)
+    atomic_write_json(out / REPORT, report)
     return True, report
 
 
@@ -258,7 +272,7 @@ def evaluate_pretrained(cfg: TokenizerStageConfig, tokenizer, out: Path, held_ep
               "held_out_episodes": held_eps, "eval_clips": len(eval_clips), "git": git_revision(), "config": asdict(cfg)}
     if cfg.plots:
         save_recon_png(out / "recon.png", eval_clips, [reconstruct(tokenizer.vae, c) for c in eval_clips])
-    write_json(out / EVAL_REPORT, report)
+    atomic_write_json(out / EVAL_REPORT, report)
     return report
 
 
@@ -266,26 +280,6 @@ def read_fit_report(out: Path) -> dict | None:
     try:
         return json.loads((out / REPORT).read_text()) if (out / "config.json").exists() else None
     except (OSError, json.JSONDecodeError):
-        return None
-
-
-def write_json(path: Path, obj: dict) -> None:
-    """Atomically: a reader sees the old report or the new one, never half of one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(obj, indent=1))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def git_revision() -> str | None:
-    try:
-        root = Path(__file__).resolve().parent
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, timeout=10)
-        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if rev.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
         return None
 
 
@@ -297,6 +291,12 @@ def format_result(r: TokenizerStageResult) -> str:
     how = (f"fitted {rep.get('steps')} steps in {rep.get('seconds')} s" if r.fitted
            else "reused" if rep.get("preset") == "compact" else "pretrained")
     lines = [f"tokenizer {rep.get('preset')} in {r.out}: {how}; {psnr}; fingerprint {r.tokenizer.fingerprint()}"]
+    if "r2_held_out" in rep.get("probe", {}):
+        from fvla_rl.stages.probe import format_probe_table
+
+        lines.append(format_probe_table(rep["probe"]))
+    elif "probe" in rep:
+        lines.append(f"probe skipped: {rep['probe']['skipped']}")
     if r.cache is not None:
         meta = r.cache.meta
         size = sum(f.stat().st_size for f in r.cache.path.iterdir() if f.is_file())

@@ -1,4 +1,5 @@
-"""Schedules of the training recipe (paper appendix "Training Protocol").
+"""Schedules of the training recipe (paper appendix "Training Protocol"); a leaf module that models
+(the tokenizer fit) and stages both use.
 
 * learning rate: linear warm-up over ``warmup_steps`` (the paper: 5,000), then cosine decay to
   ``min_ratio`` x the base rate at ``total_steps`` (the decay after warm-up is ours; the paper names
