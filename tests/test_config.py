@@ -50,8 +50,12 @@ def test_every_package_directory_is_listed_for_installation():
 
 @pytest.mark.slow
 def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
-    site = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(REPO)],
+    import shutil
+
+    src, site = tmp_path / "src", tmp_path / "site"
+    # a clean copy of the sources: an in-tree build/ would otherwise be left in the checkout (and reused)
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "runs", "data", "outputs", "__pycache__"))
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(src)],
                    check=True, capture_output=True)
     code = f"""
 import importlib, fvla_rl

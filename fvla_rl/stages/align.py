@@ -193,7 +193,7 @@ def align(cfg: AlignConfig) -> AlignResult:
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
-                metrics.update({"train/loss": float(total), "train/beta": beta, "train/lr": opt.param_groups[0]["lr"],
+                metrics.update({"train/loss": float(total.detach()), "train/beta": beta, "train/lr": opt.param_groups[0]["lr"],
                                 "train/grad_norm": float(grad_norm), "time/samples_per_s": seen / (time.perf_counter() - t0)})
                 if step % cfg.val_every == 0 or step == cfg.steps:
                     metrics.update(evaluate(beta))

@@ -172,7 +172,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
-                metrics.update({"train/loss": float(total), "train/lr": opt.param_groups[0]["lr"], "train/grad_norm": float(grad_norm),
+                metrics.update({"train/loss": float(total.detach()), "train/lr": opt.param_groups[0]["lr"], "train/grad_norm": float(grad_norm),
                                 "time/samples_per_s": seen / (time.perf_counter() - t0)})
                 if model.encoder.has_gate:
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates())})

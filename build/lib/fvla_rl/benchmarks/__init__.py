@@ -1,1 +1,0 @@
-"""fvla_rl.benchmarks."""
