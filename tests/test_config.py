@@ -54,7 +54,9 @@ def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
 
     src, site = tmp_path / "src", tmp_path / "site"
     # a clean copy of the sources: an in-tree build/ would otherwise be left in the checkout (and reused)
-    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "runs", "data", "outputs", "__pycache__"))
+    top = {".git", ".venv", "build", "runs", "data", "outputs"}
+    shutil.copytree(REPO, src, ignore=lambda d, names: [n for n in names if (Path(d) == REPO and n in top)
+                                                        or n == "__pycache__" or n.endswith(".egg-info")])
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(src)],
                    check=True, capture_output=True)
     code = f"""
