@@ -30,14 +30,14 @@ from pathlib import Path
 
 import torch
 
+from fvla_rl.runs.train import TrainLoopConfig
+
 
 @dataclass
-class AlignConfig:
-    store: str = "data/store"
+class AlignConfig(TrainLoopConfig):
+    """The shared training fields (:class:`fvla_rl.runs.train.TrainLoopConfig`) plus the student's and beta's."""
+
     teacher: str = "runs/pretrain/default/model"  # a pretrain model directory (unused when align_weight=0)
-    name: str = "default"
-    run_root: str = "runs"
-    experiment: str = "default"
     model: str = "cpu"  # student preset: cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path)
     pretrained_path: str | None = None  # local Qwen3-VL-4B-Instruct directory for model=paper
     head: str = "flow"  # the student's head: flow | oft
@@ -46,33 +46,15 @@ class AlignConfig:
     tokens: str = "cache"  # the teacher's input: cache | pixels
     horizon: int = 17
     frames: int | None = None
-    steps: int = 300
     batch_size: int = 16
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 30
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0
-    norm_mode: str = "quantile"
-    holdout_fraction: float = 0.1
-    val_every: int = 50
     val_batches: int = 2
-    checkpoint_every: int = 100
-    log_every: int = 10
-    seed: int = 0
-    threads: int = 1
-    device: str = "auto"
-    logger: str = "wandb"
-    wandb_mode: str = "offline"
-    progress: bool = True
 
     def __post_init__(self):
+        super().__post_init__()
         if self.align_weight < 0 or self.align_weight_end < 0:
             raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(f"tokens must be 'cache' or 'pixels', got {self.tokens!r}")
-        if self.steps < 1 or self.batch_size < 1 or min(self.checkpoint_every, self.val_every, self.log_every) < 1:
-            raise ValueError("steps, batch_size, checkpoint_every, val_every and log_every must be >= 1")
 
 
 @dataclass
@@ -93,7 +75,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.data.stats import store_statistics
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.models import graphs, presets
-    from fvla_rl.models.checkpoint import load_weights, read_config
+    from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.gating import TokenLayout
     from fvla_rl.models.normalizer import Normalizer
     from fvla_rl.models.policy import FutureVLAPolicy
@@ -101,15 +83,13 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
-    from fvla_rl.runs import RunDir, check_finite, load_checkpoint, save_checkpoint
+    from fvla_rl.runs import RunDir, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
+    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
 
     # --- 1. data and teacher
-    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else "cpu" if cfg.device == "auto" else cfg.device)
-    if device.type == "cpu" and cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
+    device = setup_device(cfg)
     store = EpisodeStore.open(cfg.store)
     train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
     preset = presets.get_preset(cfg.model, head=cfg.head)
@@ -150,26 +130,11 @@ def align(cfg: AlignConfig) -> AlignResult:
     run = RunDir(Path(cfg.run_root) / "align" / cfg.name, asdict(cfg))
     run.write_json("normalizer.json", normalizer.to_dict())
     run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
-    start = 0
-    ckpt = load_checkpoint(run.checkpoints)
-    if ckpt is not None:
-        load_weights(student, ckpt.model_dir("student"))
-        ckpt.restore(opt, sched, {"sampler": gen})
-        start = ckpt.step
-        run.truncate_metrics(start)
-        print(f"resuming {run.path} from step {start}")
+    start = resume(run, {"student": student}, opt, sched, {"sampler": gen})
     logger = RunLogger(run, "align", cfg.experiment, cfg.logger, cfg.wandb_mode)
 
     def batch_to(td):
         return td.exclude(keys.CLIP_PIXELS).to(device) if cfg.tokens == "cache" or not use_teacher else td.to(device)
-
-    def evaluate(beta: float) -> dict:
-        student.eval()
-        with torch.no_grad():
-            loss_fn.align_weight = beta
-            outs = [loss_fn(batch_to(b)) for b in val_batches]
-        student.train()
-        return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}
@@ -182,21 +147,12 @@ def align(cfg: AlignConfig) -> AlignResult:
             loss_fn.align_weight = beta
             batch = batch_to(train.sample())
             out = loss_fn(batch)
-            losses = {k: v for k, v in out.items() if k.startswith("loss_")}
-            check_finite(losses, step, last_ckpt)
-            total = sum(losses.values())
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
+            total, grad_norm = optimizer_step(out, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt)
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
-                metrics.update({"train/loss": float(total.detach()), "train/beta": beta, "train/lr": opt.param_groups[0]["lr"],
-                                "train/grad_norm": float(grad_norm), "time/samples_per_s": seen / (time.perf_counter() - t0)})
+                metrics = {**step_metrics(out, total, opt, grad_norm, seen, t0), "train/beta": beta}
                 if step % cfg.val_every == 0 or step == cfg.steps:
-                    metrics.update(evaluate(beta))
+                    metrics.update(validation_losses(loss_fn, student, val_batches, batch_to))  # at this step's beta
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{float(total):.4f}")

@@ -30,15 +30,13 @@ from pathlib import Path
 
 import torch
 
-from fvla_rl import keys
+from fvla_rl.runs.train import TrainLoopConfig
 
 
 @dataclass
-class PretrainConfig:
-    store: str = "data/store"
-    name: str = "default"  # the run directory is <run_root>/pretrain/<name>
-    run_root: str = "runs"
-    experiment: str = "default"  # the wandb group
+class PretrainConfig(TrainLoopConfig):
+    """The shared training fields (:class:`fvla_rl.runs.train.TrainLoopConfig`) plus the pretrain model's."""
+
     model: str = "cpu"  # model preset: cpu | paper
     head: str = "flow"  # flow | oft
     ablation: str = "full"  # Table 5: full | split_no_gate | motor_only
@@ -48,33 +46,11 @@ class PretrainConfig:
     horizon: int = 17
     frames: int | None = None
     recon_frame: str = "first"
-    steps: int = 300
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 30
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0
-    norm_mode: str = "quantile"
-    holdout_fraction: float = 0.1
-    val_every: int = 50
-    val_batches: int = 4
-    checkpoint_every: int = 100
-    log_every: int = 10
-    seed: int = 0
-    threads: int = 1  # torch intra-op threads on CPU (0: torch's default); 1 is fastest on a shared 2-core machine
-    device: str = "auto"
-    logger: str = "wandb"  # wandb (offline) | csv | none
-    wandb_mode: str = "offline"
-    progress: bool = True
 
     def __post_init__(self):
+        super().__post_init__()
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(f"tokens must be 'cache' (the latent cache of `fvla tokenizer`) or 'pixels', got {self.tokens!r}")
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError("steps and batch_size must be >= 1")
-        if self.checkpoint_every < 1 or self.val_every < 1 or self.log_every < 1:
-            raise ValueError("checkpoint_every, val_every and log_every must be >= 1")
 
 
 @dataclass
@@ -93,21 +69,18 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.data.stats import store_statistics
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.models import graphs, presets
-    from fvla_rl.models.checkpoint import load_weights
     from fvla_rl.models.gating import TokenLayout
     from fvla_rl.models.normalizer import Normalizer
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
-    from fvla_rl.runs import RunDir, check_finite, load_checkpoint, save_checkpoint
+    from fvla_rl.runs import RunDir, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
+    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
 
     # --- 1. data: the store, its split, its tokenizer, batches of training / held-out windows
-    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available() else "cpu" if cfg.device == "auto" else cfg.device)
-    if device.type == "cpu" and cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)  # model init and the flow head's noise; a resume restores the RNG state instead
+    device = setup_device(cfg)
     store = EpisodeStore.open(cfg.store)
     train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
@@ -135,22 +108,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     run = RunDir(Path(cfg.run_root) / "pretrain" / cfg.name, asdict(cfg))
     run.write_json("normalizer.json", normalizer.to_dict())
     run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
-    start = 0
-    ckpt = load_checkpoint(run.checkpoints)
-    if ckpt is not None:
-        load_weights(model, ckpt.model_dir("model"))
-        ckpt.restore(opt, sched, {"sampler": gen})
-        start = ckpt.step
-        run.truncate_metrics(start)
-        print(f"resuming {run.path} from step {start}")
+    start = resume(run, {"model": model}, opt, sched, {"sampler": gen})
     logger = RunLogger(run, "pretrain", cfg.experiment, cfg.logger, cfg.wandb_mode)
-
-    def evaluate() -> dict:
-        model.eval()
-        with torch.no_grad():
-            outs = [loss_fn(b.to(device)) for b in val_batches]
-        model.train()
-        return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}
@@ -161,23 +120,14 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
         for step in range(start + 1, cfg.steps + 1):
             batch = train.sample().to(device)
             out = loss_fn(batch)
-            losses = {k: v for k, v in out.items() if k.startswith("loss_")}
-            check_finite(losses, step, last_ckpt)
-            total = sum(losses.values())
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
+            total, grad_norm = optimizer_step(out, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt)
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
-                metrics.update({"train/loss": float(total.detach()), "train/lr": opt.param_groups[0]["lr"], "train/grad_norm": float(grad_norm),
-                                "time/samples_per_s": seen / (time.perf_counter() - t0)})
+                metrics = step_metrics(out, total, opt, grad_norm, seen, t0)
                 if model.encoder.has_gate:
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates())})
                 if step % cfg.val_every == 0 or step == cfg.steps:
-                    metrics.update(evaluate())
+                    metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{float(total):.4f}")
