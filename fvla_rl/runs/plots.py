@@ -1,4 +1,4 @@
-"""PNG curves of a run's metrics.jsonl, one figure per metric prefix (train/, eval/, time/, ...)."""
+"""PNG curves of a run's metrics.jsonl: one figure per metric prefix (train/, val/, time/, ...), one panel per metric."""
 
 from __future__ import annotations
 
@@ -28,13 +28,19 @@ def plot_metrics(rows: list[dict], out_dir: str | Path, skip: tuple[str, ...] = 
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for prefix, curves in sorted(series.items()):
-        fig, ax = plt.subplots(figsize=(7, 4))
-        for name, (xs, ys) in sorted(curves.items()):
-            ax.plot(xs, ys, lw=1.2, marker="o" if len(xs) < 20 else None, ms=3, label=name)
-        ax.set_xlabel("step")
-        ax.set_title(f"{prefix}/")
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
+        names = sorted(curves)
+        cols = min(3, len(names))
+        rows = -(-len(names) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 2.6 * rows), squeeze=False)
+        for ax, name in zip(axes.flat, names):  # one panel per metric: losses, lr and gradient norm differ in scale
+            xs, ys = curves[name]
+            ax.plot(xs, ys, lw=1.2, marker="o" if len(xs) < 20 else None, ms=3)
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("step", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+        for ax in list(axes.flat)[len(names):]:
+            ax.axis("off")
         fig.tight_layout()
         path = atomic_write(out / f"{prefix}.png", lambda f: fig.savefig(f, format="png", dpi=100))
         plt.close(fig)

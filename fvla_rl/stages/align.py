@@ -143,7 +143,9 @@ def align(cfg: AlignConfig) -> AlignResult:
     student.train()
     try:
         for step in range(start + 1, cfg.steps + 1):
-            beta = cosine_decay(step - 1, cfg.steps - 1, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
+            # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and
+            # logs align_mse); beta = 0 exactly is the baseline, which skips the teacher
+            beta = cosine_decay(step - 1, cfg.steps, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
             loss_fn.align_weight = beta
             batch = batch_to(train.sample())
             out = loss_fn(batch)

@@ -45,8 +45,8 @@ def test_align_trains_the_student_against_a_frozen_teacher_with_a_decaying_beta(
     assert seen and all(s == (False, False, False) for s in seen)  # eval mode, no grad, frozen weights
     r = rows(res.run_dir)
     betas = [x["train/beta"] for x in r]
-    assert betas[0] == pytest.approx(1.0) and betas[-1] == pytest.approx(0.0) and betas == sorted(betas, reverse=True)
-    assert r[0]["train/align_mse"] > 0 and "val/loss_action" in r[-1]
+    assert betas[0] == pytest.approx(1.0) and 0 < betas[-1] < 0.1 and betas == sorted(betas, reverse=True)
+    assert all(x["train/align_mse"] > 0 for x in r) and "val/loss_action" in r[-1]  # every step aligned
     policy = FutureVLAPolicy.from_pretrained(res.model_dir, execute_steps=4)
     td = __import__("tests.models.conftest", fromlist=["student_batch"]).student_batch().select(keys.PIXELS, keys.INSTRUCTION)
     assert policy(td)["vla_action", "chunk"].shape == (2, 4, 7)
