@@ -20,12 +20,14 @@ def env():
     e.close()
 
 
+@pytest.mark.slow  # builds and renders a ManiSkill env
 def test_env_specs_pass(env):
     from torchrl.envs.utils import check_env_specs
 
     check_env_specs(env)
 
 
+@pytest.mark.slow  # builds and renders a ManiSkill env
 def test_two_views_and_proprio_shapes(env):
     td = env.rollout(3)
     assert td[keys.PIXELS].shape == (3, 2, 3, 32, 32)
@@ -39,6 +41,7 @@ def test_two_views_and_proprio_shapes(env):
     assert (first[0] - first[1]).abs().mean() > 5
 
 
+@pytest.mark.slow  # builds and renders a ManiSkill env
 def test_instruction_is_the_tasks(env):
     td = env.reset()
     assert td[keys.INSTRUCTION] == TASK_INSTRUCTIONS["PickCube-v1"]
@@ -65,6 +68,7 @@ def test_task_needing_download_names_asset_and_leaves_no_folder():
     assert target.exists() == existed
 
 
+@pytest.mark.slow  # builds and renders a ManiSkill env
 def test_lite_wrist_camera_keeps_hand_view_identical():
     """The lite URDF only swaps the camera body's visual: the wrist camera sees the same image."""
     from fvla_rl.envs.maniskill import lite_wristcam_urdf
