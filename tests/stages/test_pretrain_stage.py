@@ -94,5 +94,5 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(store, tmp_
 
 def test_a_store_without_a_latent_cache_says_how_to_build_it(tmp_path):
     make_store(tmp_path / "bare")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="fvla tokenizer store="):
         pretrain(cfg(tmp_path / "bare", tmp_path))
