@@ -51,6 +51,7 @@ def test_pretrain_trains_validates_and_writes_the_teachers_model(store, tmp_path
     assert JVPModel.from_pretrained(res.model_dir).layout.num_tokens == 16
 
 
+@pytest.mark.slow  # two training subprocesses and a SIGKILL (~30 s)
 def test_a_run_killed_mid_training_resumes_with_the_same_losses(store, tmp_path):
     straight = pretrain(cfg(store, tmp_path / "a"))
     want = losses(straight.run_dir)
