@@ -28,6 +28,7 @@ def _time(fn, repeats: int, warmup: int = 1) -> float:
 
 def main(argv=None) -> None:
     from fvla_rl.models import graphs, presets
+    from fvla_rl.models.tokenizer import build_tokenizer
     from fvla_rl.models.teacher import Teacher
     from fvla_rl.objectives import AlignLoss, PretrainLoss
 
@@ -45,7 +46,7 @@ def main(argv=None) -> None:
     model = presets.build_jvpm(pre)
     enc, dec, head = model.encoder, model.decoder, model.head
     # An unfitted compact VAE costs the same as a fitted one: timing only.
-    tok = presets.build_tokenizer_from(replace(pre, tokenizer=replace(pre.tokenizer, allow_random=True)))
+    tok = build_tokenizer(replace(pre.tokenizer, allow_random=True))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     g = torch.Generator().manual_seed(0)
     td = TensorDict(

@@ -21,7 +21,7 @@ from fvla_rl.models.jvpm import JVPMConfig, JVPModel
 from fvla_rl.models.layers import count_parameters
 from fvla_rl.models.reconstruction import ReconstructionConfig
 from fvla_rl.models.student import AdapterConfig, BackboneConfig, StudentConfig, StudentVLA
-from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, wan_vae_config
+from fvla_rl.models.tokenizer import TokenizerConfig, wan_vae_config
 
 TOKEN_DIM = 48  # Wan2.2's z_dim, shared by the compact VAE
 
@@ -86,10 +86,6 @@ def get_preset(name: str, head: str = "flow") -> ModelPreset:
 def build_jvpm(preset: ModelPreset, device=None, layout: TokenLayout | None = None) -> JVPModel:
     """The pretrain model; ``layout`` (the store's resolution and clip length) overrides the preset's."""
     return JVPModel(preset.jvpm, layout or preset.layout, TOKEN_DIM, device=device)
-
-
-def build_tokenizer_from(preset: ModelPreset):
-    return build_tokenizer(preset.tokenizer)
 
 
 def build_student(preset: ModelPreset, device=None) -> StudentVLA:

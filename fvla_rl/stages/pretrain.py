@@ -62,6 +62,8 @@ class PretrainResult:
 
 
 def pretrain(cfg: PretrainConfig) -> PretrainResult:
+    from dataclasses import replace
+
     from tqdm.auto import tqdm
 
     from fvla_rl.data.clips import frame_offsets, split_episodes
@@ -96,8 +98,6 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     normalizer = Normalizer.from_stats(**store_statistics(store, cfg.norm_mode))
 
     # --- 2. model, loss, optimizer, run directory (resumed if it exists)
-    from dataclasses import replace
-
     preset = replace(preset, jvpm=replace(preset.jvpm, encoder=replace(preset.jvpm.encoder, ablation=cfg.ablation)))
     layout = TokenLayout.from_clip(clip_frames, store.meta.resolution, tokenizer.num_views)  # the store's geometry
     model = presets.build_jvpm(preset, layout=layout).to(device)
