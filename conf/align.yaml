@@ -3,15 +3,15 @@
 defaults:
   - align_schema
   - _self_
+  - model: cpu   # student preset: cpu (tiny Qwen3-VL, this file's values) | paper (Qwen3-VL-4B from pretrained_path; batch 256, lr 1e-5, 5,000 warm-up)
+  - head: flow   # the student's head: flow | oft
 
 store: data/store
 teacher: runs/pretrain/default/model   # a pretrain model directory (unused when align_weight=0)
 name: default
 run_root: runs
 experiment: default
-model: cpu   # student preset: cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path)
 pretrained_path: null   # local Qwen3-VL-4B-Instruct directory for model=paper
-head: flow   # the student's head: flow | oft
 align_weight: 1.0   # beta at step 0
 align_weight_end: 0.0   # beta at the last step (cosine decay)
 tokens: cache   # the teacher's input: cache | pixels

@@ -3,6 +3,7 @@
 defaults:
   - collect_schema
   - _self_
+  - model: cpu   # cpu (this file's values) | paper (224x224 views)
 
 tasks: [PickCube, PushCube]
 episodes_per_task: 2

@@ -3,6 +3,8 @@
 defaults:
   - pipeline_schema
   - _self_
+  - model: cpu   # cpu (this file's values) | paper (every stage at the paper preset: set vae_path and vlm_path)
+  - head: flow   # flow | oft, for pretrain and both students
 
 root: runs/pipeline
 tasks: [PickCube, PushCube]
@@ -13,7 +15,8 @@ tokenizer_steps: null     # null: conf/tokenizer.yaml's
 pretrain_steps: 300
 align_steps: 200
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
-head: flow
+vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretrained_path)
+vlm_path: null    # model=paper: the Qwen3-VL-4B-Instruct directory (align's pretrained_path)
 eval_episodes: 10
 execute_steps: 8
 seed: 0

@@ -1,22 +1,24 @@
 # Stage `pretrain` (fvla_rl/stages/pretrain.py): Joint Visuomotor Pretraining, L_1 = recon_weight * L_I + L_A.
 # The embedded default is the CPU one: the cpu model preset on the store's latent cache, a few hundred steps.
+# Config groups (fvla_rl/config.py GROUPS), chosen like fields: model=cpu|paper head=flow|oft ablation=a|b|c|d
+# recon_frame=first|last. model=paper sets the paper's batch 256, lr 1e-5, 5,000 warm-up steps on top of this file.
 defaults:
   - pretrain_schema
   - _self_
+  - model: cpu            # cpu (this file's values) | paper
+  - head: flow            # flow (GR00T-style) | oft (OFT-style)
+  - ablation: d           # Table 5: a (no pretraining) | b motor only | c split, no gate | d full JVPM
+  - recon_frame: first    # first | last (Table 13)
 
 store: data/store
 name: default             # run directory: <run_root>/pretrain/<name>
 run_root: runs
 experiment: default       # wandb group
-model: cpu                # cpu | paper
-head: flow                # flow (GR00T-style) | oft (OFT-style)
-ablation: full            # full | split_no_gate | motor_only (Table 5 b-d)
 recon_weight: 1.0         # the paper's lambda
 tokens: cache             # cache (from `fvla tokenizer`) | pixels (VAE in the loop)
 tokenizer_dir: null       # null: <store>/tokenizer/compact
 horizon: 17
 frames: null
-recon_frame: first
 steps: 300
 batch_size: 32
 lr: 0.0003

@@ -5,6 +5,8 @@
 defaults:
   - tokenizer_schema
   - _self_
+  - model: cpu            # cpu (fit the compact VAE, this file's values) | paper (load Wan2.2 from pretrained_path)
+  - recon_frame: first    # first | last (Table 13)
 
 store: data/store
 preset: compact           # compact: fit on the store | wan2.2: load pretrained_path, no fitting
@@ -12,7 +14,6 @@ pretrained_path: null     # wan2.2: dir with config.json (+ weights) or a pipeli
 out: null                 # null: <store>/tokenizer/<preset>; ${hydra:runtime.output_dir} for a run dir
 horizon: 17
 frames: null              # frame-index strategy 2/5/9/17 (paper Tab. 16); null = every frame
-recon_frame: first
 
 # fit (compact only)
 steps: 300

@@ -4,13 +4,21 @@ Schema in Python (each stage's config dataclass, registered by that stage as ``<
 values in YAML under ``conf/`` at the top of the repository, which installs as the package
 ``fvla_rl.conf`` and is loaded as ``pkg://fvla_rl.conf`` (so a non-editable install finds it too).
 
-Every stage module ends with ``def main(argv=None): return run_stage("<stage>", Schema, fn, argv)``;
+Every stage module ends with ``def main(argv=None): run_stage("<stage>", fn, argv)``;
 ``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there.
+
+Config groups (:data:`GROUPS`): typed option nodes registered in Hydra's ConfigStore and chosen on the command
+line like any field, e.g. ``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option is a
+dataclass whose fields are a subset of the stage's schema, merged at the top level (package ``_global_``) after
+the stage's YAML and before the command line: ``model=cpu`` is the YAML's values, ``model=paper`` replaces the
+ones the paper gives, and ``model=paper lr=2e-5`` still wins over both. ``fvla <stage> --info defaults`` lists
+the choices a run used; the run directory's ``.hydra/hydra.yaml`` records them (``runtime.choices``).
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -25,23 +33,117 @@ def conf_dir() -> Path:
     return Path(str(importlib.resources.files(CONF_PACKAGE)))
 
 
-def register_schema(stage: str, schema: type) -> None:
+# --- config groups ---------------------------------------------------------------------------------------
+@dataclass
+class YamlValues:
+    """``model=cpu``: the values of ``conf/<stage>.yaml`` as they are (the CPU scale is the embedded default)."""
+
+
+@dataclass
+class PaperTraining:
+    """``model=paper`` for pretrain / align: the paper preset (224x224 views, Wan2.2 tokens, Qwen3-VL-4B student,
+    chunk 16, see :func:`fvla_rl.models.presets.get_preset`) and the paper's training protocol (appendix
+    "Training Protocol": batch 256, base lr 1e-5, 5,000 linear warm-up steps; 17-frame clips)."""
+
+    model: str = "paper"
+    batch_size: int = 256
+    lr: float = 1e-5
+    warmup_steps: int = 5000
+    horizon: int = 17
+
+
+@dataclass
+class PaperCollect:
+    """``model=paper`` for collect: the paper's 224x224 views (two cameras, as at the CPU scale)."""
+
+    resolution: int = 224
+
+
+@dataclass
+class PaperTokenizer:
+    """``model=paper`` for the tokenizer: load the frozen Wan2.2 VAE from ``pretrained_path`` (no fitting)."""
+
+    preset: str = "wan2.2"
+    horizon: int = 17
+
+
+@dataclass
+class PaperPipeline:
+    """``model=paper`` for the pipeline: every stage at the paper preset (needs ``vae_path`` and ``vlm_path``)."""
+
+    model: str = "paper"
+    resolution: int = 224
+
+
+@dataclass
+class HeadChoice:
+    """``head=flow`` (GR00T-style flow-matching head) | ``head=oft`` (OFT-style regression head)."""
+
+    head: str = "flow"
+
+
+@dataclass
+class AblationChoice:
+    """``ablation=a|b|c|d``: the variants of the paper's Table 5 (``fvla_rl.models.gating``): (a) no future
+    guidance (no pretraining; the student with align_weight=0), (b) motor tokens only, (c) split + reconstruction
+    without the gate, (d) the full JVPM."""
+
+    ablation: str = "full"
+
+
+@dataclass
+class ReconFrameChoice:
+    """``recon_frame=first|last``: the frame the visual stream reconstructs (the paper's Table 13)."""
+
+    recon_frame: str = "first"
+
+
+_HEAD = {"flow": HeadChoice("flow"), "oft": HeadChoice("oft")}
+_RECON = {"first": ReconFrameChoice("first"), "last": ReconFrameChoice("last")}
+_ABLATION = {"a": AblationChoice("no_future"), "b": AblationChoice("motor_only"), "c": AblationChoice("split_no_gate"),
+             "d": AblationChoice("full")}
+
+#: stage -> group -> option -> node. A stage's YAML lists its groups (with their default option) in its
+#: defaults list, after ``_self_``.
+GROUPS: dict[str, dict[str, dict[str, Any]]] = {
+    "collect": {"model": {"cpu": YamlValues(), "paper": PaperCollect()}},
+    "tokenizer": {"model": {"cpu": YamlValues(), "paper": PaperTokenizer()}, "recon_frame": _RECON},
+    "pretrain": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD, "ablation": _ABLATION,
+                 "recon_frame": _RECON},
+    "align": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD},
+    "pipeline": {"model": {"cpu": YamlValues(), "paper": PaperPipeline()}, "head": _HEAD},
+}
+
+
+def register_stage(stage: str) -> type:
+    """Register ``<stage>_schema`` and the stage's config groups in Hydra's ConfigStore: the schema class.
+
+    Groups of the same name (``model``) hold different options per stage, so each compose registers its own
+    stage's right before it composes (the ConfigStore is per process and replaced entries are overwritten)."""
+    import importlib
+    from dataclasses import asdict
+
     from hydra.core.config_store import ConfigStore
 
-    ConfigStore.instance().store(name=f"{stage}_schema", node=schema)
+    schema = importlib.import_module(f"fvla_rl.stages.{stage}").SCHEMA
+    cs = ConfigStore.instance()
+    cs.store(name=f"{stage}_schema", node=schema)
+    for group, options in GROUPS.get(stage, {}).items():
+        for option, node in options.items():
+            # as a plain mapping: OmegaConf merges a structured node only into its own (sub)class, and the
+            # stage's schema type-checks every merged value anyway
+            cs.store(group=group, name=option, node=asdict(node), package="_global_")
+    return schema
 
 
 def compose_stage(stage: str, overrides: list[str] | tuple[str, ...] = ()):
     """The schema dataclass of ``conf/<stage>.yaml`` with ``overrides``: the config ``fvla <stage> overrides``
     would run with (the pipeline composes its stages this way, so their defaults are the CLI's)."""
-    import importlib
-
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    schema = importlib.import_module(f"fvla_rl.stages.{stage}").SCHEMA
-    register_schema(stage, schema)
+    schema = register_stage(stage)
     outer = GlobalHydra.instance().is_initialized()
     if outer:  # inside a running Hydra app (the pipeline's own): compose with a fresh instance
         hydra_state = GlobalHydra.instance().hydra
@@ -63,9 +165,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
     return StoreError, CheckpointError, FileNotFoundError, ValueError
 
 
-def run_stage(stage: str, schema: type, fn: Callable[[Any], Any], argv: list[str] | None = None,
+def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = None,
               interrupted: str = "interrupted: rerun the same command to continue.") -> None:
-    """Run ``fn(schema(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` with ``argv`` as its overrides.
+    """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` with ``argv`` as its overrides.
 
     Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C.
     """
@@ -75,7 +177,7 @@ def run_stage(stage: str, schema: type, fn: Callable[[Any], Any], argv: list[str
 
     version.setbase("1.3")  # what @hydra.main(version_base="1.3") sets: no chdir into the run directory
 
-    register_schema(stage, schema)
+    schema = register_stage(stage)
 
     def task(dcfg) -> None:
         try:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from fvla_rl.config import CONF_PACKAGE, compose_stage, conf_dir
+from fvla_rl.config import CONF_PACKAGE, GROUPS, compose_stage, conf_dir
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = sorted(p.stem for p in (REPO / "conf").glob("*.yaml"))
@@ -31,6 +31,64 @@ def test_stage_config_composes_into_its_schema_with_the_yaml_values(name):
     assert checked
     for key in checked:
         assert getattr(cfg, key) == raw[key], key
+
+
+# every option of every group, except the ones that are meant to be refused (with the message they give)
+OPTIONS = [(stage, group, option) for stage, groups in GROUPS.items() for group, opts in groups.items() for option in opts]
+REFUSED = {("pretrain", "ablation", "a"): "skip pretraining", ("pipeline", "model", "paper"): "vae_path"}
+
+
+@pytest.mark.parametrize("stage,group,option", OPTIONS, ids=["-".join(o) for o in OPTIONS])
+def test_every_group_option_composes_and_sets_its_fields(stage, group, option):
+    from dataclasses import asdict
+
+    if (stage, group, option) in REFUSED:
+        with pytest.raises(ValueError, match=REFUSED[stage, group, option]):
+            compose_stage(stage, [f"{group}={option}"])
+        return
+    cfg = compose_stage(stage, [f"{group}={option}"])
+    node = GROUPS[stage][group][option]
+    for key, value in asdict(node).items():
+        assert getattr(cfg, key) == value, (key, getattr(cfg, key), value)
+
+
+def test_every_stage_yaml_lists_exactly_its_groups_after_its_own_values():
+    for stage in STAGES:
+        defaults = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / f"{stage}.yaml"))["defaults"]
+        listed = [next(iter(d)) for d in defaults if isinstance(d, dict)]
+        assert defaults[:2] == [f"{stage}_schema", "_self_"], stage
+        assert listed == list(GROUPS.get(stage, {})), stage
+        for d in defaults[2:]:  # each default option exists
+            (group, option), = d.items()
+            assert option in GROUPS[stage][group]
+
+
+def test_the_paper_preset_carries_the_papers_training_values_and_the_command_line_wins():
+    from fvla_rl.models.presets import get_preset
+
+    for stage in ("pretrain", "align"):
+        cfg = compose_stage(stage, ["model=paper"])
+        assert (cfg.model, cfg.batch_size, cfg.lr, cfg.warmup_steps, cfg.horizon) == ("paper", 256, 1e-5, 5000, 17)
+        assert compose_stage(stage, ["model=paper", "lr=2e-5"]).lr == 2e-5
+        assert compose_stage(stage).batch_size < 256  # the CPU scale is the default
+    preset = get_preset("paper")
+    assert (preset.jvpm.head.horizon, preset.tokenizer.clip_frames, preset.resolution) == (16, 17, 224)
+    assert compose_stage("collect", ["model=paper"]).resolution == 224
+    assert compose_stage("tokenizer", ["model=paper"]).preset == "wan2.2"
+
+
+def test_group_choices_combine_and_reach_the_schema():
+    cfg = compose_stage("pretrain", ["head=oft", "ablation=c", "recon_frame=last", "model=paper"])
+    assert (cfg.head, cfg.ablation, cfg.recon_frame, cfg.model) == ("oft", "split_no_gate", "last", "paper")
+    assert compose_stage("pretrain", ["ablation=b"]).ablation == "motor_only"
+
+
+def test_an_unknown_group_option_names_the_available_ones():
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match="oft") as e:
+        compose_stage("pretrain", ["head=gr00t"])
+    assert "flow" in str(e.value)
 
 
 def test_collect_config_builds_and_validates():
@@ -63,13 +121,12 @@ def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
 import importlib, fvla_rl
 from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
-from fvla_rl.config import CONF_PACKAGE, register_schema
+from fvla_rl.config import CONF_PACKAGE, GROUPS, register_stage
 assert fvla_rl.__file__.startswith({str(site)!r}), fvla_rl.__file__
 for name in {STAGES!r}:
-    schema = importlib.import_module("fvla_rl.stages." + name).SCHEMA
-    register_schema(name, schema)
+    schema = register_stage(name)
     with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
-        schema(**OmegaConf.to_container(compose(name), resolve=True))
+        schema(**OmegaConf.to_container(compose(name, overrides=["head=oft"] if "head" in GROUPS.get(name, {{}}) else []), resolve=True))
 print("composed")
 """
     # from an empty directory, with only the installed copy on the path
@@ -85,7 +142,7 @@ def test_run_stage_passes_its_argv_as_overrides_and_keeps_the_working_directory(
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", ["pytest", "workers=7"])  # must be ignored: argv is passed explicitly
     seen = []
-    run_stage("collect", SCHEMA, lambda cfg: seen.append((cfg, os.getcwd())), ["workers=0", "seed=5", "hydra.run.dir=run"])
+    run_stage("collect", lambda cfg: seen.append((cfg, os.getcwd())), ["workers=0", "seed=5", "hydra.run.dir=run"])
     cfg, cwd = seen[0]
     assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and (tmp_path / "run" / ".hydra" / "config.yaml").exists()
 
@@ -100,5 +157,5 @@ def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeyp
         raise FileNotFoundError("no such store: collect one first")
 
     with pytest.raises(SystemExit) as e:
-        run_stage("collect", SCHEMA, fail, ["hydra.run.dir=run"])
+        run_stage("collect", fail, ["hydra.run.dir=run"])
     assert e.value.code == 2 and capsys.readouterr().err.strip().endswith("error: no such store: collect one first")

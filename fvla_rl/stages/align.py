@@ -179,7 +179,7 @@ SCHEMA = AlignConfig  # what conf/align.yaml is checked against (tests/test_conf
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("align", SCHEMA, align, argv)
+    run_stage("align", align, argv)
 
 
 if __name__ == "__main__":

@@ -209,7 +209,7 @@ SCHEMA = CollectConfig  # what conf/collect.yaml is checked against (tests/test_
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("collect", SCHEMA, collect_and_report, argv)
+    run_stage("collect", collect_and_report, argv)
 
 
 if __name__ == "__main__":

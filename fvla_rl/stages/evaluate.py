@@ -139,7 +139,7 @@ SCHEMA = EvaluateConfig  # what conf/evaluate.yaml is checked against (tests/tes
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("evaluate", SCHEMA, evaluate, argv)
+    run_stage("evaluate", evaluate, argv)
 
 
 if __name__ == "__main__":

@@ -39,11 +39,19 @@ class PipelineConfig:
     align_steps: int = 200
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
     head: str = "flow"
+    model: str = "cpu"  # cpu | paper (config group `model`)
+    vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
+    vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
     eval_episodes: int = 10
     execute_steps: int = 8
     seed: int = 0
     logger: str = "wandb"
     progress: bool = True
+
+    def __post_init__(self):
+        if self.model == "paper" and not (self.vae_path and self.vlm_path):
+            raise ValueError("model=paper runs every stage at the paper preset: give vae_path=<Wan2.2 VAE dir> and "
+                             "vlm_path=<Qwen3-VL-4B-Instruct dir> (neither can be downloaded here).")
 
 
 def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
@@ -53,15 +61,21 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     common = [f"run_root={root}", f"logger={cfg.logger}", f"progress={str(cfg.progress).lower()}", f"seed={cfg.seed}"]
     tasks = "[" + ",".join(cfg.tasks) + "]"
     teacher = root / "pretrain" / "default" / "model"
-    align = [f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}"] + common
+    # the CPU scale is every stage's default; model=paper is passed on with the weights it needs
+    paper = cfg.model == "paper"
+    model = ["model=paper"] if paper else []
+    align = ([f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}"] + common + model
+             + ([f"pretrained_path={cfg.vlm_path}"] if paper else []))
     evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
                 f"workers={cfg.workers}", f"run_root={root}", f"progress={str(cfg.progress).lower()}"]
     return {
         "collect": [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.episodes_per_task}", f"workers={cfg.workers}",
-                    f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"],
+                    f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"] + model,
         "tokenizer": [f"store={store}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"]
-                     + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else []),
-        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}"] + common,
+                     + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else [])
+                     + (model + [f"pretrained_path={cfg.vae_path}"] if paper else []),
+        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}"] + common
+                    + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []),
         "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
         "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
         "evaluate_jvpm": evaluate + ["name=jvpm", f"policy={root / 'align' / 'jvpm' / 'model'}"],
@@ -124,7 +138,7 @@ SCHEMA = PipelineConfig  # what conf/pipeline.yaml is checked against (tests/tes
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("pipeline", SCHEMA, pipeline, argv)
+    run_stage("pipeline", pipeline, argv)
 
 
 if __name__ == "__main__":

@@ -37,18 +37,23 @@ from fvla_rl.runs.train import TrainLoopConfig
 class PretrainConfig(TrainLoopConfig):
     """The shared training fields (:class:`fvla_rl.runs.train.TrainLoopConfig`) plus the pretrain model's."""
 
-    model: str = "cpu"  # model preset: cpu | paper
-    head: str = "flow"  # flow | oft
-    ablation: str = "full"  # Table 5: full | split_no_gate | motor_only
+    model: str = "cpu"  # model preset: cpu | paper (config group `model`)
+    head: str = "flow"  # flow | oft (config group `head`)
+    ablation: str = "full"  # Table 5 (config group `ablation=a|b|c|d`): full | split_no_gate | motor_only
     recon_weight: float = 1.0  # lambda
     tokens: str = "cache"  # "cache": the store's latent cache; "pixels": encode every batch (VAE in the loop)
     tokenizer_dir: str | None = None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes)
     horizon: int = 17
     frames: int | None = None
-    recon_frame: str = "first"
+    recon_frame: str = "first"  # first | last (config group `recon_frame`)
 
     def __post_init__(self):
+        from fvla_rl.models.gating import GatedEncoderConfig
+
         super().__post_init__()
+        GatedEncoderConfig(ablation=self.ablation)  # variant (a) and unknown names: the clear error, now
+        if self.recon_frame not in ("first", "last"):
+            raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}")
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(f"tokens must be 'cache' (the latent cache of `fvla tokenizer`) or 'pixels', got {self.tokens!r}")
 
@@ -125,7 +130,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = step_metrics(out, total, opt, grad_norm, seen, t0)
                 if model.encoder.has_gate:
-                    metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates())})
+                    metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates().detach())})
                 if step % cfg.val_every == 0 or step == cfg.steps:
                     metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
                 logger.log(metrics, step)
@@ -153,7 +158,7 @@ SCHEMA = PretrainConfig  # what conf/pretrain.yaml is checked against (tests/tes
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("pretrain", SCHEMA, pretrain, argv)
+    run_stage("pretrain", pretrain, argv)
 
 
 if __name__ == "__main__":

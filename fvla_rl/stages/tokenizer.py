@@ -314,7 +314,7 @@ SCHEMA = TokenizerStageConfig  # what conf/tokenizer.yaml is checked against (te
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("tokenizer", SCHEMA, tokenizer_stage, argv,
+    run_stage("tokenizer", tokenizer_stage, argv,
               interrupted="interrupted: nothing was saved for an unfinished fit or cache; rerun the same command.")
 
 
