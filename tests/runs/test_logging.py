@@ -1,4 +1,5 @@
 import json
+import time
 
 import pytest
 
@@ -24,7 +25,12 @@ def test_wandb_writes_an_offline_run_inside_the_run_directory_with_the_config(tm
         log.close()
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1
-    record = next(runs[0].glob("*.wandb")).read_bytes()  # wandb's offline record (synced later by `wandb sync`)
+    # wandb's offline record (synced later by `wandb sync`); wandb-core may still be flushing it after finish()
+    # returns on a loaded machine (seen at load 16), so read it until it is complete or 60 s have passed
+    deadline, record = time.monotonic() + 60, b""
+    while time.monotonic() < deadline and not (b"lr_marker_7431" in record and b"train/loss" in record):
+        record = next(runs[0].glob("*.wandb")).read_bytes()
+        time.sleep(0.2)
     assert b"lr_marker_7431" in record and b"train/loss" in record
 
 
