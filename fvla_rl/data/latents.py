@@ -1,4 +1,5 @@
-"""Latent cache of the frozen tokenizer (design "latent cache"), and its episode-store side.
+"""Latent cache of the frozen tokenizer (design "latent cache"), its episode-store side, and the
+on-disk window cache it shares with the teacher-embedding cache (:mod:`fvla_rl.data.teacher_cache`).
 
 Because the VAE is frozen, the tokens of each clip window are computed once and stored on disk
 next to the episode store; pretraining then reads ``clip_tokens [B, N, C]`` and
@@ -6,9 +7,9 @@ next to the episode store; pretraining then reads ``clip_tokens [B, N, C]`` and
 :func:`cache_fingerprint` (the tokenizer's fingerprint - weights, clip length, target frame - and
 the frame-index strategy): a changed tokenizer opens another, empty, cache.
 
-Layout::
+Layout (:class:`WindowCache`)::
 
-    <store>/latents/latents-<fingerprint>/meta.json          fingerprint, dtype, shapes, shards, info
+    <store>/latents/latents-<fingerprint>/meta.json          fingerprint, dtype, shapes, shards (rows, bytes), info
     <store>/latents/latents-<fingerprint>/ids.pt             window ids, int64 [W]
     <store>/latents/latents-<fingerprint>/shard-00000.pt     {"clip_tokens": [w, N, C], "recon_target": [w, N_t, C]}
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import shutil
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -33,34 +35,80 @@ from typing import Iterable, Sequence
 import torch
 
 from fvla_rl import keys
+from fvla_rl.atomic import atomic_write, atomic_write_json, fsync_dir
 from fvla_rl.data.clips import ClipSampler, window_starts
 from fvla_rl.data.store import EpisodeStore
 
 log = logging.getLogger(__name__)
 
 
-class LatentCache:
-    """Tokens of clip windows on disk, keyed by a tokenizer fingerprint. Window ids are caller-defined int64s."""
+class CacheError(RuntimeError):
+    """A window cache on disk that is damaged (missing or truncated files, shapes that disagree with its meta)."""
+
+
+class WindowCache:
+    """Named tensors of clip windows on disk, keyed by a fingerprint; window ids are caller-defined int64s.
+
+    The one on-disk format of :class:`LatentCache` (tokens of the frozen tokenizer) and
+    :class:`fvla_rl.data.teacher_cache.TeacherCache` (M_f of the frozen teacher)::
+
+        <root>/<PREFIX><fingerprint>/meta.json        fingerprint, dtype, shapes {key: [...]}, shards [{file, rows, bytes}],
+                                                      windows, info
+        <root>/<PREFIX><fingerprint>/ids.pt           window ids, int64 [W]
+        <root>/<PREFIX><fingerprint>/shard-00000.pt   {key: [w, *shape]} for every key of ``shapes``
+
+    A build writes ``<dir>.partial/`` (every file atomically) and renames it into place last, so a
+    kill at any instant leaves no cache or a complete one; a rerun starts the build again. Opening
+    (:attr:`meta`) checks every file named by ``meta.json`` against its recorded size, loading a shard
+    checks its shapes, and a damaged cache is a :class:`CacheError` that says to delete and rebuild it.
+    Readers never write.
+    """
+
+    PREFIX = ""
+    KIND = "window cache"
+    REBUILD = "rebuild it"  # what a damaged-cache error tells the user to do after deleting it
 
     def __init__(self, root: str | Path, fingerprint: str, dtype: torch.dtype = torch.float16):
         self.root, self.fingerprint, self.dtype = Path(root), fingerprint, dtype
-        self.path = self.root / f"latents-{fingerprint}"
+        self.path = self.root / f"{self.PREFIX}{fingerprint}"
         self._index: dict[int, tuple[int, int]] | None = None
         self._shards: dict[int, dict[str, torch.Tensor]] = {}
         self._meta: dict | None = None
 
     @property
     def exists(self) -> bool:
+        """A cache of this fingerprint is on disk (complete, or damaged: :attr:`meta` then says so)."""
         meta = self.path / "meta.json"
-        return meta.exists() and json.loads(meta.read_text()).get("fingerprint") == self.fingerprint
+        if not meta.exists():
+            return False
+        try:
+            return json.loads(meta.read_text()).get("fingerprint") == self.fingerprint
+        except (OSError, json.JSONDecodeError, AttributeError):
+            return True
+
+    def damaged(self, why: str) -> CacheError:
+        return CacheError(f"the {self.KIND} at {self.path} is damaged ({why}): delete it (`rm -r {self.path}`) and {self.REBUILD}.")
 
     @property
     def meta(self) -> dict:
-        """``meta.json``: fingerprint, dtype, shapes, shards, windows and the builder's ``info``."""
+        """``meta.json`` (fingerprint, dtype, shapes, shards, windows, the builder's ``info``), checked against the files."""
         if self._meta is None:
             if not self.exists:
-                raise FileNotFoundError(f"no latent cache for tokenizer {self.fingerprint} at {self.path}: build it first")
-            self._meta = json.loads((self.path / "meta.json").read_text())
+                raise FileNotFoundError(f"no {self.KIND} {self.fingerprint} at {self.path}: build it first")
+            try:
+                meta = json.loads((self.path / "meta.json").read_text())
+                shards, windows = meta["shards"], int(meta["windows"])
+            except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+                raise self.damaged(f"meta.json unreadable: {e}") from None
+            for f in [{"file": "ids.pt"}, *shards]:
+                path = self.path / f["file"]
+                if not path.is_file():
+                    raise self.damaged(f"{f['file']} is missing")
+                if "bytes" in f and path.stat().st_size != f["bytes"]:
+                    raise self.damaged(f"{f['file']} has {path.stat().st_size} bytes, meta.json records {f['bytes']}")
+            if sum(s["rows"] for s in shards) != windows:
+                raise self.damaged(f"its shards hold {sum(s['rows'] for s in shards)} rows, meta.json records {windows} windows")
+            self._meta = meta
         return self._meta
 
     @property
@@ -70,52 +118,49 @@ class LatentCache:
     def __len__(self) -> int:
         return len(self.index)
 
-    def build(self, batches: Iterable[tuple[torch.Tensor, torch.Tensor]], tokenizer, shard_size: int = 4096,
-              info: dict | None = None) -> int:
-        """Tokenize ``(window_ids [B], clip_pixels [B, T, V, 3, R, R] uint8)`` batches and write the cache.
+    def _write(self, batches: Iterable[tuple[torch.Tensor, dict[str, torch.Tensor]]], shard_size: int = 4096,
+               info: dict | None = None, total: int | None = None) -> int:
+        """Write ``(window_ids [B], {key: [B, ...]})`` batches as this cache (replacing any old one); returns the window count.
 
-        Returns the number of windows written. The cache's fingerprint must be the tokenizer's, optionally
-        followed by a suffix (e.g. the frame-strategy hash of :func:`cache_fingerprint`). ``info`` (JSON)
-        is kept in ``meta.json``.
+        ``total`` (the number of windows to come, when known) lets the first batch check the free disk space.
         """
-        if not self.fingerprint.startswith(tokenizer.fingerprint()):
-            raise ValueError("the tokenizer's fingerprint differs from this cache's: open LatentCache(root, tokenizer.fingerprint())")
         tmp = self.path.with_name(self.path.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        all_ids, buf, shards, shapes = [], {keys.CLIP_TOKENS: [], keys.RECON_TARGET: []}, [], {}
+        all_ids, buf, shards, shapes, pending = [], {}, [], {}, 0
 
         def flush():
-            if not buf[keys.CLIP_TOKENS]:
+            if not pending:
                 return
             shard = {k: torch.cat(v).to(self.dtype).contiguous() for k, v in buf.items()}
             name = f"shard-{len(shards):05d}.pt"
-            torch.save(shard, tmp / name)
-            shards.append({"file": name, "rows": shard[keys.CLIP_TOKENS].shape[0]})
-            for v in buf.values():
-                v.clear()
+            atomic_write(tmp / name, lambda f: torch.save(shard, f))
+            shards.append({"file": name, "rows": next(iter(shard.values())).shape[0], "bytes": (tmp / name).stat().st_size})
+            buf.clear()
 
-        pending = 0
-        for ids, clip_pixels in batches:
-            tokens, target = tokenizer(clip_pixels)
-            shapes = {keys.CLIP_TOKENS: list(tokens.shape[1:]), keys.RECON_TARGET: list(target.shape[1:])}
+        for ids, tensors in batches:
+            if not shapes:
+                shapes = {k: list(v.shape[1:]) for k, v in tensors.items()}
+                if total is not None:
+                    _check_free_space(tmp, total * sum(math.prod(s) for s in shapes.values()) * self.dtype.itemsize, self)
+            for k, v in tensors.items():
+                buf.setdefault(k, []).append(v.detach().cpu())
             all_ids.append(torch.as_tensor(ids, dtype=torch.int64).reshape(-1))
-            buf[keys.CLIP_TOKENS].append(tokens.cpu())
-            buf[keys.RECON_TARGET].append(target.cpu())
-            pending += tokens.shape[0]
+            pending += all_ids[-1].numel()
             if pending >= shard_size:
                 flush()
                 pending = 0
         flush()
         ids = torch.cat(all_ids) if all_ids else torch.zeros(0, dtype=torch.int64)
         if ids.unique().numel() != ids.numel():
-            raise ValueError("window ids passed to LatentCache.build must be unique")
-        torch.save(ids, tmp / "ids.pt")
+            raise ValueError(f"window ids passed to {type(self).__name__} must be unique")
+        atomic_write(tmp / "ids.pt", lambda f: torch.save(ids, f))
         meta = {"fingerprint": self.fingerprint, "dtype": str(self.dtype).removeprefix("torch."), "shards": shards,
                 "shapes": shapes, "windows": int(ids.numel()), "info": info or {}}
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        atomic_write_json(tmp / "meta.json", meta)
         shutil.rmtree(self.path, ignore_errors=True)
-        tmp.rename(self.path)  # a cache is either complete or absent
+        tmp.rename(self.path)  # the commit point: a cache is either complete or absent
+        fsync_dir(self.root)
         self._index, self._shards, self._meta = None, {}, None
         return int(ids.numel())
 
@@ -123,7 +168,12 @@ class LatentCache:
     def index(self) -> dict[int, tuple[int, int]]:
         if self._index is None:
             meta = self.meta
-            ids = torch.load(self.path / "ids.pt").tolist()
+            try:
+                ids = torch.load(self.path / "ids.pt").tolist()
+            except Exception as e:  # a corrupt zip/pickle raises several types
+                raise self.damaged(f"ids.pt unreadable: {e}") from None
+            if len(ids) != meta["windows"]:
+                raise self.damaged(f"ids.pt holds {len(ids)} ids, meta.json records {meta['windows']} windows")
             rows = [(s, r) for s, shard in enumerate(meta["shards"]) for r in range(shard["rows"])]
             self._index = dict(zip(ids, rows))
             self._files = [shard["file"] for shard in meta["shards"]]
@@ -131,7 +181,17 @@ class LatentCache:
 
     def _shard(self, s: int) -> dict[str, torch.Tensor]:
         if s not in self._shards:
-            self._shards[s] = torch.load(self.path / self._files[s], mmap=True)
+            meta = self.meta
+            try:
+                shard = torch.load(self.path / self._files[s], mmap=True)
+            except Exception as e:
+                raise self.damaged(f"{self._files[s]} unreadable: {e}") from None
+            for key, shape in meta["shapes"].items():
+                t = shard.get(key) if isinstance(shard, dict) else None
+                want = [meta["shards"][s]["rows"], *shape]
+                if t is None or list(t.shape) != want:
+                    raise self.damaged(f"{self._files[s]}: {key} is {None if t is None else list(t.shape)}, meta.json records {want}")
+            self._shards[s] = shard
         return self._shards[s]
 
     def __contains__(self, wid: int) -> bool:
@@ -143,7 +203,7 @@ class LatentCache:
         return [w for w in torch.as_tensor(window_ids).reshape(-1).tolist() if w not in idx]
 
     def get(self, window_ids: torch.Tensor):
-        """``window_ids [B]`` -> TensorDict with ``clip_tokens [B, N, C]`` and ``recon_target [B, N_t, C]`` (float32)."""
+        """``window_ids [B]`` -> TensorDict of every stored key (e.g. ``clip_tokens [B, N, C]``), as float32."""
         from tensordict import TensorDict
 
         idx = self.index
@@ -151,11 +211,46 @@ class LatentCache:
             locs = [idx[int(w)] for w in torch.as_tensor(window_ids).reshape(-1).tolist()]
         except KeyError as e:
             stride = f" (built with cache_stride={self.info['stride']})" if "stride" in self.info else ""
-            raise KeyError(f"window id {e.args[0]} is not in the latent cache {self.path}{stride}") from None
-        out = {}
-        for key in (keys.CLIP_TOKENS, keys.RECON_TARGET):
-            out[key] = torch.stack([self._shard(s)[key][r] for s, r in locs]).float()
+            raise KeyError(f"window id {e.args[0]} is not in the {self.KIND} {self.path}{stride}") from None
+        out = {key: torch.stack([self._shard(s)[key][r] for s, r in locs]).float() for key in self.meta["shapes"]}
         return TensorDict(out, batch_size=[len(locs)])
+
+    def ids(self) -> torch.Tensor:
+        """Every window id of the cache, in storage order ``[W]``."""
+        return torch.tensor(list(self.index), dtype=torch.int64)
+
+
+def _check_free_space(path: Path, needed: int, cache: WindowCache) -> None:
+    free = shutil.disk_usage(path).free
+    if free < needed * 1.05:
+        raise CacheError(f"disk full: the {cache.KIND} {cache.path} needs {needed / 2**20:.1f} MiB, {free / 2**20:.1f} MiB are free "
+                         f"at {path}; free some space and rerun.")
+
+
+class LatentCache(WindowCache):
+    """Tokens of clip windows (``clip_tokens [w, N, C]``, ``recon_target [w, N_t, C]``), keyed by a tokenizer fingerprint."""
+
+    PREFIX = "latents-"
+    KIND = "latent cache"
+    REBUILD = "rebuild it with `fvla tokenizer`"
+
+    def build(self, batches: Iterable[tuple[torch.Tensor, torch.Tensor]], tokenizer, shard_size: int = 4096,
+              info: dict | None = None, total: int | None = None) -> int:
+        """Tokenize ``(window_ids [B], clip_pixels [B, T, V, 3, R, R] uint8)`` batches and write the cache.
+
+        Returns the number of windows written. The cache's fingerprint must be the tokenizer's, optionally
+        followed by a suffix (e.g. the frame-strategy hash of :func:`cache_fingerprint`). ``info`` (JSON)
+        is kept in ``meta.json``.
+        """
+        if not self.fingerprint.startswith(tokenizer.fingerprint()):
+            raise ValueError("the tokenizer's fingerprint differs from this cache's: open LatentCache(root, tokenizer.fingerprint())")
+
+        def tokenized():
+            for ids, clip_pixels in batches:
+                tokens, target = tokenizer(clip_pixels)
+                yield ids, {keys.CLIP_TOKENS: tokens, keys.RECON_TARGET: target}
+
+        return self._write(tokenized(), shard_size, info, total)
 
 
 def cache_fingerprint(tokenizer, frame_offsets: torch.Tensor | Sequence[int]) -> str:
@@ -183,14 +278,17 @@ def build_store_cache(store: EpisodeStore, sampler: ClipSampler, tokenizer, stri
     cache = LatentCache(Path(root) if root is not None else Path(store.path) / "latents", cache_fingerprint(tokenizer, sampler.offsets), dtype)
     rows = window_starts(store, stride=stride)
     if cache.exists:
-        have = getattr(torch, cache.meta["dtype"])
-        missing = cache.missing(rows)
-        if not missing and have == dtype:
-            return cache, False
-        log.warning("rebuilding the latent cache %s: %s", cache.path,
-                    f"it holds {have} tokens, {dtype} were asked for" if not missing else
-                    f"it was built with cache_stride={cache.info.get('stride')} over {cache.info.get('store_frames')} "
-                    f"frames and lacks {len(missing)} of the {rows.numel()} windows of stride {stride}")
+        try:
+            have, missing = getattr(torch, cache.meta["dtype"]), cache.missing(rows)
+        except CacheError as e:  # the builder replaces a damaged cache; readers refuse it
+            why = str(e)
+        else:
+            if not missing and have == dtype:
+                return cache, False
+            why = (f"it holds {have} tokens, {dtype} were asked for" if not missing else
+                   f"it was built with cache_stride={cache.info.get('stride')} over {cache.info.get('store_frames')} "
+                   f"frames and lacks {len(missing)} of the {rows.numel()} windows of stride {stride}")
+        log.warning("rebuilding the latent cache %s: %s", cache.path, why)
     info = {"stride": stride, "store_frames": store.num_frames, **({"weights_fingerprint": tokenizer.weights_fingerprint()}
             if hasattr(tokenizer, "weights_fingerprint") else {}), **(info or {})}
 
@@ -203,7 +301,7 @@ def build_store_cache(store: EpisodeStore, sampler: ClipSampler, tokenizer, stri
                 yield ids, sampler.gather(ids)[keys.CLIP_PIXELS]
                 bar.update(int(ids.numel()))
 
-    cache.build(batches(), tokenizer, info=info)
+    cache.build(batches(), tokenizer, info=info, total=rows.numel())
     return cache, True
 
 
