@@ -202,8 +202,8 @@ class WindowCache:
         idx = self.index
         return [w for w in torch.as_tensor(window_ids).reshape(-1).tolist() if w not in idx]
 
-    def get(self, window_ids: torch.Tensor):
-        """``window_ids [B]`` -> TensorDict of every stored key (e.g. ``clip_tokens [B, N, C]``), as float32."""
+    def get(self, window_ids: torch.Tensor, fields: Sequence[str] | None = None):
+        """``window_ids [B]`` -> TensorDict of the stored ``fields`` (None: all, e.g. ``clip_tokens [B, N, C]``), as float32."""
         from tensordict import TensorDict
 
         idx = self.index
@@ -212,7 +212,7 @@ class WindowCache:
         except KeyError as e:
             stride = f" (built with cache_stride={self.info['stride']})" if "stride" in self.info else ""
             raise KeyError(f"window id {e.args[0]} is not in the {self.KIND} {self.path}{stride}") from None
-        out = {key: torch.stack([self._shard(s)[key][r] for s, r in locs]).float() for key in self.meta["shapes"]}
+        out = {key: torch.stack([self._shard(s)[key][r] for s, r in locs]).float() for key in (fields or self.meta["shapes"])}
         return TensorDict(out, batch_size=[len(locs)])
 
     def ids(self) -> torch.Tensor:
@@ -373,21 +373,30 @@ class CachedClipSampler:
             yield self.sample()
 
 
-def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
-                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False):
-    """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
-    ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
-    it, when there is none); ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop;
-    ``tokens="none"`` neither (e.g. the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the
-    frames (the student's current views)."""
-    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
-                          generator=generator, episodes=episodes)
-    if tokens in ("pixels", "none"):
-        return sampler
+def store_latent_cache(store: EpisodeStore, tokenizer, horizon: int, frames: int | None) -> LatentCache:
+    """The store's latent cache of ``tokenizer`` for this frame strategy; refuses, with the command that builds it, when absent."""
+    from fvla_rl.data.clips import frame_offsets
+
     root = Path(store.path) / "latents"
-    cache = LatentCache(root, cache_fingerprint(tokenizer, sampler.offsets))
+    cache = LatentCache(root, cache_fingerprint(tokenizer, frame_offsets(horizon, frames)))
     if not cache.exists:
         raise FileNotFoundError(f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
                                 f"with `fvla tokenizer store={store.path} horizon={horizon}"
                                 + (f" frames={frames}" if frames else "") + "`, or train with tokens=pixels (VAE in the loop).")
-    return CachedClipSampler(sampler, cache, store)
+    return cache
+
+
+def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
+                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False,
+                     cache: WindowCache | None = None):
+    """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
+    ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
+    it, when there is none), or what ``cache`` holds instead (e.g. a
+    :class:`~fvla_rl.data.teacher_cache.TeacherCache`: ``teacher_embedding``, same windows);
+    ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop; ``tokens="none"`` neither (e.g.
+    the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the frames (the student's current views)."""
+    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
+                          generator=generator, episodes=episodes)
+    if tokens in ("pixels", "none"):
+        return sampler
+    return CachedClipSampler(sampler, cache if cache is not None else store_latent_cache(store, tokenizer, horizon, frames), store)

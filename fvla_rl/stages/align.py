@@ -13,6 +13,11 @@ Run (defaults in ``conf/align.yaml``)::
 
     fvla align store=data/store teacher=runs/pretrain/default/model           # w/ JVPM
     fvla align store=data/store align_weight=0 name=wo_jvpm                    # the baseline
+    fvla align store=data/store teacher=... teacher_cache=true                 # M_f precomputed, no teacher in the loop
+
+``teacher_cache=true`` computes M_f once for every window of the latent cache into
+``<store>/teacher_cache/<fingerprint>/`` (:mod:`fvla_rl.data.teacher_cache`; reused while the teacher and
+the latent cache are unchanged) and trains on it: the same windows and losses, without the teacher.
 
 Writes ``runs/align/<name>/`` (:mod:`fvla_rl.runs`): train/loss_align, train/loss_action, train/align_mse,
 train/beta, train/lr, train/grad_norm, val/*, checkpoints, plots, and ``model/``: the student with its
@@ -44,6 +49,9 @@ class AlignConfig(TrainLoopConfig):
     align_weight: float = 1.0  # beta at step 0
     align_weight_end: float = 0.0  # beta at the last step (cosine decay)
     tokens: str = "cache"  # the teacher's input: cache | pixels
+    # M_f of every latent-cache window computed once into <store>/teacher_cache/<fingerprint>/ (docs/stages/align.md)
+    teacher_cache: bool = False
+    teacher_cache_dtype: str = "float16"  # float16 | float32
     horizon: int = 17
     frames: int | None = None
     batch_size: int = 16
@@ -55,6 +63,11 @@ class AlignConfig(TrainLoopConfig):
             raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(f"tokens must be 'cache' or 'pixels', got {self.tokens!r}")
+        if self.teacher_cache_dtype not in ("float16", "float32"):
+            raise ValueError(f"teacher_cache_dtype must be float16 or float32, got {self.teacher_cache_dtype!r}")
+        if self.teacher_cache and self.tokens == "pixels":
+            raise ValueError("teacher_cache=true precomputes M_f from the latent cache, but tokens=pixels runs the VAE in the "
+                             "loop: set tokens=cache, or teacher_cache=false")
 
 
 @dataclass
@@ -71,7 +84,7 @@ def align(cfg: AlignConfig) -> AlignResult:
 
     from fvla_rl import keys
     from fvla_rl.data.clips import frame_offsets, split_episodes
-    from fvla_rl.data.latents import make_clip_source
+    from fvla_rl.data.latents import make_clip_source, store_latent_cache
     from fvla_rl.data.stats import store_statistics
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.models import graphs, presets
@@ -112,10 +125,14 @@ def align(cfg: AlignConfig) -> AlignResult:
                                                     clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
                                                     recon_frame=extra.get("recon_frame", "first")))
     tokens = cfg.tokens if use_teacher else "none"
+    cache = None
+    if use_teacher and cfg.teacher_cache:  # the batches carry M_f: no teacher in memory, none to call
+        cache = make_teacher_cache(cfg, teacher, store_latent_cache(store, tokenizer, cfg.horizon, cfg.frames), device)
+        teacher = None
     gen = torch.Generator().manual_seed(cfg.seed)
-    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True)
+    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True, cache=cache)
     held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens,
-                            torch.Generator().manual_seed(cfg.seed + 1), pixels=True)
+                            torch.Generator().manual_seed(cfg.seed + 1), pixels=True, cache=cache)
     val_batches = [held.sample() for _ in range(cfg.val_batches)]
     normalizer = Normalizer.from_stats(**store_statistics(store, cfg.norm_mode))
 
@@ -171,6 +188,18 @@ def align(cfg: AlignConfig) -> AlignResult:
     run.close()
     print(f"align {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
     return AlignResult(run.path, model_dir, final)
+
+
+def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):
+    """Build (or reuse) the teacher-embedding cache of ``latents`` and say which, with its size."""
+    from fvla_rl.data.teacher_cache import build_teacher_cache
+
+    t0 = time.perf_counter()
+    cache, built = build_teacher_cache(teacher, latents, getattr(torch, cfg.teacher_cache_dtype), device=device, progress=cfg.progress)
+    size = sum(f.stat().st_size for f in cache.path.iterdir())
+    print(f"teacher-embedding cache {cache.path}: {'built in %.1f s' % (time.perf_counter() - t0) if built else 'reused'}, "
+          f"{len(cache)} windows, {size / 2**20:.1f} MiB {cache.meta['dtype']}")
+    return cache
 
 
 SCHEMA = AlignConfig  # what conf/align.yaml is checked against (tests/test_config.py)
