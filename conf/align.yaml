@@ -15,7 +15,7 @@ head: flow   # the student's head: flow | oft
 align_weight: 1.0   # beta at step 0
 align_weight_end: 0.0   # beta at the last step (cosine decay)
 tokens: cache   # the teacher's input: cache | pixels
-teacher_cache: false   # true: M_f of every latent-cache window precomputed once into <store>/teacher_cache/ (needs tokens=cache)
+teacher_cache: true   # M_f of every latent-cache window precomputed once into <store>/teacher_cache/ (ignored with tokens=pixels)
 teacher_cache_dtype: float16   # float16 | float32 storage of the cached M_f
 horizon: 17
 frames: null

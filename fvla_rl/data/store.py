@@ -6,6 +6,7 @@ Layout of a store directory::
     <store>/frames/        one memmap file per column, ``<key>.memmap`` ``[max_frames, *shape]`` (sparse)
     <store>/writer.lock    the writer's ``flock`` (holds its pid); readers never touch it
     <store>/latents/       latent caches of tokenizers (fvla_rl.models), keyed by fingerprint
+    <store>/teacher_cache/ teacher embeddings of the latent-cache windows (fvla_rl.data.teacher_cache)
 
 Rows are frames in the per-step layout of :mod:`fvla_rl.keys`; an episode is a contiguous run of
 rows with one ``episode`` id. One writer at a time (an exclusive lock; a second writer is refused

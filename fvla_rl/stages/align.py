@@ -49,8 +49,10 @@ class AlignConfig(TrainLoopConfig):
     align_weight: float = 1.0  # beta at step 0
     align_weight_end: float = 0.0  # beta at the last step (cosine decay)
     tokens: str = "cache"  # the teacher's input: cache | pixels
-    # M_f of every latent-cache window computed once into <store>/teacher_cache/<fingerprint>/ (docs/stages/align.md)
-    teacher_cache: bool = False
+    # M_f of every latent-cache window computed once into <store>/teacher_cache/<fingerprint>/ and read instead of
+    # running the teacher: 1.38x faster steps at the cpu preset, paid back after ~windows/batch_size steps
+    # (docs/stages/align.md); ignored with tokens=pixels and align_weight=0
+    teacher_cache: bool = True
     teacher_cache_dtype: str = "float16"  # float16 | float32
     horizon: int = 17
     frames: int | None = None
@@ -65,9 +67,6 @@ class AlignConfig(TrainLoopConfig):
             raise ValueError(f"tokens must be 'cache' or 'pixels', got {self.tokens!r}")
         if self.teacher_cache_dtype not in ("float16", "float32"):
             raise ValueError(f"teacher_cache_dtype must be float16 or float32, got {self.teacher_cache_dtype!r}")
-        if self.teacher_cache and self.tokens == "pixels":
-            raise ValueError("teacher_cache=true precomputes M_f from the latent cache, but tokens=pixels runs the VAE in the "
-                             "loop: set tokens=cache, or teacher_cache=false")
 
 
 @dataclass
@@ -126,7 +125,10 @@ def align(cfg: AlignConfig) -> AlignResult:
                                                     recon_frame=extra.get("recon_frame", "first")))
     tokens = cfg.tokens if use_teacher else "none"
     cache = None
-    if use_teacher and cfg.teacher_cache:  # the batches carry M_f: no teacher in memory, none to call
+    if use_teacher and cfg.teacher_cache and cfg.tokens == "pixels":
+        print("note: teacher_cache=true is ignored with tokens=pixels: the teacher reads the VAE's tokens in the loop "
+              "(the teacher cache is computed from the latent cache; tokens=cache uses it)")
+    elif use_teacher and cfg.teacher_cache:  # the batches carry M_f: no teacher in memory, none to call
         cache = make_teacher_cache(cfg, teacher, store_latent_cache(store, tokenizer, cfg.horizon, cfg.frames), device)
         teacher = None
     gen = torch.Generator().manual_seed(cfg.seed)

@@ -41,7 +41,7 @@ def test_align_trains_the_student_against_a_frozen_teacher_with_a_decaying_beta(
         return real(self, clip_tokens)
 
     monkeypatch.setattr(teacher_mod.Teacher, "forward", spy)
-    res = align(cfg(store, teacher, tmp_path))
+    res = align(cfg(store, teacher, tmp_path, teacher_cache=False))  # the teacher in the loop
     assert seen and all(s == (False, False, False) for s in seen)  # eval mode, no grad, frozen weights
     r = rows(res.run_dir)
     betas = [x["train/beta"] for x in r]
@@ -66,3 +66,37 @@ def test_beta_zero_is_the_baseline_with_the_same_data_and_no_teacher(store, teac
 def test_a_teacher_of_another_width_is_refused_with_what_to_do(store, teacher, tmp_path):  # noqa: F811
     with pytest.raises(ValueError, match="same model preset"):
         align(cfg(store, teacher, tmp_path, model="paper"))
+
+
+def test_cached_teacher_embeddings_give_the_losses_of_the_teacher_in_the_loop_without_calling_it(store, teacher, tmp_path, monkeypatch):  # noqa: F811
+    from fvla_rl.models import teacher as teacher_mod
+
+    loop = rows(align(cfg(store, teacher, tmp_path / "loop", teacher_cache=False)).run_dir)
+    calls = []
+    real = teacher_mod.Teacher.forward
+    monkeypatch.setattr(teacher_mod.Teacher, "forward", lambda self, t: calls.append(1) or real(self, t))
+    built = rows(align(cfg(store, teacher, tmp_path / "build", teacher_cache=True, teacher_cache_dtype="float32")).run_dir)
+    assert calls and (store / "teacher_cache").is_dir()  # the build ran the teacher
+    calls.clear()
+    cached = rows(align(cfg(store, teacher, tmp_path / "cached", teacher_cache=True, teacher_cache_dtype="float32")).run_dir)
+    assert not calls  # reused: the teacher never ran
+    terms = ("train/loss_align", "train/loss_action", "train/align_mse", "val/loss_align", "val/loss_action")
+    for a, b, c in zip(loop, built, cached):
+        for k in (t for t in terms if t in a):
+            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7) and c[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7), (a["step"], k)
+    half = rows(align(cfg(store, teacher, tmp_path / "half", teacher_cache=True)).run_dir)  # float16 M_f
+    for a, h in zip(loop, half):  # 2^-11 relative error on M_f; the 6 steps keep the runs within 1%
+        for k in (t for t in terms if t in a):
+            assert h[k] == pytest.approx(a[k], rel=1e-2, abs=1e-5), (a["step"], k)
+
+
+def test_the_teacher_cache_is_ignored_with_pixels_and_by_the_baseline(store, teacher, tmp_path, capsys):  # noqa: F811
+    def caches():
+        return sorted((store / "teacher_cache").glob("*")) if (store / "teacher_cache").exists() else []
+
+    before = caches()
+    align(cfg(store, teacher, tmp_path / "pixels", tokens="pixels", steps=2, teacher_cache=True))
+    assert "teacher_cache=true is ignored with tokens=pixels" in capsys.readouterr().out
+    base = rows(align(cfg(store, tmp_path / "no_such_teacher", tmp_path / "base", align_weight=0.0, teacher_cache=True)).run_dir)
+    assert all(x["train/loss_align"] == 0 for x in base)
+    assert caches() == before  # neither built one
