@@ -38,7 +38,7 @@ def main(argv=None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer windows, steps and rounds (under a minute)")
-    p.add_argument("--windows", type=int, default=500, help="windows in the latent cache (the pipeline's store holds ~500 at cache_stride 4)")
+    p.add_argument("--windows", type=int, default=500, help="windows in the latent cache (the pipeline's store holds ~330 at cache_stride 4)")
     p.add_argument("--batch", type=int, default=16, help="align batch size (conf/align.yaml: 16)")
     p.add_argument("--steps", type=int, default=10, help="steps per variant per round")
     p.add_argument("--rounds", type=int, default=3)

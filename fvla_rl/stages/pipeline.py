@@ -113,7 +113,7 @@ def pipeline(cfg: PipelineConfig) -> dict:
     for name, r in results.items():
         print(f"\n{name}  ({'beta = 0, the baseline' if name == 'wo_jvpm' else f'beta = {cfg.align_weight} -> 0'})")
         print(format_results(r))
-    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
+    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
           f"evaluate/{{jvpm,wo_jvpm}} (results.json, videos/), summary.json")
     return summary
 
