@@ -31,6 +31,8 @@ Clip batch (``fvla_rl.data.clips.ClipSampler``)::
     task_id       [B] ; episode [B] ; step [B]
     language_instruction  list[str] of length B (NonTensorStack)
     clip_tokens   [B, N, C]  and  recon_target [B, N_t, C]   (instead of pixels, from the latent cache)
+    teacher_embedding [B, N_a, D]            (instead of clip_tokens, from the teacher-embedding cache:
+                                             fvla_rl.data.teacher_cache, align teacher_cache=true)
     clip_mask     [B, T] bool                True at real frames of clip_pixels, False where padded
 
 Model graph keys (``fvla_rl.models``)::

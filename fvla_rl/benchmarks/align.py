@@ -58,7 +58,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         latents = LatentCache(Path(tmp) / "latents", "bench")
         n_t = lay.num_target_tokens
-        latents._write(((torch.arange(i, min(i + 64, args.windows)),
+        latents.write(((torch.arange(i, min(i + 64, args.windows)),
                          {keys.CLIP_TOKENS: torch.randn(min(64, args.windows - i), lay.num_tokens, presets.TOKEN_DIM, generator=g),
                           keys.RECON_TARGET: torch.randn(min(64, args.windows - i), n_t, presets.TOKEN_DIM, generator=g)})
                         for i in range(0, args.windows, 64)), info={"stride": 4})

@@ -118,7 +118,7 @@ class WindowCache:
     def __len__(self) -> int:
         return len(self.index)
 
-    def _write(self, batches: Iterable[tuple[torch.Tensor, dict[str, torch.Tensor]]], shard_size: int = 4096,
+    def write(self, batches: Iterable[tuple[torch.Tensor, dict[str, torch.Tensor]]], shard_size: int = 4096,
                info: dict | None = None, total: int | None = None) -> int:
         """Write ``(window_ids [B], {key: [B, ...]})`` batches as this cache (replacing any old one); returns the window count.
 
@@ -250,7 +250,7 @@ class LatentCache(WindowCache):
                 tokens, target = tokenizer(clip_pixels)
                 yield ids, {keys.CLIP_TOKENS: tokens, keys.RECON_TARGET: target}
 
-        return self._write(tokenized(), shard_size, info, total)
+        return self.write(tokenized(), shard_size, info, total)
 
 
 def cache_fingerprint(tokenizer, frame_offsets: torch.Tensor | Sequence[int]) -> str:

@@ -111,5 +111,5 @@ def build_teacher_cache(teacher: Callable[[torch.Tensor], torch.Tensor], latents
                     yield chunk, {keys.TEACHER_EMBEDDING: teacher(tokens)}
                     bar.update(int(chunk.numel()))
 
-        cache._write(embedded(), info=info, total=ids.numel())
+        cache.write(embedded(), info=info, total=ids.numel())
     return cache, True

@@ -1,6 +1,8 @@
 """The teacher-embedding cache: M_f of every latent-cache window, keyed by the teacher and the latent cache, never
 stale, complete or absent after a crash, and a clear error when damaged."""
 
+import json
+
 import pytest
 import torch
 
@@ -96,10 +98,10 @@ def test_a_damaged_cache_is_a_clear_error_and_the_builder_rebuilds_it(latents, d
 
 def test_a_shard_of_other_shapes_is_a_clear_error(latents):
     cache, _ = build_teacher_cache(make_teacher(), latents, torch.float32)
-    meta = cache.meta
-    meta["shapes"][keys.TEACHER_EMBEDDING] = [3, 16]
+    meta = json.loads((cache.path / "meta.json").read_text())
+    meta["shapes"][keys.TEACHER_EMBEDDING] = [3, 16]  # meta.json promises another shape than the shard holds
+    (cache.path / "meta.json").write_text(json.dumps(meta))
     reader = TeacherCache(cache.root, cache.fingerprint, torch.float32)
-    reader._meta = meta  # as if meta.json promised another shape
     with pytest.raises(CacheError, match=r"shard-00000.pt: teacher_embedding is \[7, 2, 16\], meta.json records \[7, 3, 16\]"):
         reader.get(latents.ids()[:1])
 
