@@ -13,9 +13,9 @@ Run (defaults in ``conf/align.yaml``)::
 
     fvla align store=data/store teacher=runs/pretrain/default/model           # w/ JVPM
     fvla align store=data/store align_weight=0 name=wo_jvpm                    # the baseline
-    fvla align store=data/store teacher=... teacher_cache=true                 # M_f precomputed, no teacher in the loop
+    fvla align store=data/store teacher=... teacher_cache=false                # the teacher in the loop
 
-``teacher_cache=true`` computes M_f once for every window of the latent cache into
+``teacher_cache=true`` (the default) computes M_f once for every window of the latent cache into
 ``<store>/teacher_cache/<fingerprint>/`` (:mod:`fvla_rl.data.teacher_cache`; reused while the teacher and
 the latent cache are unchanged) and trains on it: the same windows and losses, without the teacher.
 
