@@ -28,6 +28,14 @@ norm_mode: quantile
 holdout_fraction: 0.1
 val_every: 50
 val_batches: 2
+# closed-loop evaluation during training, keeping model_best/ + best.json by success (docs/stages/align.md).
+# Off by default: one evaluation of 5 episodes x 2 tasks costs minutes on a CPU.
+eval_every: null          # every N steps and at the last step; null: off
+eval_episodes: 5          # per task of the store
+eval_seed: 200000         # validation seeds eval_seed.. (model selection); evaluate's test seeds are 100000..199999
+eval_workers: 2           # Ray actors, kept alive between evaluations; 0 = in this process
+eval_execute_steps: 8     # env steps per chunk before replanning, as evaluate's execute_steps
+eval_max_steps: null      # null: the task's max_episode_steps
 checkpoint_every: 100
 log_every: 10
 seed: 0

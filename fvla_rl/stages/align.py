@@ -18,6 +18,13 @@ Writes ``runs/align/<name>/`` (:mod:`fvla_rl.runs`): train/loss_align, train/los
 train/beta, train/lr, train/grad_norm, val/*, checkpoints, plots, and ``model/``: the student with its
 normaliser statistics, which `evaluate` loads (:class:`fvla_rl.models.policy.FutureVLAPolicy`).
 
+``eval_every=N`` evaluates the student in closed loop every N steps and at the last step (the `evaluate`
+stage's episodes, :class:`fvla_rl.collectors.evaluation.PolicyEvaluator`, on align's own validation seeds
+``eval_seed`` = 200000.. so that evaluate's test seeds 100000.. never choose a checkpoint), logs
+``eval/success_rate`` (overall and per task) and ``eval/mean_length``, and keeps the best student by success in
+``model_best/`` + ``best.json`` (:mod:`fvla_rl.runs.best`; ties keep the earlier step). Off by default: one
+evaluation costs minutes on the CPU (docs/stages/align.md).
+
 beta: the paper gives no value; our default starts at 1.0 and decays along a cosine to 0 at the last step
 (``align_weight_end``), as the paper describes ("progressively reducing the strength of latent supervision").
 """
@@ -30,6 +37,7 @@ from pathlib import Path
 
 import torch
 
+from fvla_rl.collectors.evaluation import TEST_SEED, VALIDATION_SEED
 from fvla_rl.runs.train import TrainLoopConfig
 
 
@@ -48,9 +56,23 @@ class AlignConfig(TrainLoopConfig):
     frames: int | None = None
     batch_size: int = 16
     val_batches: int = 2
+    eval_every: int | None = None  # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
+    eval_episodes: int = 5  # per task of the store
+    eval_seed: int = VALIDATION_SEED  # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
+    eval_workers: int = 2  # Ray actors, alive for the whole run; 0 = in this process
+    eval_execute_steps: int = 8  # k, as evaluate's execute_steps
+    eval_max_steps: int | None = None  # None: the task's max_episode_steps
 
     def __post_init__(self):
         super().__post_init__()
+        if self.eval_every is not None:
+            if self.eval_every < 1 or self.eval_episodes < 1 or self.eval_execute_steps < 1 or self.eval_workers < 0:
+                raise ValueError("eval_every, eval_episodes and eval_execute_steps must be >= 1 and eval_workers >= 0 "
+                                 "(eval_every=null turns evaluation off)")
+            if self.eval_seed < VALIDATION_SEED and self.eval_seed + self.eval_episodes > TEST_SEED:
+                raise ValueError(f"eval_seed={self.eval_seed} with eval_episodes={self.eval_episodes} overlaps evaluate's test seeds "
+                                 f"({TEST_SEED}..{VALIDATION_SEED - 1}): choosing model_best on them would bias the success "
+                                 f"evaluate reports; use eval_seed >= {VALIDATION_SEED}")
         if self.align_weight < 0 or self.align_weight_end < 0:
             raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
         if self.tokens not in ("cache", "pixels"):
@@ -62,6 +84,7 @@ class AlignResult:
     run_dir: Path
     model_dir: Path
     final: dict
+    best: dict | None = None  # best.json of eval_every (None when off)
 
 
 def align(cfg: AlignConfig) -> AlignResult:
@@ -70,6 +93,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from tqdm.auto import tqdm
 
     from fvla_rl import keys
+    from fvla_rl.collectors.evaluation import PolicyEvaluator, check_seeds_unused, eval_metrics, seed_range
     from fvla_rl.data.clips import frame_offsets, split_episodes
     from fvla_rl.data.latents import make_clip_source
     from fvla_rl.data.stats import store_statistics
@@ -84,6 +108,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import RunDir, save_checkpoint
+    from fvla_rl.runs.best import BestCheckpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
     from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
@@ -92,6 +117,11 @@ def align(cfg: AlignConfig) -> AlignResult:
     device = setup_device(cfg)
     store = EpisodeStore.open(cfg.store)
     train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
+    evaluator = None
+    if cfg.eval_every:  # seeds checked before any training; the workers start at the first evaluation
+        seeds = seed_range(store.meta.tasks, cfg.eval_seed, cfg.eval_episodes)
+        check_seeds_unused(store, seeds, f"choose another eval_seed=... (align's validation seeds start at {VALIDATION_SEED})")
+        evaluator = PolicyEvaluator(seeds, store.meta.resolution, cfg.eval_workers, cfg.eval_execute_steps, cfg.eval_max_steps)
     preset = presets.get_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
         preset = replace(preset, student=replace(preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)))
@@ -132,9 +162,18 @@ def align(cfg: AlignConfig) -> AlignResult:
     run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
     start = resume(run, {"student": student}, opt, sched, {"sampler": gen})
     logger = RunLogger(run, "align", cfg.experiment, cfg.logger, cfg.wandb_mode)
+    best = BestCheckpoint(run.path) if evaluator else None  # knows a resumed run's best so far (best.json)
 
     def batch_to(td):
         return td.exclude(keys.CLIP_PIXELS).to(device) if cfg.tokens == "cache" or not use_teacher else td.to(device)
+
+    def evaluate_student(step):  # before the step's checkpoint: a checkpoint at step k implies its evaluation is logged
+        save = FutureVLAPolicy(student, normalizer).save
+        save(run.path / "eval_model")  # the workers load the student from disk, as `fvla evaluate` would
+        results = evaluator(run.path / "eval_model", progress=cfg.progress, desc=f"eval @ {step}")
+        logger.log(eval_metrics(results), step)
+        best.offer(step, results, save)
+        plot_metrics(run.read_metrics(), run.path / "plots")
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}
@@ -158,19 +197,26 @@ def align(cfg: AlignConfig) -> AlignResult:
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{float(total):.4f}")
+            if evaluator is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+                evaluate_student(step)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_checkpoint(run.checkpoints, step, {"student": student}, opt, sched, {"sampler": gen})
                 last_ckpt = step
             bar.update(1)
     finally:
         bar.close()
+        if evaluator is not None:
+            evaluator.close()
         logger.close()
         plot_metrics(run.read_metrics(), run.path / "plots")
     model_dir = run.path / "model"
     FutureVLAPolicy(student, normalizer).save(model_dir)
     run.close()
     print(f"align {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
-    return AlignResult(run.path, model_dir, final)
+    if best is not None and best.best is not None:
+        print(f"model_best: step {best.best['step']}, success {best.best['success_rate']:.0%} on {best.best['episodes']} validation "
+              f"episodes ({best.dir})")
+    return AlignResult(run.path, model_dir, final, best.best if best else None)
 
 
 SCHEMA = AlignConfig  # what conf/align.yaml is checked against (tests/test_config.py)

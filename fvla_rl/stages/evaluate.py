@@ -19,15 +19,17 @@ Run (defaults in ``conf/evaluate.yaml``)::
 Writes ``runs/evaluate/<name>/``: ``results.json`` (per task and overall: success rate with a 95% Wilson
 interval, mean episode length, every episode's seed / success / length / return), ``videos/<task>_seed<seed>.mp4``
 (both views side by side, one frame per replanning step) for the first ``videos_per_task`` episodes, and
-prints the table.
+prints the table. The episodes themselves run in :class:`fvla_rl.collectors.evaluation.PolicyEvaluator`,
+which `align`'s ``eval_every`` uses too.
 """
 
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+# the evaluation library (one code path with align's eval_every); re-exported for the pipeline and tests
+from fvla_rl.collectors.evaluation import TEST_SEED, format_results, summarize, wilson_interval  # noqa: F401
 
 
 @dataclass
@@ -36,7 +38,7 @@ class EvaluateConfig:
     store: str | None = "data/store"  # the training store: default tasks, resolution, and the seeds to avoid
     tasks: list[str] = field(default_factory=list)  # empty: the store's tasks
     episodes_per_task: int = 10
-    seed: int = 100_000
+    seed: int = TEST_SEED  # the test scenes; align picks model_best on its own validation seeds (200000..)
     allow_seed_overlap: bool = False
     execute_steps: int = 8
     max_steps: int | None = None  # None: the task's max_episode_steps
@@ -53,36 +55,9 @@ class EvaluateConfig:
             raise ValueError("episodes_per_task and execute_steps must be >= 1 and workers >= 0")
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (sensible at 0/n and n/n, unlike the normal approximation)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def summarize(episodes: list[dict]) -> dict:
-    n, s = len(episodes), sum(e["success"] for e in episodes)
-    lo, hi = wilson_interval(s, n)
-    return {"episodes": n, "successes": s, "success_rate": s / n if n else 0.0, "ci95": [lo, hi],
-            "mean_length": sum(e["length"] for e in episodes) / n if n else 0.0}
-
-
-def format_results(results: dict) -> str:
-    lines = [f"{'task':<22}{'success':>9}{'95% CI':>16}{'episodes':>10}{'mean len':>10}"]
-    for task, r in list(results["tasks"].items()) + [("overall", results["overall"])]:
-        lo, hi = r["ci95"]
-        lines.append(f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}{r['episodes']:>10}{r['mean_length']:>10.1f}")
-    return "\n".join(lines)
-
-
 def evaluate(cfg: EvaluateConfig) -> dict:
-    from tqdm.auto import tqdm
-
     from fvla_rl.atomic import atomic_write_json
-    from fvla_rl.collectors.pool import WorkerPool
+    from fvla_rl.collectors.evaluation import PolicyEvaluator, check_seeds_unused, seed_range
     from fvla_rl.data.export import write_mp4
     from fvla_rl.data.store import EpisodeStore, as_numpy_video
     from fvla_rl.envs.maniskill import canonical_task
@@ -96,37 +71,18 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     resolution = cfg.resolution or (store.meta.resolution if store else None)
     if resolution is None:
         raise ValueError("pass resolution=... (the training store's frame size) or store=...")
-    seeds = {t: list(range(cfg.seed, cfg.seed + cfg.episodes_per_task)) for t in tasks}
+    seeds = seed_range(tasks, cfg.seed, cfg.episodes_per_task)
     if store is not None and not cfg.allow_seed_overlap:
-        used = store.seeds_done()
-        clash = {t: sorted(s for s in seeds[t] if (t, s) in used) for t in tasks}
-        clash = {t: s for t, s in clash.items() if s}
-        if clash:
-            raise ValueError(f"evaluation seeds overlap the training store's ({clash}): choose another seed=..., or "
-                             "allow_seed_overlap=true to evaluate on training scenes on purpose")
+        check_seeds_unused(store, seeds, "choose another seed=..., or allow_seed_overlap=true to evaluate on training scenes on purpose")
     out = Path(cfg.run_root) / "evaluate" / cfg.name
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(t, s, str(Path(cfg.policy).resolve()), cfg.execute_steps, cfg.max_steps, k < cfg.videos_per_task)
-            for k in range(cfg.episodes_per_task) for t in tasks for s in [seeds[t][k]]]
-    pool = WorkerPool(cfg.workers, dict(resolution=resolution), ray_address=cfg.ray_address)
-    per_task: dict[str, list[dict]] = {t: [] for t in tasks}
-    t0 = time.perf_counter()
-    try:
-        with tqdm(total=len(jobs), desc="evaluate", unit="ep", disable=not cfg.progress, dynamic_ncols=True) as bar:
-            for res in pool.run(jobs, "evaluate"):
-                per_task[res.task].append({"seed": res.seed, **{k: res.info[k] for k in ("success", "length", "ret")}})
-                if res.episode is not None:
-                    write_mp4(as_numpy_video(res.episode), out / "videos" / f"{res.task}_seed{res.seed}.mp4", fps=4, scale=2)
-                bar.update(1)
-                done = [e for eps in per_task.values() for e in eps]
-                bar.set_postfix(success=f"{sum(e['success'] for e in done)}/{len(done)}")
-    finally:
-        pool.shutdown()
-    for eps in per_task.values():
-        eps.sort(key=lambda e: e["seed"])
-    results = {"policy": str(cfg.policy), "config": asdict(cfg), "seconds": round(time.perf_counter() - t0, 1),
-               "tasks": {t: {**summarize(eps), "runs": eps} for t, eps in per_task.items()},
-               "overall": summarize([e for eps in per_task.values() for e in eps])}
+
+    def video(task, seed, frames):
+        write_mp4(as_numpy_video(frames), out / "videos" / f"{task}_seed{seed}.mp4", fps=4, scale=2)
+
+    with PolicyEvaluator(seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address) as evaluator:
+        results = evaluator(cfg.policy, cfg.videos_per_task, video, cfg.progress)
+    results = {"policy": str(cfg.policy), "config": asdict(cfg), **results}
     atomic_write_json(out / "results.json", results)
     print(format_results(results))
     print(f"results: {out / 'results.json'}; videos: {out / 'videos'}")

@@ -1,0 +1,144 @@
+"""Closed-loop evaluation of a saved policy directory on fixed seeds: the one code path of the `evaluate`
+stage and of `align`'s periodic evaluation (``eval_every``).
+
+    PolicyEvaluator(seeds={task: [seed, ...]}, resolution, workers, execute_steps, max_steps)
+    evaluator(policy_dir) -> {"tasks": {task: {success_rate, ci95, episodes, successes, mean_length, runs}},
+                              "overall": {...}, "seconds": s}
+
+The worker pool starts on the first call and stays up until ``close()``: a training stage that evaluates
+every N steps pays Ray's and the envs' start-up once (workers keep their envs and reload a policy
+directory whose weights changed, :meth:`EpisodeWorker.evaluate`). A call leaves the caller's torch / numpy /
+python RNG states and torch thread count as they were, so evaluating inside a training loop does not change
+its losses (with ``workers=0`` the episodes run in the caller's process, single-threaded like a Ray worker).
+
+Seed ranges: the training store's seeds (collect's, from 0), evaluate's test seeds from :data:`TEST_SEED`,
+align's validation seeds (model selection) from :data:`VALIDATION_SEED`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+TEST_SEED = 100_000  # evaluate's default first seed: the scenes success is reported on
+VALIDATION_SEED = 200_000  # align's default first eval_seed: the scenes model_best is chosen on, never reported
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sensible at 0/n and n/n, unlike the normal approximation)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(episodes: list[dict]) -> dict:
+    n, s = len(episodes), sum(e["success"] for e in episodes)
+    lo, hi = wilson_interval(s, n)
+    return {"episodes": n, "successes": s, "success_rate": s / n if n else 0.0, "ci95": [lo, hi],
+            "mean_length": sum(e["length"] for e in episodes) / n if n else 0.0}
+
+
+def format_results(results: dict) -> str:
+    lines = [f"{'task':<22}{'success':>9}{'95% CI':>16}{'episodes':>10}{'mean len':>10}"]
+    for task, r in list(results["tasks"].items()) + [("overall", results["overall"])]:
+        lo, hi = r["ci95"]
+        lines.append(f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}{r['episodes']:>10}{r['mean_length']:>10.1f}")
+    return "\n".join(lines)
+
+
+def seed_range(tasks: list[str], first: int, episodes_per_task: int) -> dict[str, list[int]]:
+    """The seeds ``first .. first + episodes_per_task - 1`` of every task."""
+    return {t: list(range(first, first + episodes_per_task)) for t in tasks}
+
+
+def check_seeds_unused(store, seeds: dict[str, list[int]], fix: str) -> None:
+    """Refuse evaluation seeds that the training ``store`` holds an episode of, for the same task: success on
+    a scene the policy was trained on says little about held-out scenes. ``fix`` says how to choose others."""
+    used = store.seeds_done()
+    clash = {t: sorted(s for s in task_seeds if (t, s) in used) for t, task_seeds in seeds.items()}
+    clash = {t: s for t, s in clash.items() if s}
+    if clash:
+        raise ValueError(f"evaluation seeds overlap the training store's ({clash}): {fix}")
+
+
+def eval_metrics(results: dict, prefix: str = "eval") -> dict[str, float]:
+    """The flat logged metrics of one evaluation: overall and per task success rate (with its interval) and
+    mean episode length, ``eval/success_rate``, ``eval/<task>/success_rate``, ..."""
+    out = {}
+    for name, r in [(None, results["overall"]), *results["tasks"].items()]:
+        base = prefix if name is None else f"{prefix}/{name}"
+        out[f"{base}/success_rate"] = r["success_rate"]
+        out[f"{base}/mean_length"] = r["mean_length"]
+        if name is None:
+            out[f"{base}/ci95_low"], out[f"{base}/ci95_high"] = r["ci95"]
+    out[f"time/{prefix}_seconds"] = results["seconds"]
+    return out
+
+
+class PolicyEvaluator:
+    """Episodes of a policy directory on the fixed ``seeds`` (``{task: [seed, ...]}``), one worker pool for
+    every call (``workers=0``: one worker in this process). Use as a context manager or call ``close()``."""
+
+    def __init__(self, seeds: dict[str, list[int]], resolution: int, workers: int, execute_steps: int,
+                 max_steps: int | None = None, ray_address: str | None = None):
+        if not seeds or not all(seeds.values()):
+            raise ValueError(f"nothing to evaluate: seeds must give at least one seed per task, got {seeds}")
+        self.seeds, self.execute_steps, self.max_steps = seeds, execute_steps, max_steps
+        self._pool_args = (workers, dict(resolution=resolution), ray_address)
+        self._pool = None
+
+    def __call__(self, policy_dir: str | Path, videos_per_task: int = 0, on_video=None, progress: bool = False,
+                 desc: str = "evaluate") -> dict:
+        """Evaluate ``policy_dir``; ``on_video(task, seed, frames)`` receives the frames of the first
+        ``videos_per_task`` episodes of each task."""
+        import torch
+        from tqdm.auto import tqdm
+
+        from fvla_rl.models.checkpoint import read_config
+        from fvla_rl.runs.checkpoint import rng_state, set_rng_state
+
+        read_config(policy_dir, "student")  # a clear error before any worker starts
+        policy = str(Path(policy_dir).resolve())
+        n = max(len(s) for s in self.seeds.values())
+        jobs = [(t, s[k], policy, self.execute_steps, self.max_steps, k < videos_per_task)
+                for k in range(n) for t, s in self.seeds.items() if k < len(s)]
+        per_task: dict[str, list[dict]] = {t: [] for t in self.seeds}
+        rng, threads = rng_state(), torch.get_num_threads()
+        t0 = time.perf_counter()
+        try:
+            torch.set_num_threads(1)  # what every Ray worker runs with (EpisodeWorker), so workers=0 gives the same episodes
+            if self._pool is None:
+                from fvla_rl.collectors.pool import WorkerPool
+
+                self._pool = WorkerPool(*self._pool_args)
+            with tqdm(total=len(jobs), desc=desc, unit="ep", disable=not progress, dynamic_ncols=True, leave=False) as bar:
+                for res in self._pool.run(jobs, "evaluate"):
+                    per_task[res.task].append({"seed": res.seed, **{k: res.info[k] for k in ("success", "length", "ret")}})
+                    if res.episode is not None and on_video is not None:
+                        on_video(res.task, res.seed, res.episode)
+                    bar.update(1)
+                    done = [e for eps in per_task.values() for e in eps]
+                    bar.set_postfix(success=f"{sum(e['success'] for e in done)}/{len(done)}")
+        finally:
+            set_rng_state(rng)
+            torch.set_num_threads(threads)
+        for eps in per_task.values():
+            eps.sort(key=lambda e: e["seed"])
+        return {"seconds": round(time.perf_counter() - t0, 1),
+                "tasks": {t: {**summarize(eps), "runs": eps} for t, eps in per_task.items()},
+                "overall": summarize([e for eps in per_task.values() for e in eps])}
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __enter__(self) -> "PolicyEvaluator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
