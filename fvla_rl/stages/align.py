@@ -173,7 +173,6 @@ def align(cfg: AlignConfig) -> AlignResult:
         results = evaluator(run.path / "eval_model", progress=cfg.progress, desc=f"eval @ {step}")
         logger.log(eval_metrics(results), step)
         best.offer(step, results, save)
-        plot_metrics(run.read_metrics(), run.path / "plots")
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}

@@ -66,3 +66,74 @@ def test_beta_zero_is_the_baseline_with_the_same_data_and_no_teacher(store, teac
 def test_a_teacher_of_another_width_is_refused_with_what_to_do(store, teacher, tmp_path):  # noqa: F811
     with pytest.raises(ValueError, match="same model preset"):
         align(cfg(store, teacher, tmp_path, model="paper"))
+
+
+def eval_rows(run_dir):
+    return [x for x in rows(run_dir) if "eval/success_rate" in x]
+
+
+def test_eval_seeds_the_training_store_holds_are_refused_before_training(store, tmp_path):  # noqa: F811
+    with pytest.raises(ValueError, match=r"overlap the training store's \(\{'PickCube-v1': \[3, 4\]\}\).*eval_seed="):
+        align(cfg(store, tmp_path / "no_teacher", tmp_path, eval_every=2, eval_seed=3, eval_episodes=4))
+    assert not (tmp_path / "align").exists()  # refused before the run directory or any worker
+
+
+def test_eval_seeds_in_evaluates_test_range_are_refused():
+    with pytest.raises(ValueError, match="overlaps evaluate's test seeds.*eval_seed >= 200000"):
+        AlignConfig(eval_every=10, eval_seed=99_998, eval_episodes=5)
+    AlignConfig(eval_seed=100_000)  # evaluation off: the unused seed is not checked
+
+
+EVAL = dict(eval_every=3, eval_episodes=1, eval_workers=0, eval_execute_steps=4, eval_max_steps=8, steps=7)
+
+
+@pytest.mark.slow  # closed-loop episodes on the simulator (in this process)
+def test_eval_every_logs_success_at_its_steps_keeps_the_best_and_resumes_exactly(store, teacher, tmp_path, monkeypatch):  # noqa: F811
+    from fvla_rl.models.checkpoint import read_config
+    from fvla_rl.objectives import align as align_obj
+    from fvla_rl.stages.evaluate import EvaluateConfig, evaluate
+
+    straight = align(cfg(store, teacher, tmp_path / "a", **EVAL))
+    evals = eval_rows(straight.run_dir)
+    assert [x["step"] for x in evals] == [3, 6, 7]  # every eval_every steps and at the last step
+    for x in evals:
+        assert 0 <= x["eval/success_rate"] <= 1 and x["eval/PickCube-v1/success_rate"] == x["eval/success_rate"]
+        assert 0 < x["eval/mean_length"] <= 8 and x["eval/ci95_low"] <= x["eval/success_rate"] <= x["eval/ci95_high"]
+    best = json.loads((straight.run_dir / "best.json").read_text())
+    top = max(x["eval/success_rate"] for x in evals)
+    assert best["step"] == min(x["step"] for x in evals if x["eval/success_rate"] == top)  # the max; ties keep the earlier
+    assert best["success_rate"] == top and best == straight.best
+    assert best["evals"] == [{"step": x["step"], "success_rate": x["eval/success_rate"]} for x in evals]
+    model_best = straight.run_dir / "model_best"
+    assert read_config(model_best)["weights"] == best["weights"]
+    assert (read_config(model_best)["weights"] == read_config(straight.model_dir)["weights"]) == (best["step"] == 7)
+    assert (straight.run_dir / "plots" / "eval.png").exists()
+    # `fvla evaluate policy=<run>/model_best` on evaluate's own test seeds
+    res = evaluate(EvaluateConfig(policy=str(model_best), store=str(store), episodes_per_task=1, execute_steps=4, max_steps=8,
+                                  workers=0, videos_per_task=0, run_root=str(tmp_path / "ev"), progress=False))
+    assert res["tasks"]["PickCube-v1"]["runs"][0]["seed"] == 100_000
+
+    # a run that stops after its step-3 checkpoint resumes with the same losses and repeats the same evaluations
+    real, calls = align_obj.AlignLoss.forward, {"n": 0}
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_step_4(self, td):
+        calls["n"] += 1
+        if calls["n"] == 5:  # steps 1-3 and the validation at step 3
+            raise Stop
+        return real(self, td)
+
+    monkeypatch.setattr(align_obj.AlignLoss, "forward", stop_at_step_4)
+    with pytest.raises(Stop):
+        align(cfg(store, teacher, tmp_path / "b", **EVAL))
+    __import__("gc").collect()  # the stopped run's directory lock goes with its frames
+    monkeypatch.setattr(align_obj.AlignLoss, "forward", real)
+    resumed = align(cfg(store, teacher, tmp_path / "b", **EVAL))
+
+    def untimed(run_dir):
+        return [{k: v for k, v in x.items() if not k.startswith("time/")} for x in rows(run_dir)]
+
+    assert untimed(resumed.run_dir) == untimed(straight.run_dir)
+    assert resumed.best == best  # the same step, success and weights file (named by the weights' content hash)
