@@ -115,6 +115,8 @@ class EpisodeWorker:
         key = (policy_dir, execute_steps, read_config(policy_dir)["weights"])  # a rewritten directory is reloaded
         policy = self._policies.get(key)
         if policy is None:
+            for stale in [k for k in self._policies if k[:2] == key[:2]]:  # align's eval_every rewrites one directory per eval
+                del self._policies[stale]
             policy = self._policies[key] = FutureVLAPolicy.from_pretrained(policy_dir, execute_steps, generator=torch.Generator())
         policy.generator.manual_seed(seed)
         steps = max_steps or env.max_episode_steps
