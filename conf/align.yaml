@@ -5,6 +5,9 @@ defaults:
   - _self_
 
 store: data/store
+# several stores mixed by weight, each normalised with its own statistics (replaces `store`):
+#   'stores=[{path: data/store, weight: 0.7}, {path: data/libero, weight: 0.3}]'
+stores: []
 teacher: runs/pretrain/default/model   # a pretrain model directory (unused when align_weight=0)
 name: default
 run_root: runs

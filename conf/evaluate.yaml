@@ -17,6 +17,7 @@ videos_per_task: 2
 name: default
 run_root: runs
 ray_address: null
+normalizer_store: null   # a mixture-trained policy: the store whose statistics act on tasks in none of its stores
 progress: true
 
 hydra:

@@ -32,6 +32,9 @@ Clip batch (``fvla_rl.data.clips.ClipSampler``)::
     language_instruction  list[str] of length B (NonTensorStack)
     clip_tokens   [B, N, C]  and  recon_target [B, N_t, C]   (instead of pixels, from the latent cache)
     clip_mask     [B, T] bool                True at real frames of clip_pixels, False where padded
+    store_index   [B] int64                  which store of a mixture the sample comes from (index into the
+                                             stage's stores; fvla_rl.data.mixture); absent for one store.
+                                             task_id / episode are ids within that store
 
 Model graph keys (``fvla_rl.models``)::
 
@@ -83,6 +86,7 @@ ACTION_MASK = "action_mask"
 CLIP_TOKENS = "clip_tokens"
 RECON_TARGET = "recon_target"
 CLIP_MASK = "clip_mask"
+STORE_INDEX = "store_index"
 
 # --- model graphs
 VISUAL_EMBEDDING = "visual_embedding"

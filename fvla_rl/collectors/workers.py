@@ -92,12 +92,13 @@ class EpisodeWorker:
         return EpisodeResult(task, seed, self.worker_id, episode, True, info, time.perf_counter() - t0)
 
     def evaluate(self, task: str, seed: int, policy_dir: str, execute_steps: int, max_steps: int | None = None,
-                 video: bool = False) -> EpisodeResult:
+                 video: bool = False, normalizer_store: str | None = None) -> EpisodeResult:
         """One closed-loop episode of the policy saved in ``policy_dir`` (:class:`FutureVLAPolicy`): every
         ``execute_steps`` env steps the policy replans, and TorchRL's ``MultiAction`` runs the k steps of the
         chunk as one macro-step. ``seed`` seeds the scene and the flow head's noise, so a job is reproducible.
         ``info``: success, length (env steps), return; ``episode``: the frames at every replanning step
-        (for videos) when ``video``.
+        (for videos) when ``video``. A policy trained on a mixture of stores acts with the statistics of the
+        store holding ``task`` (or of ``normalizer_store``).
         """
         from torchrl.envs.transforms import MultiAction
 
@@ -112,10 +113,12 @@ class EpisodeWorker:
             self._envs[("eval", task, execute_steps)] = env
         from fvla_rl.models.checkpoint import read_config
 
-        key = (policy_dir, execute_steps, read_config(policy_dir)["weights"])  # a rewritten directory is reloaded
+        # a rewritten directory is reloaded; the task picks a mixture's normaliser
+        key = (policy_dir, execute_steps, read_config(policy_dir)["weights"], task, normalizer_store)
         policy = self._policies.get(key)
         if policy is None:
-            policy = self._policies[key] = FutureVLAPolicy.from_pretrained(policy_dir, execute_steps, generator=torch.Generator())
+            policy = self._policies[key] = FutureVLAPolicy.from_pretrained(policy_dir, execute_steps, generator=torch.Generator(),
+                                                                           task=task, normalizer_store=normalizer_store)
         policy.generator.manual_seed(seed)
         steps = max_steps or env.max_episode_steps
         with torch.no_grad():

@@ -200,9 +200,9 @@ class ClipSampler:
         self._generator = generator
         self._instructions = [store.meta.instructions.get(t, t) for t in store.meta.tasks]
 
-    def sample_starts(self) -> torch.Tensor:
-        """Storage rows ``[B]`` of window starts, uniform over the frames of the selected episodes."""
-        return self.starts[torch.randint(self.starts.numel(), (self.batch_size,), generator=self._generator)]
+    def sample_starts(self, n: int | None = None) -> torch.Tensor:
+        """Storage rows ``[n]`` (default ``[B]``) of window starts, uniform over the frames of the selected episodes."""
+        return self.starts[torch.randint(self.starts.numel(), (self.batch_size if n is None else n,), generator=self._generator)]
 
     def gather(self, starts: torch.Tensor) -> TensorDict:
         """The clip batch of the windows starting at storage rows ``starts`` ``[B]``."""
@@ -236,8 +236,9 @@ class ClipSampler:
         out.set(keys.INSTRUCTION, NonTensorStack(*[self._instructions[i] for i in task_id.tolist()], batch_size=[B]))
         return out
 
-    def sample(self) -> TensorDict:
-        return self.gather(self.sample_starts())
+    def sample(self, n: int | None = None) -> TensorDict:
+        """A batch of ``n`` windows (default: ``batch_size``)."""
+        return self.gather(self.sample_starts(n))
 
     def __iter__(self):
         while True:

@@ -265,8 +265,8 @@ class CachedClipSampler:
         ep_start = self._episode_start[self._episode[starts]]
         return ep_start + (starts - ep_start) // self.stride * self.stride
 
-    def sample(self):
-        starts = self.snap(self.sampler.sample_starts())
+    def sample(self, n: int | None = None):
+        starts = self.snap(self.sampler.sample_starts(n))
         td = self.sampler.gather(starts)
         return td.update(self.cache.get(starts))
 
@@ -276,12 +276,15 @@ class CachedClipSampler:
 
 
 def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
-                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False):
+                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False,
+                     tokenizer_dir: str | None = None):
     """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
     ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
     it, when there is none); ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop;
     ``tokens="none"`` neither (e.g. the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the
-    frames (the student's current views)."""
+    frames (the student's current views). ``tokenizer_dir``: where ``tokenizer`` was loaded from; when it is
+    not the store's own fitted one (another store's, in a mixture), the refusal gives the command that caches
+    this store with it instead of fitting a new one."""
     sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
                           generator=generator, episodes=episodes)
     if tokens in ("pixels", "none"):
@@ -289,7 +292,10 @@ def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, 
     root = Path(store.path) / "latents"
     cache = LatentCache(root, cache_fingerprint(tokenizer, sampler.offsets))
     if not cache.exists:
+        own = tokenizer_dir is None or Path(tokenizer_dir).resolve() == (Path(store.path) / "tokenizer" / "compact").resolve()
+        # preset=wan2.2 is the stage's "load pretrained_path, fit nothing" path; it loads a fitted compact VAE too
+        reuse = "" if own else f" preset=wan2.2 pretrained_path={tokenizer_dir}"
         raise FileNotFoundError(f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
-                                f"with `fvla tokenizer store={store.path} horizon={horizon}"
+                                f"with `fvla tokenizer store={store.path}{reuse} horizon={horizon}"
                                 + (f" frames={frames}" if frames else "") + "`, or train with tokens=pixels (VAE in the loop).")
     return CachedClipSampler(sampler, cache, store)

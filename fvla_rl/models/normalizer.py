@@ -109,3 +109,83 @@ class Normalizer(nn.Module):
 
         p = d.get("proprio") or {}
         return cls(RobotDatasetMetadata.from_json(json.dumps(d["metadata"])), p.get("mean"), p.get("std"))
+
+
+class StoreNormalizers(nn.Module):
+    """One :class:`Normalizer` per store of a training mixture (:mod:`fvla_rl.data.mixture`).
+
+    Training: :meth:`normalize_batch` normalises each sample with the statistics of its own store
+    (``store_index [B]``), so a store's actions map to [-1, 1] by its own q01/q99 whatever the others hold.
+    Acting: :meth:`for_task` picks the normaliser of the store that holds the task; a task held by
+    several stores takes the one with the largest weight (the first listed on a tie), since that store's
+    data shaped the policy most; a task held by none is refused unless ``store=`` names a store.
+    """
+
+    def __init__(self, normalizers: list[Normalizer], names: list[str], weights: list[float], tasks: list[list[str]]):
+        super().__init__()
+        if not (len(normalizers) == len(names) == len(weights) == len(tasks)) or not normalizers:
+            raise ValueError("StoreNormalizers needs one name, weight and task list per normaliser (at least one)")
+        self.normalizers = nn.ModuleList(normalizers)
+        self.names, self.weights, self.tasks = list(names), [float(w) for w in weights], [list(t) for t in tasks]
+
+    def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
+        """A mixture clip batch for the losses: each sample's chunk (and proprio) by its store's statistics, in place."""
+        if keys.STORE_INDEX not in td.keys():
+            raise KeyError(f"the batch has no {keys.STORE_INDEX!r}: a StoreNormalizers normalises mixture batches "
+                           "(fvla_rl.data.mixture.MixtureSource); a one-store batch takes that store's Normalizer")
+        which = td.get(keys.STORE_INDEX)
+        chunk, mask = td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK, None)
+        has_proprio = keys.PROPRIO in td.keys()
+        proprio = td.get(keys.PROPRIO) if has_proprio else None
+        new_chunk, new_proprio = chunk.clone(), (proprio.clone() if has_proprio else None)
+        for i, norm in enumerate(self.normalizers):
+            sel = which == i
+            if not bool(sel.any()):
+                continue
+            new_chunk[sel] = norm.normalize_actions(chunk[sel], None if mask is None else mask[sel]).to(chunk.dtype)
+            if has_proprio:
+                new_proprio[sel] = norm.normalize_proprio(proprio[sel]).to(proprio.dtype)
+        td.set(keys.ACTION_CHUNK, new_chunk)
+        if has_proprio:
+            td.set(keys.PROPRIO, new_proprio)
+        return td
+
+    def for_task(self, task: str | None, store: str | None = None) -> Normalizer:
+        """The normaliser to act on ``task`` with (rule in the class docstring); ``store``: a store name, forced."""
+        if store is not None:
+            if store not in self.names:
+                raise ValueError(f"no store {store!r} among this policy's stores {self.names}")
+            return self.normalizers[self.names.index(store)]
+        holders = [i for i, t in enumerate(self.tasks) if task in t]
+        if not holders:
+            listed = "; ".join(f"{n} (weight {w:.2f}): {t}" for n, w, t in zip(self.names, self.weights, self.tasks))
+            raise ValueError(f"task {task!r} is in none of the stores this policy was trained on ({listed}): say whose "
+                             "action statistics to act with, e.g. evaluate normalizer_store=" + self.names[0])
+        return self.normalizers[max(holders, key=lambda i: (self.weights[i], -i))]
+
+    def to_dict(self) -> dict:
+        return {"stores": [{"name": n, "weight": w, "tasks": t, "normalizer": norm.to_dict()}
+                           for n, w, t, norm in zip(self.names, self.weights, self.tasks, self.normalizers)]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StoreNormalizers":
+        s = d["stores"]
+        return cls([Normalizer.from_dict(x["normalizer"]) for x in s], [x["name"] for x in s], [x["weight"] for x in s],
+                    [x["tasks"] for x in s])
+
+
+def normalizer_extra(normalizer: Normalizer | StoreNormalizers) -> dict:
+    """What a model directory's ``config.json`` ``extra`` holds of the normaliser: ``normalizer`` (one store,
+    the format every model had before mixtures) or ``store_normalizers`` (several)."""
+    if isinstance(normalizer, StoreNormalizers):
+        return {"store_normalizers": normalizer.to_dict()}
+    return {"normalizer": normalizer.to_dict()}
+
+
+def normalizer_from_extra(extra: dict) -> Normalizer | StoreNormalizers | None:
+    """The inverse of :func:`normalizer_extra` (None when the directory has neither)."""
+    if "store_normalizers" in extra:
+        return StoreNormalizers.from_dict(extra["store_normalizers"])
+    if "normalizer" in extra:
+        return Normalizer.from_dict(extra["normalizer"])
+    return None

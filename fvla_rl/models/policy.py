@@ -12,8 +12,11 @@ batch size ``[]``) are handled by adding and removing the batch dimension here.
 The flow head samples its chunk from noise; ``generator`` makes that reproducible (evaluation seeds it).
 
 The normaliser's statistics are saved inside the student's model directory (``save``: ``config.json``'s
-``extra.normalizer``) and :meth:`FutureVLAPolicy.from_pretrained` restores them with the weights, so a
-checkpoint evaluated on another store acts with the statistics it was trained with.
+``extra.normalizer``, or ``extra.store_normalizers`` for a student trained on a mixture of stores) and
+:meth:`FutureVLAPolicy.from_pretrained` restores them with the weights, so a checkpoint evaluated on another
+store acts with the statistics it was trained with. A mixture's policy acts on one ``task`` with the statistics
+of the store that holds it (:meth:`fvla_rl.models.normalizer.StoreNormalizers.for_task`: a task in several
+stores takes the largest-weight one; ``normalizer_store`` names a store for a task in none).
 """
 
 from __future__ import annotations
@@ -26,13 +29,13 @@ from fvla_rl import keys
 from fvla_rl.models.checkpoint import CheckpointError, read_config
 from fvla_rl.models.graphs import student_head_keys
 from fvla_rl.models.heads import FlowMatchingHead
-from fvla_rl.models.normalizer import Normalizer
+from fvla_rl.models.normalizer import Normalizer, StoreNormalizers, normalizer_extra, normalizer_from_extra
 from fvla_rl.models.student import StudentVLA
 
 
 class FutureVLAPolicy(VLAWrapperBase):
-    def __init__(self, student: StudentVLA, normalizer: Normalizer, execute_steps: int | None = None,
-                 generator: torch.Generator | None = None):
+    def __init__(self, student: StudentVLA, normalizer: Normalizer | StoreNormalizers, execute_steps: int | None = None,
+                 generator: torch.Generator | None = None, task: str | None = None, normalizer_store: str | None = None):
         head = student.head
         k = head.horizon if execute_steps is None else int(execute_steps)
         if not 1 <= k <= head.horizon:
@@ -40,23 +43,31 @@ class FutureVLAPolicy(VLAWrapperBase):
         super().__init__(model=student, action_dim=head.action_dim, chunk_size=k, image_key=keys.PIXELS,
                          wrist_image_key=None, state_key=keys.PROPRIO, instruction_key=keys.INSTRUCTION,
                          use_state=head.proprio_dim > 0, return_vla_action_container=False)
-        self.normalizer, self.generator = normalizer, generator
+        self.normalizers, self.generator = normalizer, generator  # what save() writes (every store's statistics)
+        # the statistics it acts with; a mixture's policy needs the task to choose them (None: it cannot act)
+        self.normalizer = normalizer if isinstance(normalizer, Normalizer) else (
+            normalizer.for_task(task, normalizer_store) if task is not None or normalizer_store is not None else None)
         self._cond_keys = student_head_keys(student)
 
     def save(self, directory) -> None:
         """The student and this policy's normaliser statistics, in one model directory."""
-        self.model.save_pretrained(directory, extra={"normalizer": self.normalizer.to_dict()})
+        self.model.save_pretrained(directory, extra=normalizer_extra(self.normalizers))
 
     @classmethod
-    def from_pretrained(cls, directory, execute_steps: int | None = None, generator: torch.Generator | None = None) -> "FutureVLAPolicy":
-        extra = read_config(directory, StudentVLA.KIND).get("extra", {})
-        if "normalizer" not in extra:
+    def from_pretrained(cls, directory, execute_steps: int | None = None, generator: torch.Generator | None = None,
+                        task: str | None = None, normalizer_store: str | None = None) -> "FutureVLAPolicy":
+        """``task``: the task it will act on, which picks a mixture's statistics (ignored for one store)."""
+        normalizer = normalizer_from_extra(read_config(directory, StudentVLA.KIND).get("extra", {}))
+        if normalizer is None:
             raise CheckpointError(f"{directory} has no normaliser statistics (config.json extra.normalizer): it was not "
                                   "saved by a training stage or FutureVLAPolicy.save; a policy cannot act in env units without them.")
-        return cls(StudentVLA.from_pretrained(directory), Normalizer.from_dict(extra["normalizer"]), execute_steps, generator)
+        return cls(StudentVLA.from_pretrained(directory), normalizer, execute_steps, generator, task, normalizer_store)
 
     @torch.no_grad()
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        if self.normalizer is None:
+            raise ValueError(f"this policy was trained on a mixture of stores {self.normalizers.names}: build it with task=... "
+                             "(FutureVLAPolicy.from_pretrained(dir, task=TASK)) so that it acts with that task's store statistics")
         student: StudentVLA = self.model
         pixels = self._get_image(tensordict)
         unbatched = pixels.ndim == 4

@@ -56,8 +56,10 @@ class RunDir:
         self.resumed = cfg_path.exists()
         if self.resumed:
             old = json.loads(cfg_path.read_text())
+            # a field added to the schema after the run started, at an empty default (e.g. `stores: []`), is no change
             changed = {k: (old.get(k), config.get(k)) for k in set(old) | set(config)
-                       if k not in ignore_on_resume and old.get(k) != config.get(k)}
+                       if k not in ignore_on_resume and old.get(k) != config.get(k)
+                       and not (k not in old and config.get(k) in (None, [], {}))}
             if changed:
                 raise RunError(f"{self.path} was started with another config ({changed} as (old, new)); resume with the "
                                "same settings, or start a new run (another run name)")

@@ -5,9 +5,11 @@ with the NaN check and gradient clipping, the logged metrics of a step, validati
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
+
+from fvla_rl.data.mixture import StoreSpec, store_specs
 
 
 @dataclass
@@ -15,6 +17,9 @@ class TrainLoopConfig:
     """Config fields shared by the training stages (each stage's config extends it)."""
 
     store: str = "data/store"
+    # several stores mixed by weight, e.g. [{path: data/store, weight: 0.7}, {path: data/libero, weight: 0.3}];
+    # when given, `store` is not read (fvla_rl.data.mixture)
+    stores: list[StoreSpec] = field(default_factory=list)
     name: str = "default"  # the run directory is <run_root>/<stage>/<name>
     run_root: str = "runs"
     experiment: str = "default"  # the wandb group
@@ -43,6 +48,12 @@ class TrainLoopConfig:
             raise ValueError("steps and batch_size must be >= 1")
         if min(self.checkpoint_every, self.val_every, self.log_every) < 1:
             raise ValueError("checkpoint_every, val_every and log_every must be >= 1")
+        self.stores = [s if isinstance(s, StoreSpec) else StoreSpec(**s) for s in self.stores]  # Hydra gives dicts
+        store_specs(self.store, self.stores)  # weights > 0, no store twice
+
+    def store_specs(self) -> list[StoreSpec]:
+        """The stores this run trains on: ``stores``, or ``store`` alone."""
+        return store_specs(self.store, self.stores)
 
 
 def setup_device(cfg: TrainLoopConfig) -> torch.device:
@@ -54,6 +65,25 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     return device
+
+
+def make_normalizer(mix, mode: str):
+    """The normaliser of a :class:`~fvla_rl.data.mixture.StoreMixture`: its store's statistics for one store
+    (a :class:`~fvla_rl.models.normalizer.Normalizer`), each store's own for several (``StoreNormalizers``)."""
+    from fvla_rl.data.stats import store_statistics
+    from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
+
+    norms = [Normalizer.from_stats(**store_statistics(s, mode)) for s in mix.stores]
+    if not mix.is_mixture:
+        return norms[0]
+    return StoreNormalizers(norms, mix.names, mix.weights, [mix.tasks(i) for i in range(len(mix.stores))])
+
+
+def mixture_metrics(source) -> dict:
+    """The realised store fractions of a mixture source since the last log (``train/mix_<store>``); {} for one store."""
+    from fvla_rl.data.mixture import MixtureSource
+
+    return source.take_fractions() if isinstance(source, MixtureSource) else {}
 
 
 def resume(run, models: dict, optimizer, scheduler, generators: dict) -> int:

@@ -13,6 +13,10 @@ Run (defaults in ``conf/align.yaml``)::
 
     fvla align store=data/store teacher=runs/pretrain/default/model           # w/ JVPM
     fvla align store=data/store align_weight=0 name=wo_jvpm                    # the baseline
+    fvla align 'stores=[{path: data/store, weight: 0.7}, {path: data/libero, weight: 0.3}]' teacher=...   # a mixture
+
+With ``stores=[...]`` the windows come from several stores by weight, each sample normalised with its own
+store's statistics (:mod:`fvla_rl.data.mixture`); every store needs a latent cache of the teacher's tokenizer.
 
 Writes ``runs/align/<name>/`` (:mod:`fvla_rl.runs`): train/loss_align, train/loss_action, train/align_mse,
 train/beta, train/lr, train/grad_norm, val/*, checkpoints, plots, and ``model/``: the student with its
@@ -70,14 +74,11 @@ def align(cfg: AlignConfig) -> AlignResult:
     from tqdm.auto import tqdm
 
     from fvla_rl import keys
-    from fvla_rl.data.clips import frame_offsets, split_episodes
-    from fvla_rl.data.latents import make_clip_source
-    from fvla_rl.data.stats import store_statistics
-    from fvla_rl.data.store import EpisodeStore
+    from fvla_rl.data.clips import frame_offsets
+    from fvla_rl.data.mixture import StoreMixture
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.gating import TokenLayout
-    from fvla_rl.models.normalizer import Normalizer
     from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.teacher import Teacher
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
@@ -86,17 +87,18 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.runs import RunDir, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
+    from fvla_rl.runs.train import (make_normalizer, mixture_metrics, optimizer_step, resume, setup_device, step_metrics,
+                                    validation_losses)
 
     # --- 1. data and teacher
     device = setup_device(cfg)
-    store = EpisodeStore.open(cfg.store)
-    train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
+    mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
+    store = mix.stores[0]
     preset = presets.get_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
         preset = replace(preset, student=replace(preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)))
     use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0
-    teacher, tokenizer = None, None
+    teacher, tokenizer, tok_dir = None, None, None
     # F_a has one token per motor token of M_f (N_a = N/2 of the store's clip geometry; 980 at the paper's),
     # so the baseline's student is the same network as the aligned one
     n_motor = TokenLayout.from_clip(len(frame_offsets(cfg.horizon, cfg.frames)), store.meta.resolution).num_tokens // 2
@@ -108,16 +110,17 @@ def align(cfg: AlignConfig) -> AlignResult:
         if preset.student.adapter.out_dim != width:
             raise ValueError(f"the student's adapter outputs width {preset.student.adapter.out_dim} but the teacher's M_f has width "
                              f"{width}: use the same model preset for pretrain and align")
-        tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=extra.get("tokenizer_dir"),
+        tok_dir = extra.get("tokenizer_dir")
+        tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
                                                     clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
                                                     recon_frame=extra.get("recon_frame", "first")))
     tokens = cfg.tokens if use_teacher else "none"
     gen = torch.Generator().manual_seed(cfg.seed)
-    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True)
-    held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens,
-                            torch.Generator().manual_seed(cfg.seed + 1), pixels=True)
+    train = mix.clip_source(tokenizer, "train", cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True, tokenizer_dir=tok_dir)
+    held = mix.clip_source(tokenizer, "held_out", cfg.batch_size, cfg.horizon, cfg.frames, tokens,
+                           torch.Generator().manual_seed(cfg.seed + 1), pixels=True, tokenizer_dir=tok_dir)
     val_batches = [held.sample() for _ in range(cfg.val_batches)]
-    normalizer = Normalizer.from_stats(**store_statistics(store, cfg.norm_mode))
+    normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
     # --- 2. student, loss, optimizer, run directory
     student = presets.build_student(preset).to(device)
@@ -129,7 +132,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     run = RunDir(Path(cfg.run_root) / "align" / cfg.name, asdict(cfg))
     run.write_json("normalizer.json", normalizer.to_dict())
-    run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
+    run.write_json("split.json", mix.split_record())
     start = resume(run, {"student": student}, opt, sched, {"sampler": gen})
     logger = RunLogger(run, "align", cfg.experiment, cfg.logger, cfg.wandb_mode)
 
@@ -152,7 +155,7 @@ def align(cfg: AlignConfig) -> AlignResult:
             total, grad_norm = optimizer_step(out, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt)
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {**step_metrics(out, total, opt, grad_norm, seen, t0), "train/beta": beta}
+                metrics = {**step_metrics(out, total, opt, grad_norm, seen, t0), "train/beta": beta, **mixture_metrics(train)}
                 if step % cfg.val_every == 0 or step == cfg.steps:
                     metrics.update(validation_losses(loss_fn, student, val_batches, batch_to))  # at this step's beta
                 logger.log(metrics, step)

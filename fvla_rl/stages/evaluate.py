@@ -47,6 +47,9 @@ class EvaluateConfig:
     run_root: str = "runs"
     ray_address: str | None = None
     progress: bool = True
+    # a policy trained on a mixture of stores acts with the statistics of the store holding the task; this
+    # names the store (by directory name) for tasks in none of them
+    normalizer_store: str | None = None
 
     def __post_init__(self):
         if self.episodes_per_task < 1 or self.execute_steps < 1 or self.workers < 0:
@@ -88,11 +91,16 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from fvla_rl.envs.maniskill import canonical_task
     from fvla_rl.models.checkpoint import read_config
 
-    read_config(cfg.policy, "student")  # a clear error before any worker starts
+    from fvla_rl.models.normalizer import StoreNormalizers, normalizer_from_extra
+
+    normalizer = normalizer_from_extra(read_config(cfg.policy, "student").get("extra", {}))  # a clear error before any worker starts
     store = EpisodeStore.open(cfg.store) if cfg.store else None
     tasks = [canonical_task(t) for t in (cfg.tasks or (store.meta.tasks if store else []))]
     if not tasks:
         raise ValueError("no tasks to evaluate: pass tasks=[...] or the training store=...")
+    if isinstance(normalizer, StoreNormalizers):  # a mixture's policy: every task must map to one store's statistics
+        for t in tasks:
+            normalizer.for_task(t, cfg.normalizer_store)
     resolution = cfg.resolution or (store.meta.resolution if store else None)
     if resolution is None:
         raise ValueError("pass resolution=... (the training store's frame size) or store=...")
@@ -106,7 +114,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
                              "allow_seed_overlap=true to evaluate on training scenes on purpose")
     out = Path(cfg.run_root) / "evaluate" / cfg.name
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(t, s, str(Path(cfg.policy).resolve()), cfg.execute_steps, cfg.max_steps, k < cfg.videos_per_task)
+    jobs = [(t, s, str(Path(cfg.policy).resolve()), cfg.execute_steps, cfg.max_steps, k < cfg.videos_per_task, cfg.normalizer_store)
             for k in range(cfg.episodes_per_task) for t in tasks for s in [seeds[t][k]]]
     pool = WorkerPool(cfg.workers, dict(resolution=resolution), ray_address=cfg.ray_address)
     per_task: dict[str, list[dict]] = {t: [] for t in tasks}

@@ -4,11 +4,14 @@
 
 clip windows of the training episodes -> (latent cache | tokenizer in the loop) -> gated encoder ->
 reconstruction decoder (L_I) and action head on M_f (L_A, actions normalised with the store's statistics).
+With ``stores=[...]`` the windows come from several stores by weight, each sample normalised with its own
+store's statistics (:mod:`fvla_rl.data.mixture`; one tokenizer, each store's latent cache of it).
 
 Run (defaults in ``conf/pretrain.yaml``; needs the store's tokenizer and latent cache from ``fvla tokenizer``)::
 
     fvla pretrain store=data/store                          # or: python -m fvla_rl.stages.pretrain
     fvla pretrain store=data/store steps=2000 recon_weight=0.5 head=oft name=oft_l05
+    fvla pretrain 'stores=[{path: data/store, weight: 0.7}, {path: data/libero, weight: 0.3}]' name=mix
 
 What it writes (``runs/pretrain/<name>/``, see :mod:`fvla_rl.runs`): the resolved config, git revision,
 ``normalizer.json``, ``metrics.jsonl`` (train/loss_*, train/recon_mse, train/lr, train/grad_norm, train/gate_i,
@@ -42,7 +45,7 @@ class PretrainConfig(TrainLoopConfig):
     ablation: str = "full"  # Table 5: full | split_no_gate | motor_only
     recon_weight: float = 1.0  # lambda
     tokens: str = "cache"  # "cache": the store's latent cache; "pixels": encode every batch (VAE in the loop)
-    tokenizer_dir: str | None = None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes)
+    tokenizer_dir: str | None = None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes; the first store's)
     horizon: int = 17
     frames: int | None = None
     recon_frame: str = "first"
@@ -66,36 +69,35 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
 
     from tqdm.auto import tqdm
 
-    from fvla_rl.data.clips import frame_offsets, split_episodes
-    from fvla_rl.data.latents import make_clip_source
-    from fvla_rl.data.stats import store_statistics
-    from fvla_rl.data.store import EpisodeStore
+    from fvla_rl.data.clips import frame_offsets
+    from fvla_rl.data.mixture import StoreMixture
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.gating import TokenLayout
-    from fvla_rl.models.normalizer import Normalizer
+    from fvla_rl.models.normalizer import normalizer_extra
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
     from fvla_rl.runs import RunDir, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
+    from fvla_rl.runs.train import (make_normalizer, mixture_metrics, optimizer_step, resume, setup_device, step_metrics,
+                                    validation_losses)
 
-    # --- 1. data: the store, its split, its tokenizer, batches of training / held-out windows
+    # --- 1. data: the store(s), each one's split, the tokenizer, batches of training / held-out windows
     device = setup_device(cfg)
-    store = EpisodeStore.open(cfg.store)
-    train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
+    mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
+    store = mix.stores[0]
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
     preset = presets.get_preset(cfg.model, head=cfg.head)
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
     tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
                                                 clip_frames=clip_frames, recon_frame=cfg.recon_frame))
     gen = torch.Generator().manual_seed(cfg.seed)
-    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens, gen)
-    held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens,
-                            torch.Generator().manual_seed(cfg.seed + 1))
+    train = mix.clip_source(tokenizer, "train", cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens, gen, tokenizer_dir=tok_dir)
+    held = mix.clip_source(tokenizer, "held_out", cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens,
+                           torch.Generator().manual_seed(cfg.seed + 1), tokenizer_dir=tok_dir)
     val_batches = [held.sample() for _ in range(cfg.val_batches)]  # fixed held-out batches: comparable val curves
-    normalizer = Normalizer.from_stats(**store_statistics(store, cfg.norm_mode))
+    normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
     # --- 2. model, loss, optimizer, run directory (resumed if it exists)
     preset = replace(preset, jvpm=replace(preset.jvpm, encoder=replace(preset.jvpm.encoder, ablation=cfg.ablation)))
@@ -107,7 +109,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     run = RunDir(Path(cfg.run_root) / "pretrain" / cfg.name, asdict(cfg))
     run.write_json("normalizer.json", normalizer.to_dict())
-    run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
+    run.write_json("split.json", mix.split_record())
     start = resume(run, {"model": model}, opt, sched, {"sampler": gen})
     logger = RunLogger(run, "pretrain", cfg.experiment, cfg.logger, cfg.wandb_mode)
 
@@ -123,7 +125,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             total, grad_norm = optimizer_step(out, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt)
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = step_metrics(out, total, opt, grad_norm, seen, t0)
+                metrics = {**step_metrics(out, total, opt, grad_norm, seen, t0), **mixture_metrics(train)}
                 if model.encoder.has_gate:
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates())})
                 if step % cfg.val_every == 0 or step == cfg.steps:
@@ -139,9 +141,10 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
         bar.close()
         logger.close()
         plot_metrics(run.read_metrics(), run.path / "plots")
-    model_dir = model.save_pretrained(run.path / "model", extra={"normalizer": normalizer.to_dict(), "step": cfg.steps,
+    model_dir = model.save_pretrained(run.path / "model", extra={**normalizer_extra(normalizer), "step": cfg.steps,
                                                                   "store": str(store.path), "recon_frame": cfg.recon_frame,
-                                                                  "tokenizer_dir": tok_dir})
+                                                                  "tokenizer_dir": tok_dir,
+                                                                  **({"stores": [str(s.path) for s in mix.stores]} if mix.is_mixture else {})})
     run.close()
     print(f"pretrain {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k))
     return PretrainResult(run.path, model_dir, cfg.steps, final)
