@@ -85,3 +85,23 @@ def test_a_student_directory_without_statistics_is_refused(tmp_path):
     constant_student().save_pretrained(tmp_path / "bare")
     with pytest.raises(CheckpointError, match="normaliser statistics"):
         FutureVLAPolicy.from_pretrained(tmp_path / "bare")
+
+
+def test_a_mixture_policy_acts_with_the_statistics_of_the_store_holding_the_task(tmp_path):
+    from fvla_rl.models.normalizer import StoreNormalizers
+
+    norm_a, mean_a, _ = env_units()
+    norm_b = Normalizer.from_stats("mean_std", {"mean": [5.0] * 7, "std": [2.0] * 7})
+    norms = StoreNormalizers([norm_a, norm_b], ["ms", "lerobot"], [0.7, 0.3], [["PushCube-v1"], ["pick_up_the_cube"]])
+    FutureVLAPolicy(constant_student(0.5), norms).save(tmp_path / "model")  # align saves it without a task
+    obs = student_batch().select(keys.PIXELS, keys.INSTRUCTION)
+    chunk_b = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="pick_up_the_cube")(obs.clone())["vla_action", "chunk"]
+    torch.testing.assert_close(chunk_b, torch.full((2, 4, 7), 5.0 + 0.5 * 2.0))
+    chunk_a = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="PushCube-v1")(obs.clone())["vla_action", "chunk"]
+    torch.testing.assert_close(chunk_a, (mean_a + 0.5 * torch.tensor([0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 1.0])).expand(2, 4, 7))
+    with pytest.raises(ValueError, match="task="):
+        FutureVLAPolicy.from_pretrained(tmp_path / "model")(obs.clone())
+    with pytest.raises(ValueError, match="in none of the stores"):
+        FutureVLAPolicy.from_pretrained(tmp_path / "model", task="StackCube-v1")
+    forced = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="StackCube-v1", normalizer_store="lerobot")
+    torch.testing.assert_close(forced(obs.clone())["vla_action", "chunk"], chunk_b)
