@@ -12,6 +12,7 @@ import time
 import pytest
 import torch
 
+from fvla_rl.data.store import EpisodeStore
 from fvla_rl.models.jvpm import JVPModel
 from fvla_rl.models.teacher import Teacher
 from fvla_rl.runs import NonFiniteLossError
@@ -97,3 +98,72 @@ def test_a_store_without_a_latent_cache_says_how_to_build_it(tmp_path):
     make_store(tmp_path / "bare")
     with pytest.raises(FileNotFoundError, match="fvla tokenizer store="):
         pretrain(cfg(tmp_path / "bare", tmp_path))
+
+
+# --- a mixture of two stores: the structured ManiSkill-like store and an imported LeRobot dataset
+
+@pytest.fixture(scope="module")
+def lerobot_store(store, tmp_path_factory):
+    """The LeRobot v2.1 fixture imported at the store's 32x32 (two views, 7-D actions, 8-D state where the
+    ManiSkill-like store has 18-D proprio), cached with the first store's tokenizer (no fit of its own:
+    one model reads one token space)."""
+    from fvla_rl.data.lerobot import import_lerobot
+    from tests.data.lerobot_fixtures import write_v21
+
+    root = tmp_path_factory.mktemp("lr")
+    write_v21(root / "dataset", lengths=(12, 15, 10, 13))
+    path = root / "lerobot"
+    import_lerobot(root / "dataset", path, resolution=32, progress=False)
+    tokenizer_stage(tiny(path, preset="wan2.2", pretrained_path=str(store / "tokenizer" / "compact")))
+    return path
+
+
+def mixed(store, lerobot_store, run_root, **kw):
+    return cfg(store, run_root, stores=[{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}], **kw)
+
+
+def test_pretrain_on_two_stores_mixes_them_by_weight_and_keeps_each_stores_statistics(store, lerobot_store, tmp_path):
+    res = pretrain(mixed(store, lerobot_store, tmp_path, steps=30, log_every=1))
+    rows = [json.loads(l) for l in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
+    frac = sum(r["train/mix_store"] for r in rows) / len(rows)  # equal windows (4 samples): the overall fraction
+    assert all(r["train/mix_store"] + r["train/mix_lerobot"] == pytest.approx(1.0) for r in rows)
+    assert abs(frac - 0.7) < 4 * (0.21 / 120) ** 0.5, frac  # 120 samples, 4 sigma
+    assert rows[-1]["train/loss"] < rows[0]["train/loss"] and "val/loss_action" in rows[-1]
+    stats = json.loads((res.run_dir / "normalizer.json").read_text())["stores"]
+    assert [s["name"] for s in stats] == ["store", "lerobot"] and stats[0]["tasks"] == ["PickCube-v1"]
+    assert stats[1]["tasks"] == EpisodeStore.open(lerobot_store).meta.tasks and stats[1]["tasks"][0] == "pick_up_the_red_cube"
+    lows = [s["normalizer"]["metadata"]["action_low"] for s in stats]
+    assert lows[0] != lows[1]  # the synthetic store's actions count 1..14, LeRobot's are uniform in [-1, 1]
+    split = json.loads((res.run_dir / "split.json").read_text())["stores"]
+    assert [len(s["held_out_episodes"]) for s in split] == [1, 1]
+    extra = json.loads((res.model_dir / "config.json").read_text())["extra"]
+    assert "store_normalizers" in extra and "normalizer" not in extra and len(extra["stores"]) == 2
+
+
+def test_a_mixture_interrupted_after_a_checkpoint_resumes_with_the_same_losses(store, lerobot_store, tmp_path, monkeypatch, capsys):
+    import gc
+
+    import fvla_rl.runs.train as train_mod
+
+    want = losses(pretrain(mixed(store, lerobot_store, tmp_path / "a")).run_dir)
+    real = train_mod.optimizer_step
+
+    def killed_at_9(out, opt, sched, params, clip, step, last):
+        if step == 9:
+            raise RuntimeError("killed")  # as a SIGKILL would, after the step-8 checkpoint
+        return real(out, opt, sched, params, clip, step, last)
+
+    monkeypatch.setattr(train_mod, "optimizer_step", killed_at_9)
+    with pytest.raises(RuntimeError, match="killed"):
+        pretrain(mixed(store, lerobot_store, tmp_path / "b"))
+    gc.collect()  # the interrupted run's directory lock goes with its frames
+    monkeypatch.setattr(train_mod, "optimizer_step", real)
+    res = pretrain(mixed(store, lerobot_store, tmp_path / "b"))
+    assert f"resuming {res.run_dir} from step 8" in capsys.readouterr().out
+    assert losses(res.run_dir) == want
+
+
+def test_a_second_store_without_a_cache_of_the_first_stores_tokenizer_gets_the_command(store, tmp_path):
+    make_store(tmp_path / "bare")
+    with pytest.raises(FileNotFoundError, match=f"fvla tokenizer store={tmp_path / 'bare'} preset=wan2.2 pretrained_path="):
+        pretrain(cfg(store, tmp_path, stores=[{"path": str(store)}, {"path": str(tmp_path / "bare")}]))
