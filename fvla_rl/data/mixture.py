@@ -138,6 +138,7 @@ class StoreMixture:
         self.stores, self.weights = stores, [float(w) / total for w in weights]
         self.names = store_names(stores)
         self.splits = [split_episodes(s, holdout_fraction) for s in stores]
+        self.unshared = self._unshared_keys()
 
     @classmethod
     def open(cls, specs: list[StoreSpec], holdout_fraction: float) -> "StoreMixture":
@@ -164,9 +165,9 @@ class StoreMixture:
                    for s, (train, held) in zip(self.stores, self.splits)]
         if not self.is_mixture:
             return sources[0]
-        return MixtureSource(sources, self.weights, batch_size, generator, self.names, self.unshared_keys())
+        return MixtureSource(sources, self.weights, batch_size, generator, self.names, self.unshared)
 
-    def unshared_keys(self) -> tuple:
+    def _unshared_keys(self) -> tuple:
         """Per-frame keys whose shapes differ between the stores (left out of mixture batches)."""
         shapes = {}
         for s in self.stores:

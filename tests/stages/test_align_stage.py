@@ -12,7 +12,7 @@ from fvla_rl.models.policy import FutureVLAPolicy
 from fvla_rl.stages.align import AlignConfig, align
 from fvla_rl.stages.pretrain import pretrain
 from tests.stages.test_pretrain_stage import cfg as pretrain_cfg
-from tests.stages.test_pretrain_stage import store  # noqa: F401  (the fixture)
+from tests.stages.test_pretrain_stage import lerobot_store, store  # noqa: F401  (the fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -66,3 +66,24 @@ def test_beta_zero_is_the_baseline_with_the_same_data_and_no_teacher(store, teac
 def test_a_teacher_of_another_width_is_refused_with_what_to_do(store, teacher, tmp_path):  # noqa: F811
     with pytest.raises(ValueError, match="same model preset"):
         align(cfg(store, teacher, tmp_path, model="paper"))
+
+
+def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_statistics(store, lerobot_store, tmp_path):  # noqa: F811
+    from fvla_rl.data.store import EpisodeStore
+    from tests.stages.test_pretrain_stage import mixed
+
+    stores = [{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}]
+    teacher_dir = pretrain(mixed(store, lerobot_store, tmp_path / "pre", steps=4)).model_dir
+    res = align(cfg(store, teacher_dir, tmp_path, stores=stores))
+    r = rows(res.run_dir)
+    assert all(x["train/mix_store"] + x["train/mix_lerobot"] == pytest.approx(1.0) for x in r) and r[-1]["train/align_mse"] > 0
+    td = __import__("tests.models.conftest", fromlist=["student_batch"]).student_batch().select(keys.PIXELS, keys.INSTRUCTION)
+    lerobot_task = EpisodeStore.open(lerobot_store).meta.tasks[0]
+    a = FutureVLAPolicy.from_pretrained(res.model_dir, task="PickCube-v1", generator=torch.Generator().manual_seed(0))
+    b = FutureVLAPolicy.from_pretrained(res.model_dir, task=lerobot_task, generator=torch.Generator().manual_seed(0))
+    assert a.normalizer is a.normalizers.normalizers[0] and b.normalizer is b.normalizers.normalizers[1]
+    # the same student and noise give one normalised chunk, in two stores' units (ManiSkill-like actions count
+    # 1..14, LeRobot's lie in [-1, 1])
+    chunk_a, chunk_b = a(td.clone())["vla_action", "chunk"], b(td.clone())["vla_action", "chunk"]
+    torch.testing.assert_close(a.normalizer.normalize_actions(chunk_a), b.normalizer.normalize_actions(chunk_b), atol=1e-4, rtol=1e-4)
+    assert (chunk_a - chunk_b).abs().mean() > 1

@@ -61,3 +61,32 @@ def test_a_directory_that_is_not_a_policy_is_refused_before_any_worker_starts(tm
 
     with pytest.raises(CheckpointError, match="no fvla_rl model"):
         evaluate(cfg(tmp_path / "nothing", tmp_path))
+
+
+@pytest.fixture(scope="module")
+def mixture_policy_dir(tmp_path_factory):
+    """A policy trained on two stores: ManiSkill PushCube (env units of env_units) and a LeRobot task."""
+    from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
+
+    d = tmp_path_factory.mktemp("mixpolicy") / "model"
+    norm, *_ = env_units()
+    other = Normalizer.from_stats("mean_std", {"mean": [50.0] * 7, "std": [1.0] * 7})
+    norms = StoreNormalizers([norm, other], ["maniskill", "libero"], [0.7, 0.3], [["PushCube-v1"], ["pick_up_the_cube"]])
+    FutureVLAPolicy(tiny_student("flow").eval(), norms).save(d)
+    return d
+
+
+def test_a_mixture_policy_on_a_task_of_none_of_its_stores_is_refused_before_any_worker_starts(mixture_policy_dir, tmp_path):
+    with pytest.raises(ValueError, match="PullCube-v1.*in none of the stores.*normalizer_store="):
+        evaluate(cfg(mixture_policy_dir, tmp_path, tasks=["PullCube"]))
+
+
+@pytest.mark.slow
+def test_a_mixture_policy_acts_with_the_statistics_of_the_tasks_store(mixture_policy_dir, policy_dir, tmp_path):
+    # PushCube is the ManiSkill store's task, so the episode is the one with that store's statistics forced, and
+    # not the one with libero's (a mean of 50 moves the arm elsewhere)
+    a = evaluate(cfg(mixture_policy_dir, tmp_path / "a", episodes_per_task=1, videos_per_task=0))
+    forced = evaluate(cfg(mixture_policy_dir, tmp_path / "b", episodes_per_task=1, videos_per_task=0, normalizer_store="maniskill"))
+    assert a["tasks"]["PushCube-v1"]["runs"] == forced["tasks"]["PushCube-v1"]["runs"]
+    other = evaluate(cfg(mixture_policy_dir, tmp_path / "c", episodes_per_task=1, videos_per_task=0, normalizer_store="libero"))
+    assert other["tasks"]["PushCube-v1"]["runs"] != a["tasks"]["PushCube-v1"]["runs"]
