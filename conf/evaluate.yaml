@@ -17,7 +17,7 @@ videos_per_task: 2
 name: default
 run_root: runs
 ray_address: null
-normalizer_store: null   # a mixture-trained policy: the store whose statistics act on tasks in none of its stores
+normalizer_store: null   # a mixture-trained policy: the store whose statistics act on every task (needed for a task in none of its stores)
 progress: true
 
 hydra:

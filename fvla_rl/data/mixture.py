@@ -33,6 +33,7 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.data.clips import split_episodes
+from fvla_rl.data.latents import make_clip_source
 from fvla_rl.data.store import EpisodeStore, StoreError
 
 log = logging.getLogger(__name__)
@@ -156,8 +157,6 @@ class StoreMixture:
         """Clip batches of the ``split`` ("train" or "held_out": the held-out episodes, or the training ones of a
         store that holds none out) of every store: :func:`~fvla_rl.data.latents.make_clip_source` per store,
         mixed by weight when there are several (one ``generator`` for every draw)."""
-        from fvla_rl.data.latents import make_clip_source
-
         if split not in ("train", "held_out"):
             raise ValueError(f"split must be 'train' or 'held_out', got {split!r}")
         sources = [make_clip_source(s, tokenizer, train if split == "train" else (held or train), batch_size, horizon, frames,

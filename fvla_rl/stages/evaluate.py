@@ -48,7 +48,7 @@ class EvaluateConfig:
     ray_address: str | None = None
     progress: bool = True
     # a policy trained on a mixture of stores acts with the statistics of the store holding the task; this
-    # names the store (by directory name) for tasks in none of them
+    # names one of its stores (by directory name) whose statistics act on every task: needed for a task in none
     normalizer_store: str | None = None
 
     def __post_init__(self):
@@ -90,7 +90,6 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from fvla_rl.data.store import EpisodeStore, as_numpy_video
     from fvla_rl.envs.maniskill import canonical_task
     from fvla_rl.models.checkpoint import read_config
-
     from fvla_rl.models.normalizer import StoreNormalizers, normalizer_from_extra
 
     normalizer = normalizer_from_extra(read_config(cfg.policy, "student").get("extra", {}))  # a clear error before any worker starts
