@@ -11,6 +11,9 @@ defaults:
   - recon_frame: first    # first | last (Table 13)
 
 store: data/store
+# several stores mixed by weight, each normalised with its own statistics (replaces `store`):
+#   'stores=[{path: data/store, weight: 0.7}, {path: data/libero, weight: 0.3}]'
+stores: []
 name: default             # run directory: <run_root>/pretrain/<name>
 run_root: runs
 experiment: default       # wandb group

@@ -84,10 +84,12 @@ class PolicyEvaluator:
     every call (``workers=0``: one worker in this process). Use as a context manager or call ``close()``."""
 
     def __init__(self, seeds: dict[str, list[int]], resolution: int, workers: int, execute_steps: int,
-                 max_steps: int | None = None, ray_address: str | None = None):
+                 max_steps: int | None = None, ray_address: str | None = None, normalizer_store: str | None = None):
+        """``normalizer_store``: for a policy trained on a mixture, act with this store's statistics on every task
+        (default: the store that holds the task)."""
         if not seeds or not all(seeds.values()):
             raise ValueError(f"nothing to evaluate: seeds must give at least one seed per task, got {seeds}")
-        self.seeds, self.execute_steps, self.max_steps = seeds, execute_steps, max_steps
+        self.seeds, self.execute_steps, self.max_steps, self.normalizer_store = seeds, execute_steps, max_steps, normalizer_store
         self._pool_args = (workers, dict(resolution=resolution), ray_address)
         self._pool = None
 
@@ -104,7 +106,7 @@ class PolicyEvaluator:
         read_config(policy_dir, "student")  # a clear error before any worker starts
         policy = str(Path(policy_dir).resolve())
         n = max(len(s) for s in self.seeds.values())
-        jobs = [(t, s[k], policy, self.execute_steps, self.max_steps, k < videos_per_task)
+        jobs = [(t, s[k], policy, self.execute_steps, self.max_steps, k < videos_per_task, self.normalizer_store)
                 for k in range(n) for t, s in self.seeds.items() if k < len(s)]
         per_task: dict[str, list[dict]] = {t: [] for t in self.seeds}
         rng, threads = rng_state(), torch.get_num_threads()

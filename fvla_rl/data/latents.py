@@ -363,8 +363,8 @@ class CachedClipSampler:
         ep_start = self._episode_start[self._episode[starts]]
         return ep_start + (starts - ep_start) // self.stride * self.stride
 
-    def sample(self):
-        starts = self.snap(self.sampler.sample_starts())
+    def sample(self, n: int | None = None):
+        starts = self.snap(self.sampler.sample_starts(n))
         td = self.sampler.gather(starts)
         return td.update(self.cache.get(starts))
 
@@ -373,30 +373,37 @@ class CachedClipSampler:
             yield self.sample()
 
 
-def store_latent_cache(store: EpisodeStore, tokenizer, horizon: int, frames: int | None) -> LatentCache:
-    """The store's latent cache of ``tokenizer`` for this frame strategy; refuses, with the command that builds it, when absent."""
+def store_latent_cache(store: EpisodeStore, tokenizer, horizon: int, frames: int | None,
+                       tokenizer_dir: str | None = None) -> LatentCache:
+    """The store's latent cache of ``tokenizer`` for this frame strategy; refuses, with the command that builds it, when
+    absent. ``tokenizer_dir``: where ``tokenizer`` was loaded from; when it is not the store's own fitted one (another
+    store's, in a mixture), the command caches this store with it instead of fitting a new one."""
     from fvla_rl.data.clips import frame_offsets
 
     root = Path(store.path) / "latents"
     cache = LatentCache(root, cache_fingerprint(tokenizer, frame_offsets(horizon, frames)))
     if not cache.exists:
+        own = tokenizer_dir is None or Path(tokenizer_dir).resolve() == (Path(store.path) / "tokenizer" / "compact").resolve()
+        # preset=wan2.2 is the stage's "load pretrained_path, fit nothing" path; it loads a fitted compact VAE too
+        reuse = "" if own else f" preset=wan2.2 pretrained_path={tokenizer_dir}"
         raise FileNotFoundError(f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
-                                f"with `fvla tokenizer store={store.path} horizon={horizon}"
+                                f"with `fvla tokenizer store={store.path}{reuse} horizon={horizon}"
                                 + (f" frames={frames}" if frames else "") + "`, or train with tokens=pixels (VAE in the loop).")
     return cache
 
 
 def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
                      tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False,
-                     cache: WindowCache | None = None):
+                     cache: WindowCache | None = None, tokenizer_dir: str | None = None):
     """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
     ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
     it, when there is none), or what ``cache`` holds instead (e.g. a
     :class:`~fvla_rl.data.teacher_cache.TeacherCache`: ``teacher_embedding``, same windows);
     ``tokens="pixels"`` returns ``clip_pixels`` for a tokenizer in the loop; ``tokens="none"`` neither (e.g.
-    the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the frames (the student's current views)."""
+    the student of the wo/ JVPM baseline). ``pixels=True`` also gathers the frames (the student's current views).
+    ``tokenizer_dir``: see :func:`store_latent_cache`."""
     sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
                           generator=generator, episodes=episodes)
     if tokens in ("pixels", "none"):
         return sampler
-    return CachedClipSampler(sampler, cache if cache is not None else store_latent_cache(store, tokenizer, horizon, frames), store)
+    return CachedClipSampler(sampler, cache if cache is not None else store_latent_cache(store, tokenizer, horizon, frames, tokenizer_dir), store)

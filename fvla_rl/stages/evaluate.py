@@ -49,6 +49,9 @@ class EvaluateConfig:
     run_root: str = "runs"
     ray_address: str | None = None
     progress: bool = True
+    # a policy trained on a mixture of stores acts with the statistics of the store holding the task; this
+    # names one of its stores (by directory name) whose statistics act on every task: needed for a task in none
+    normalizer_store: str | None = None
 
     def __post_init__(self):
         if self.episodes_per_task < 1 or self.execute_steps < 1 or self.workers < 0:
@@ -62,12 +65,16 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from fvla_rl.data.store import EpisodeStore, as_numpy_video
     from fvla_rl.envs.maniskill import canonical_task
     from fvla_rl.models.checkpoint import read_config
+    from fvla_rl.models.normalizer import StoreNormalizers, normalizer_from_extra
 
-    read_config(cfg.policy, "student")  # a clear error before any worker starts
+    normalizer = normalizer_from_extra(read_config(cfg.policy, "student").get("extra", {}))  # a clear error before any worker starts
     store = EpisodeStore.open(cfg.store) if cfg.store else None
     tasks = [canonical_task(t) for t in (cfg.tasks or (store.meta.tasks if store else []))]
     if not tasks:
         raise ValueError("no tasks to evaluate: pass tasks=[...] or the training store=...")
+    if isinstance(normalizer, StoreNormalizers):  # a mixture's policy: every task must map to one store's statistics
+        for t in tasks:
+            normalizer.for_task(t, cfg.normalizer_store)
     resolution = cfg.resolution or (store.meta.resolution if store else None)
     if resolution is None:
         raise ValueError("pass resolution=... (the training store's frame size) or store=...")
@@ -80,7 +87,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     def video(task, seed, frames):
         write_mp4(as_numpy_video(frames), out / "videos" / f"{task}_seed{seed}.mp4", fps=4, scale=2)
 
-    with PolicyEvaluator(seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address) as evaluator:
+    with PolicyEvaluator(seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address, cfg.normalizer_store) as evaluator:
         results = evaluator(cfg.policy, cfg.videos_per_task, video, cfg.progress)
     results = {"policy": str(cfg.policy), "config": asdict(cfg), **results}
     atomic_write_json(out / "results.json", results)
