@@ -17,6 +17,7 @@ the choices a run used; the run directory's ``.hydra/hydra.yaml`` records them (
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -194,4 +195,6 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
     # pinned), so the CLI passes its own argv instead of rewriting sys.argv.
     parser = get_args_parser()
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if int(os.environ.get("RANK", "0")) > 0:  # under torchrun only rank 0 writes Hydra's .hydra/ record
+        args.overrides.append("hydra.output_subdir=null")
     _run_hydra(args=args, args_parser=parser, task_function=task, config_path=CONF_PATH, config_name=stage)

@@ -51,11 +51,14 @@ def _run_id(run: RunDir) -> str:
 class RunLogger:
     """``log(metrics, step)`` -> metrics.jsonl and the TorchRL logger; ``close()`` finishes the wandb run."""
 
-    def __init__(self, run: RunDir, stage: str, experiment: str, kind: str = "wandb", wandb_mode: str = "offline"):
+    def __init__(self, run: RunDir | None, stage: str, experiment: str, kind: str = "wandb", wandb_mode: str = "offline"):
+        """``run=None``: a process that logs nothing (a DDP rank other than 0)."""
         self.run = run
-        self.logger = make_torchrl_logger(kind, run, stage, experiment, wandb_mode)
+        self.logger = make_torchrl_logger(kind, run, stage, experiment, wandb_mode) if run is not None else None
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
+        if self.run is None:
+            return
         self.run.log(metrics, step)
         if self.logger is not None:
             for name, value in metrics.items():

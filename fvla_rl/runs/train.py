@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
+from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, stream_seeds
+
 
 @dataclass
 class TrainLoopConfig:
@@ -19,7 +21,8 @@ class TrainLoopConfig:
     run_root: str = "runs"
     experiment: str = "default"  # the wandb group
     steps: int = 300
-    batch_size: int = 32
+    batch_size: int = 32  # the global batch: split over torchrun's ranks and grad_accum micro-batches
+    grad_accum: int = 1  # micro-batches per optimiser step (fvla_rl.runs.distributed: streams of windows)
     lr: float = 3e-4
     weight_decay: float = 0.01
     warmup_steps: int = 30
@@ -39,8 +42,8 @@ class TrainLoopConfig:
     progress: bool = True
 
     def __post_init__(self):
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError("steps and batch_size must be >= 1")
+        if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
+            raise ValueError("steps, batch_size and grad_accum must be >= 1")
         if min(self.checkpoint_every, self.val_every, self.log_every) < 1:
             raise ValueError("checkpoint_every, val_every and log_every must be >= 1")
 
@@ -56,35 +59,118 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
     return device
 
 
-def resume(run, models: dict, optimizer, scheduler, generators: dict) -> int:
-    """Load the run's last checkpoint into ``models`` / optimizer / scheduler / generators: the step to go on from."""
+def sampler_generators(cfg: TrainLoopConfig, ranks: Ranks) -> dict[str, torch.Generator]:
+    """This rank's training-window generators, one per micro-batch stream (:mod:`fvla_rl.runs.distributed`), by the
+    names their states have in a checkpoint (``sampler``: the single-process sampler)."""
+    gens = [torch.Generator().manual_seed(s) for s in stream_seeds(cfg.seed, ranks, cfg.grad_accum)]
+    return {"sampler" if j == 0 else f"sampler_{j}": g for j, g in enumerate(gens)}
+
+
+def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optimizer, scheduler,
+             generators: dict[str, torch.Generator], files: dict[str, dict]):
+    """The stage's run directory ``<run_root>/<stage>/<name>``, resumed if it has a checkpoint: ``(run, start, logger)``.
+
+    Rank 0 owns it (lock, config check, ``files`` written as JSON, the logger); the other ranks get its path, read
+    the checkpoint and log nothing. A fresh run reseeds ranks > 0 so that each draws its own noise from the same
+    initial weights."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from fvla_rl.runs.logging import RunLogger
+    from fvla_rl.runs.rundir import RunDir
+
+    path = Path(cfg.run_root) / stage / cfg.name
+    run = RunDir(path, asdict(cfg)) if ranks.main else path
+    if ranks.main:
+        for name, obj in files.items():
+            run.write_json(name, obj)
+    barrier(ranks)
+    start = resume(run, models, optimizer, scheduler, generators, ranks)
+    if ranks.rank > 0 and not start:
+        torch.manual_seed(cfg.seed + ranks.rank)
+    return run, start, RunLogger(run if ranks.main else None, stage, cfg.experiment, cfg.logger, cfg.wandb_mode)
+
+
+def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> int:
+    """Load the run's last checkpoint into ``models`` / optimizer / scheduler / generators: the step to go on from.
+
+    ``run``: the :class:`~fvla_rl.runs.RunDir` on rank 0, its path on the other ranks (which only read). Under
+    DDP each rank restores its own RNG and sampler states (:func:`save_rank_checkpoint` stores all of them)."""
+    from pathlib import Path
+
     from fvla_rl.models.checkpoint import load_weights
     from fvla_rl.runs.checkpoint import load_checkpoint
 
-    ckpt = load_checkpoint(run.checkpoints)
+    ckpt = load_checkpoint(Path(getattr(run, "path", run)) / "checkpoints")
     if ckpt is None:
         return 0
     for name, module in models.items():
         load_weights(module, ckpt.model_dir(name))
     ckpt.restore(optimizer, scheduler, generators)
-    run.truncate_metrics(ckpt.step)
-    print(f"resuming {run.path} from step {ckpt.step}")
+    per_rank = ckpt.state["extra"].get("rank_states")
+    if ranks.active:
+        if per_rank is None or len(per_rank) != ranks.world:
+            raise ValueError(f"{ckpt.path} was written by {len(per_rank or [None])} rank(s), this job has {ranks.world}: "
+                             "resume with the same number of processes (or start another run name)")
+        _restore_rank_state(per_rank[ranks.rank], generators)
+    if ranks.main:
+        run.truncate_metrics(ckpt.step)
+        print(f"resuming {run.path} from step {ckpt.step}")
     return ckpt.step
 
 
-def optimizer_step(out, optimizer, scheduler, params, grad_clip: float, step: int, last_checkpoint: int | None):
-    """Sum the ``loss_*`` terms of ``out``, stop on a non-finite one, backward, clip, step: ``(total, grad_norm)``."""
-    from fvla_rl.runs.checkpoint import check_finite
+def _rank_state(generators: dict) -> dict:
+    from fvla_rl.runs.checkpoint import rng_state
 
-    losses = {k: v for k, v in out.items() if k.startswith("loss_")}
-    check_finite(losses, step, last_checkpoint)
-    total = sum(losses.values())
+    return {"rng": rng_state(), "generators": {k: g.get_state() for k, g in generators.items()}}
+
+
+def _restore_rank_state(state: dict, generators: dict) -> None:
+    from fvla_rl.runs.checkpoint import set_rng_state
+
+    for k, g in generators.items():
+        g.set_state(state["generators"][k])
+    set_rng_state(state["rng"])
+
+
+def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> None:
+    """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states."""
+    from fvla_rl.runs import save_checkpoint
+
+    states = gather(_rank_state(generators), ranks) if ranks.active else None
+    if ranks.main:
+        save_checkpoint(run.checkpoints, step, models, optimizer, scheduler, generators,
+                        extra={"rank_states": states} if states else None)
+    barrier(ranks)
+
+
+def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_clip: float, step: int,
+               last_checkpoint: int | None, ranks: Ranks = Ranks()):
+    """One optimiser step over this rank's micro-batches: ``(out, total, grad_norm)``.
+
+    Backward through each micro-batch's summed ``loss_*`` terms / the number of micro-batches (DDP all-reduces
+    the gradients during the last one), stop every rank on a non-finite loss on any rank, clip, step. ``out``:
+    each term averaged over the micro-batches (this rank's share of the global batch)."""
+    from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite
+
     optimizer.zero_grad(set_to_none=True)
-    total.backward()
+    outs, n = [], len(micro_batches)
+    for j, batch in enumerate(micro_batches):
+        with no_sync(loss, last=j == n - 1):
+            out = loss(batch)
+            losses = {k: v for k, v in out.items() if k.startswith("loss_")}
+            if any_rank(not all(bool(torch.isfinite(v).all()) for v in losses.values()), ranks):
+                check_finite(losses, step, last_checkpoint)  # this rank's terms, if they are the bad ones
+                raise NonFiniteLossError(f"non-finite loss on another rank at step {step}; every rank stopped and the "
+                                         f"last good checkpoint (step {last_checkpoint}) is kept")
+            (sum(losses.values()) / n).backward()
+        outs.append({k: v.detach() for k, v in out.items()})
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
     optimizer.step()
     scheduler.step()
-    return total.detach(), grad_norm
+    out = {k: sum(o[k] for o in outs) / n for k in outs[0]}
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    return out, total, grad_norm
 
 
 def step_metrics(out, total, optimizer, grad_norm, samples: int, t0: float) -> dict:

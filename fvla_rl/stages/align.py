@@ -25,7 +25,7 @@ beta: the paper gives no value; our default starts at 1.0 and decays along a cos
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -83,13 +83,14 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
-    from fvla_rl.runs import RunDir, save_checkpoint
-    from fvla_rl.runs.logging import RunLogger
+    from fvla_rl.runs import distributed
     from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
+    from fvla_rl.runs.train import (open_run, sampler_generators, save_rank_checkpoint, setup_device, step_metrics, train_step,
+                                    validation_losses)
 
-    # --- 1. data and teacher
-    device = setup_device(cfg)
+    # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
+    ranks, device = distributed.init_ranks(setup_device(cfg))
+    micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
     store = EpisodeStore.open(cfg.store)
     train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
     preset = presets.get_preset(cfg.model, head=cfg.head)
@@ -112,8 +113,9 @@ def align(cfg: AlignConfig) -> AlignResult:
                                                     clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
                                                     recon_frame=extra.get("recon_frame", "first")))
     tokens = cfg.tokens if use_teacher else "none"
-    gen = torch.Generator().manual_seed(cfg.seed)
-    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens, gen, pixels=True)
+    samplers = sampler_generators(cfg, ranks)
+    streams = [make_clip_source(store, tokenizer, train_eps, micro, cfg.horizon, cfg.frames, tokens, g, pixels=True)
+               for g in samplers.values()]
     held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, tokens,
                             torch.Generator().manual_seed(cfg.seed + 1), pixels=True)
     val_batches = [held.sample() for _ in range(cfg.val_batches)]
@@ -125,20 +127,19 @@ def align(cfg: AlignConfig) -> AlignResult:
     if teacher is not None:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
+    train_loss = distributed.wrap(loss_fn, ranks)
     opt = torch.optim.AdamW([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    run = RunDir(Path(cfg.run_root) / "align" / cfg.name, asdict(cfg))
-    run.write_json("normalizer.json", normalizer.to_dict())
-    run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
-    start = resume(run, {"student": student}, opt, sched, {"sampler": gen})
-    logger = RunLogger(run, "align", cfg.experiment, cfg.logger, cfg.wandb_mode)
+    run, start, logger = open_run("align", cfg, ranks, {"student": student}, opt, sched, samplers,
+                                  {"normalizer.json": normalizer.to_dict(), "split.json": {"train_episodes": train_eps, "held_out_episodes": held_eps}})
 
     def batch_to(td):
         return td.exclude(keys.CLIP_PIXELS).to(device) if cfg.tokens == "cache" or not use_teacher else td.to(device)
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"align {cfg.name}", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"align {cfg.name}", unit="step", disable=not (cfg.progress and ranks.main),
+               dynamic_ncols=True)
     t0, seen = time.perf_counter(), 0
     student.train()
     try:
@@ -147,30 +148,33 @@ def align(cfg: AlignConfig) -> AlignResult:
             # logs align_mse); beta = 0 exactly is the baseline, which skips the teacher
             beta = cosine_decay(step - 1, cfg.steps, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
             loss_fn.align_weight = beta
-            batch = batch_to(train.sample())
-            out = loss_fn(batch)
-            total, grad_norm = optimizer_step(out, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt)
-            seen += batch.batch_size[0]
+            batches = [batch_to(s.sample()) for s in streams]
+            out, total, grad_norm = train_step(train_loss, batches, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt, ranks)
+            seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {**step_metrics(out, total, opt, grad_norm, seen, t0), "train/beta": beta}
-                if step % cfg.val_every == 0 or step == cfg.steps:
+                metrics = {**distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks), "train/beta": beta}
+                if ranks.main and (step % cfg.val_every == 0 or step == cfg.steps):
                     metrics.update(validation_losses(loss_fn, student, val_batches, batch_to))  # at this step's beta
                 logger.log(metrics, step)
                 final = metrics
-                bar.set_postfix(loss=f"{float(total):.4f}")
+                bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save_checkpoint(run.checkpoints, step, {"student": student}, opt, sched, {"sampler": gen})
+                save_rank_checkpoint(run, step, {"student": student}, opt, sched, samplers, ranks)
                 last_ckpt = step
             bar.update(1)
     finally:
         bar.close()
         logger.close()
-        plot_metrics(run.read_metrics(), run.path / "plots")
-    model_dir = run.path / "model"
-    FutureVLAPolicy(student, normalizer).save(model_dir)
-    run.close()
-    print(f"align {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
-    return AlignResult(run.path, model_dir, final)
+        if ranks.main:
+            plot_metrics(run.read_metrics(), run.path / "plots")
+    run_path = Path(cfg.run_root) / "align" / cfg.name
+    if ranks.main:
+        FutureVLAPolicy(student, normalizer).save(run_path / "model")
+        run.close()
+        print(f"align {run_path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
+    distributed.barrier(ranks)
+    distributed.shutdown(ranks)
+    return AlignResult(run_path, run_path / "model", final)
 
 
 SCHEMA = AlignConfig  # what conf/align.yaml is checked against (tests/test_config.py)

@@ -25,7 +25,7 @@ shorter warm-up so that a few hundred steps on a laptop learn something.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -81,13 +81,15 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
-    from fvla_rl.runs import RunDir, save_checkpoint
-    from fvla_rl.runs.logging import RunLogger
+    from fvla_rl.runs import distributed
     from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
+    from fvla_rl.runs.train import (open_run, sampler_generators, save_rank_checkpoint, setup_device, step_metrics, train_step,
+                                    validation_losses)
 
     # --- 1. data: the store, its split, its tokenizer, batches of training / held-out windows
-    device = setup_device(cfg)
+    # (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
+    ranks, device = distributed.init_ranks(setup_device(cfg))
+    micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
     store = EpisodeStore.open(cfg.store)
     train_eps, held_eps = split_episodes(store, cfg.holdout_fraction)
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
@@ -95,8 +97,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
     tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
                                                 clip_frames=clip_frames, recon_frame=cfg.recon_frame))
-    gen = torch.Generator().manual_seed(cfg.seed)
-    train = make_clip_source(store, tokenizer, train_eps, cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens, gen)
+    samplers = sampler_generators(cfg, ranks)
+    streams = [make_clip_source(store, tokenizer, train_eps, micro, cfg.horizon, cfg.frames, cfg.tokens, g) for g in samplers.values()]
     held = make_clip_source(store, tokenizer, held_eps or train_eps, cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens,
                             torch.Generator().manual_seed(cfg.seed + 1))
     val_batches = [held.sample() for _ in range(cfg.val_batches)]  # fixed held-out batches: comparable val curves
@@ -108,48 +110,50 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     model = presets.build_jvpm(preset, layout=layout).to(device)
     rep = graphs.make_pretrain_representation(model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = PretrainLoss(rep, model.head, cfg.recon_weight, normalizer)
+    train_loss = distributed.wrap(loss_fn, ranks)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    run = RunDir(Path(cfg.run_root) / "pretrain" / cfg.name, asdict(cfg))
-    run.write_json("normalizer.json", normalizer.to_dict())
-    run.write_json("split.json", {"train_episodes": train_eps, "held_out_episodes": held_eps})
-    start = resume(run, {"model": model}, opt, sched, {"sampler": gen})
-    logger = RunLogger(run, "pretrain", cfg.experiment, cfg.logger, cfg.wandb_mode)
+    run, start, logger = open_run("pretrain", cfg, ranks, {"model": model}, opt, sched, samplers,
+                                  {"normalizer.json": normalizer.to_dict(), "split.json": {"train_episodes": train_eps, "held_out_episodes": held_eps}})
 
     # --- 3. the loop
     last_ckpt, final = (start or None), {}
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"pretrain {cfg.name}", unit="step", disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"pretrain {cfg.name}", unit="step", disable=not (cfg.progress and ranks.main),
+               dynamic_ncols=True)
     t0, seen = time.perf_counter(), 0
     model.train()
     try:
         for step in range(start + 1, cfg.steps + 1):
-            batch = train.sample().to(device)
-            out = loss_fn(batch)
-            total, grad_norm = optimizer_step(out, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt)
-            seen += batch.batch_size[0]
+            batches = [s.sample().to(device) for s in streams]
+            out, total, grad_norm = train_step(train_loss, batches, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt, ranks)
+            seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = step_metrics(out, total, opt, grad_norm, seen, t0)
+                metrics = distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks)
                 if model.encoder.has_gate:
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates().detach())})
-                if step % cfg.val_every == 0 or step == cfg.steps:
+                if ranks.main and (step % cfg.val_every == 0 or step == cfg.steps):
                     metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
                 logger.log(metrics, step)
                 final = metrics
-                bar.set_postfix(loss=f"{float(total):.4f}")
+                bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save_checkpoint(run.checkpoints, step, {"model": model}, opt, sched, {"sampler": gen})
+                save_rank_checkpoint(run, step, {"model": model}, opt, sched, samplers, ranks)
                 last_ckpt = step
             bar.update(1)
     finally:
         bar.close()
         logger.close()
-        plot_metrics(run.read_metrics(), run.path / "plots")
-    model_dir = model.save_pretrained(run.path / "model", extra={"normalizer": normalizer.to_dict(), "step": cfg.steps,
-                                                                  "store": str(store.path), "recon_frame": cfg.recon_frame,
-                                                                  "tokenizer_dir": tok_dir})
-    run.close()
-    print(f"pretrain {run.path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k))
-    return PretrainResult(run.path, model_dir, cfg.steps, final)
+        if ranks.main:
+            plot_metrics(run.read_metrics(), run.path / "plots")
+    run_path = Path(cfg.run_root) / "pretrain" / cfg.name
+    if ranks.main:
+        model.save_pretrained(run_path / "model", extra={"normalizer": normalizer.to_dict(), "step": cfg.steps, "store": str(store.path),
+                                                         "recon_frame": cfg.recon_frame, "tokenizer_dir": tok_dir})
+        run.close()
+        print(f"pretrain {run_path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k))
+    distributed.barrier(ranks)
+    distributed.shutdown(ranks)
+    return PretrainResult(run_path, run_path / "model", cfg.steps, final)
 
 
 SCHEMA = PretrainConfig  # what conf/pretrain.yaml is checked against (tests/test_config.py)
