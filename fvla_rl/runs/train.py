@@ -37,6 +37,7 @@ class TrainLoopConfig:
     seed: int = 0
     threads: int = 1  # torch intra-op threads on CPU (0: torch's default); 1 is fastest on a shared 2-core machine
     device: str = "auto"
+    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on the CPU) | bf16 | fp32
     logger: str = "wandb"  # wandb (offline) | csv | none
     wandb_mode: str = "offline"
     progress: bool = True
@@ -44,6 +45,8 @@ class TrainLoopConfig:
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
             raise ValueError("steps, batch_size and grad_accum must be >= 1")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
         if min(self.checkpoint_every, self.val_every, self.log_every) < 1:
             raise ValueError("checkpoint_every, val_every and log_every must be >= 1")
 
@@ -57,6 +60,19 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     return device
+
+
+def autocast(precision: str, device: torch.device):
+    """The forward pass's precision: bf16 autocast on CUDA for ``auto``/``bf16`` (weights and optimiser stay fp32;
+    attention runs through PyTorch's SDPA kernels either way), fp32 elsewhere. bf16 on the CPU is refused: it is
+    slower than fp32 there."""
+    from contextlib import nullcontext
+
+    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
+        return nullcontext()
+    if device.type != "cuda":
+        raise ValueError("precision=bf16 needs a CUDA device; on the CPU use precision=auto (fp32)")
+    return torch.autocast("cuda", dtype=torch.bfloat16)
 
 
 def sampler_generators(cfg: TrainLoopConfig, ranks: Ranks) -> dict[str, torch.Generator]:
@@ -145,11 +161,12 @@ def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, gen
 
 
 def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_clip: float, step: int,
-               last_checkpoint: int | None, ranks: Ranks = Ranks()):
+               last_checkpoint: int | None, ranks: Ranks = Ranks(), precision: str = "fp32", device: torch.device | None = None):
     """One optimiser step over this rank's micro-batches: ``(out, total, grad_norm)``.
 
     Backward through each micro-batch's summed ``loss_*`` terms / the number of micro-batches (DDP all-reduces
-    the gradients during the last one), stop every rank on a non-finite loss on any rank, clip, step. ``out``:
+    the gradients during the last one), stop every rank on a non-finite loss on any rank, clip, step; the forward
+    passes run in ``precision`` on ``device`` (:func:`autocast`). ``out``:
     each term averaged over the micro-batches (this rank's share of the global batch)."""
     from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite
 
@@ -157,7 +174,8 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
     outs, n = [], len(micro_batches)
     for j, batch in enumerate(micro_batches):
         with no_sync(loss, last=j == n - 1):
-            out = loss(batch)
+            with autocast(precision, device or torch.device("cpu")):
+                out = loss(batch)
             losses = {k: v for k, v in out.items() if k.startswith("loss_")}
             if any_rank(not all(bool(torch.isfinite(v).all()) for v in losses.values()), ranks):
                 check_finite(losses, step, last_checkpoint)  # this rank's terms, if they are the bad ones

@@ -149,7 +149,8 @@ def align(cfg: AlignConfig) -> AlignResult:
             beta = cosine_decay(step - 1, cfg.steps, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
             loss_fn.align_weight = beta
             batches = [batch_to(s.sample()) for s in streams]
-            out, total, grad_norm = train_step(train_loss, batches, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt, ranks)
+            out, total, grad_norm = train_step(train_loss, batches, opt, sched, student.parameters(), cfg.grad_clip, step, last_ckpt,
+                                               ranks, cfg.precision, device)
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = {**distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks), "train/beta": beta}

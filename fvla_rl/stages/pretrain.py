@@ -125,7 +125,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     try:
         for step in range(start + 1, cfg.steps + 1):
             batches = [s.sample().to(device) for s in streams]
-            out, total, grad_norm = train_step(train_loss, batches, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt, ranks)
+            out, total, grad_norm = train_step(train_loss, batches, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt,
+                                               ranks, cfg.precision, device)
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks)
