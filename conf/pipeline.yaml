@@ -7,6 +7,8 @@ defaults:
   - head: flow   # flow | oft, for pretrain and both students
 
 root: runs/pipeline
+store: null               # an existing store (with its tokenizer + latent cache): skip collect and tokenizer (sweeps share one)
+experiment: default       # wandb group of the training runs
 tasks: [PickCube, PushCube]
 episodes_per_task: 10
 workers: 2
@@ -15,6 +17,8 @@ tokenizer_steps: null     # null: conf/tokenizer.yaml's
 pretrain_steps: 300
 align_steps: 200
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
+recon_weight: 1.0         # lambda of pretrain
+baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretrained_path)
 vlm_path: null    # model=paper: the Qwen3-VL-4B-Instruct directory (align's pretrained_path)
 eval_episodes: 10

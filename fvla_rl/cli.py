@@ -9,6 +9,7 @@
     fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
     fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
     fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
+    fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
     fvla check                               can ManiSkill render here?
@@ -37,6 +38,29 @@ def _store_summary(argv):
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(s, indent=1) if a.json else format_summary(s))
+    return 0
+
+
+def _sweep_summary(argv):
+    p = argparse.ArgumentParser(prog="fvla sweep-summary", description="table + plot of a sweep's trials (finished or not)")
+    p.add_argument("sweep_dir", help="the sweep's hydra.sweep.dir (trial directories 0/, 1/, ...)")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--plot", help="PNG path (default: <sweep_dir>/sweep.png)")
+    a = p.parse_args(argv)
+    import json
+    from pathlib import Path
+
+    from fvla_rl.runs.sweeps import format_summary, plot_summary, summarize
+
+    try:
+        rows = summarize(a.sweep_dir)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(rows, indent=1) if a.json else format_summary(rows))
+    png = plot_summary(rows, a.plot or Path(a.sweep_dir) / "sweep.png")
+    if png and not a.json:
+        print(f"plot: {png}")
     return 0
 
 
@@ -89,6 +113,7 @@ COMMANDS = {
     "evaluate": _main_of("fvla_rl.stages.evaluate"),
     "probe": _main_of("fvla_rl.stages.probe"),
     "store-summary": _store_summary,
+    "sweep-summary": _sweep_summary,
     "export-video": _export_video,
     "import-lerobot": _main_of("fvla_rl.data.lerobot"),
     "check": lambda argv: importlib.import_module("fvla_rl.envs.check").main(),

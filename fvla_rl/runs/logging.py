@@ -17,7 +17,8 @@ from typing import Any
 from fvla_rl.runs.rundir import RunDir
 
 
-def make_torchrl_logger(kind: str, run: RunDir, stage: str, experiment: str, wandb_mode: str = "offline", project: str = "fvla_rl"):
+def make_torchrl_logger(kind: str, run: RunDir, stage: str, experiment: str, wandb_mode: str = "offline", project: str = "fvla_rl",
+                        tags: list[str] | None = None):
     if kind == "none":
         return None
     if kind == "csv":
@@ -32,7 +33,8 @@ def make_torchrl_logger(kind: str, run: RunDir, stage: str, experiment: str, wan
         from torchrl.record.loggers import WandbLogger
 
         return WandbLogger(exp_name=run.path.name, offline=wandb_mode == "offline", save_dir=str(run.path), project=project,
-                           group=experiment, job_type=stage, config=run.config, id=_run_id(run), log_env_packages=False)
+                           group=experiment, job_type=stage, config=run.config, id=_run_id(run), log_env_packages=False,
+                           tags=list(tags or []) or None)
     raise ValueError(f"logger must be 'wandb', 'csv' or 'none', got {kind!r}")
 
 
@@ -51,10 +53,11 @@ def _run_id(run: RunDir) -> str:
 class RunLogger:
     """``log(metrics, step)`` -> metrics.jsonl and the TorchRL logger; ``close()`` finishes the wandb run."""
 
-    def __init__(self, run: RunDir | None, stage: str, experiment: str, kind: str = "wandb", wandb_mode: str = "offline"):
+    def __init__(self, run: RunDir | None, stage: str, experiment: str, kind: str = "wandb", wandb_mode: str = "offline",
+                 tags: list[str] | None = None):
         """``run=None``: a process that logs nothing (a DDP rank other than 0)."""
         self.run = run
-        self.logger = make_torchrl_logger(kind, run, stage, experiment, wandb_mode) if run is not None else None
+        self.logger = make_torchrl_logger(kind, run, stage, experiment, wandb_mode, tags=tags) if run is not None else None
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
         if self.run is None:

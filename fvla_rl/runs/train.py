@@ -5,7 +5,7 @@ with the NaN check and gradient clipping, the logged metrics of a step, validati
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -41,6 +41,7 @@ class TrainLoopConfig:
     logger: str = "wandb"  # wandb (offline) | csv | none
     wandb_mode: str = "offline"
     progress: bool = True
+    tags: list[str] = field(default_factory=list)  # wandb tags (a sweep's trial gets its swept values)
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
@@ -104,7 +105,7 @@ def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optim
     start = resume(run, models, optimizer, scheduler, generators, ranks)
     if ranks.rank > 0 and not start:
         torch.manual_seed(cfg.seed + ranks.rank)
-    return run, start, RunLogger(run if ranks.main else None, stage, cfg.experiment, cfg.logger, cfg.wandb_mode)
+    return run, start, RunLogger(run if ranks.main else None, stage, cfg.experiment, cfg.logger, cfg.wandb_mode, cfg.tags)
 
 
 def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> int:

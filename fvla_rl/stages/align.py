@@ -63,6 +63,11 @@ class AlignResult:
     model_dir: Path
     final: dict
 
+    @property
+    def objective(self) -> float | None:
+        """The final held-out action loss (what a sweep of this stage minimises)."""
+        return self.final.get("val/loss_action")
+
 
 def align(cfg: AlignConfig) -> AlignResult:
     from dataclasses import replace

@@ -30,6 +30,8 @@ from pathlib import Path
 @dataclass
 class PipelineConfig:
     root: str = "runs/pipeline"
+    store: str | None = None  # an existing store with its tokenizer + latent cache: collect and tokenizer are skipped
+    experiment: str = "default"  # wandb group of the training runs (a sweep's name)
     tasks: list[str] = field(default_factory=lambda: ["PickCube", "PushCube"])
     episodes_per_task: int = 10
     workers: int = 2
@@ -38,6 +40,8 @@ class PipelineConfig:
     pretrain_steps: int = 300
     align_steps: int = 200
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
+    recon_weight: float = 1.0  # lambda of pretrain
+    baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
     head: str = "flow"
     model: str = "cpu"  # cpu | paper (config group `model`)
     vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
@@ -57,8 +61,9 @@ class PipelineConfig:
 def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     """Each stage's Hydra overrides: what the pipeline runs, written as the equivalent CLI command."""
     root = Path(cfg.root)
-    store = root / "store"
-    common = [f"run_root={root}", f"logger={cfg.logger}", f"progress={str(cfg.progress).lower()}", f"seed={cfg.seed}"]
+    store = Path(cfg.store) if cfg.store else root / "store"
+    common = [f"run_root={root}", f"logger={cfg.logger}", f"progress={str(cfg.progress).lower()}", f"seed={cfg.seed}",
+              f"experiment={cfg.experiment}"]
     tasks = "[" + ",".join(cfg.tasks) + "]"
     teacher = root / "pretrain" / "default" / "model"
     # the CPU scale is every stage's default; model=paper is passed on with the weights it needs
@@ -68,19 +73,21 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
              + ([f"pretrained_path={cfg.vlm_path}"] if paper else []))
     evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
                 f"workers={cfg.workers}", f"run_root={root}", f"progress={str(cfg.progress).lower()}"]
-    return {
+    steps = {
         "collect": [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.episodes_per_task}", f"workers={cfg.workers}",
                     f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"] + model,
         "tokenizer": [f"store={store}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"]
                      + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else [])
                      + (model + [f"pretrained_path={cfg.vae_path}"] if paper else []),
-        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}"] + common
+        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}", f"recon_weight={cfg.recon_weight}"] + common
                     + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []),
         "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
         "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
         "evaluate_jvpm": evaluate + ["name=jvpm", f"policy={root / 'align' / 'jvpm' / 'model'}"],
         "evaluate_wo_jvpm": evaluate + ["name=wo_jvpm", f"policy={root / 'align' / 'wo_jvpm' / 'model'}"],
     }
+    skip = ({"collect", "tokenizer"} if cfg.store else set()) | (set() if cfg.baseline else {"align_wo_jvpm", "evaluate_wo_jvpm"})
+    return {k: v for k, v in steps.items() if k not in skip}
 
 
 def pipeline(cfg: PipelineConfig) -> dict:
@@ -122,6 +129,8 @@ def pipeline(cfg: PipelineConfig) -> dict:
                "success": {name: {t: r["tasks"][t]["success_rate"] for t in r["tasks"]} | {"overall": r["overall"]["success_rate"]}
                            for name, r in results.items()},
                "ci95": {name: r["overall"]["ci95"] for name, r in results.items()}}
+    summary["objective"] = summary["success"]["jvpm"]["overall"]  # what a sweep over the pipeline maximises
+    summary["root"] = str(root)
     atomic_write_json(root / "summary.json", summary)
     print("\n[pipeline] closed-loop success on held-out seeds")
     for name, r in results.items():

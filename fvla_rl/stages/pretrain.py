@@ -65,6 +65,11 @@ class PretrainResult:
     step: int
     final: dict
 
+    @property
+    def objective(self) -> float | None:
+        """The final held-out action loss (what a sweep of this stage minimises)."""
+        return self.final.get("val/loss_action")
+
 
 def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from dataclasses import replace
