@@ -146,18 +146,18 @@ def test_a_mixture_interrupted_after_a_checkpoint_resumes_with_the_same_losses(s
     import fvla_rl.runs.train as train_mod
 
     want = losses(pretrain(mixed(store, lerobot_store, tmp_path / "a")).run_dir)
-    real = train_mod.optimizer_step
+    real = train_mod.train_step
 
-    def killed_at_9(out, opt, sched, params, clip, step, last):
-        if step == 9:
+    def killed_at_9(*args, **kw):
+        if args[6] == 9:  # the step
             raise RuntimeError("killed")  # as a SIGKILL would, after the step-8 checkpoint
-        return real(out, opt, sched, params, clip, step, last)
+        return real(*args, **kw)
 
-    monkeypatch.setattr(train_mod, "optimizer_step", killed_at_9)
+    monkeypatch.setattr(train_mod, "train_step", killed_at_9)
     with pytest.raises(RuntimeError, match="killed"):
         pretrain(mixed(store, lerobot_store, tmp_path / "b"))
     gc.collect()  # the interrupted run's directory lock goes with its frames
-    monkeypatch.setattr(train_mod, "optimizer_step", real)
+    monkeypatch.setattr(train_mod, "train_step", real)
     res = pretrain(mixed(store, lerobot_store, tmp_path / "b"))
     assert f"resuming {res.run_dir} from step 8" in capsys.readouterr().out
     assert losses(res.run_dir) == want
