@@ -15,6 +15,7 @@ import pytest
 
 from fvla_rl.runs.distributed import Ranks, micro_batch_size, stream_seeds
 from fvla_rl.stages.pretrain import pretrain
+from tests.stages.test_align_stage import teacher  # noqa: F401  (a small pretrained teacher)
 from tests.stages.test_pretrain_stage import cfg, losses, store  # noqa: F401  (the module's small store fixture)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -32,8 +33,8 @@ def test_the_global_batch_splits_over_ranks_and_micro_batches_or_says_what_divid
     assert seeds[0] == 7 and len(set(seeds)) == 4 and stream_seeds(7, Ranks(), 2) == seeds[:2]
 
 
-def launch(nproc, store, run_root, *extra, **popen):
-    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), "pretrain", f"store={store}", f"run_root={run_root}",
+def launch(nproc, store, run_root, *extra, stage="pretrain", **popen):
+    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), stage, f"store={store}", f"run_root={run_root}",
            f"hydra.run.dir={run_root}/hydra", *ARGS, *extra]
     env = {**os.environ, "FVLA_PYTHON": sys.executable, "PYTHONPATH": str(REPO)}
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
@@ -80,3 +81,15 @@ def test_a_ddp_run_killed_after_a_checkpoint_resumes_with_the_same_losses(store,
     assert again.returncode == 0, err[-3000:]
     assert killed_at < 12 and f"resuming {run_dir} from step {killed_at}" in out
     assert losses(run_dir) == want
+
+
+@pytest.mark.slow  # two torchrun jobs of 2 processes with the tiny Qwen3-VL student (~60 s)
+def test_align_trains_under_ddp_with_the_cached_teacher_and_as_the_baseline(store, teacher, tmp_path):  # noqa: F811
+    for name, extra in (("jvpm", [f"teacher={teacher}"]), ("base", ["align_weight=0"])):
+        proc = launch(2, store, tmp_path, "steps=4", f"name={name}", *extra, stage="align")
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+        rows = [json.loads(l) for l in (tmp_path / "align" / name / "metrics.jsonl").read_text().splitlines()]
+        assert [r["step"] for r in rows] == [2, 4] and all(r["train/loss"] > 0 for r in rows)
+        assert (rows[-1]["train/loss_align"] > 0) == (name == "jvpm")
+        assert (tmp_path / "align" / name / "model" / "config.json").exists()
