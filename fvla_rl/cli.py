@@ -94,7 +94,7 @@ def _main_of(module: str):
 
 BENCHES = {"collect": "fvla_rl.benchmarks.collect", "render": "fvla_rl.benchmarks.render",
            "clips": "fvla_rl.benchmarks.clips", "demos": "fvla_rl.benchmarks.demos",
-           "model": "fvla_rl.benchmarks.model_step", "align": "fvla_rl.benchmarks.align"}
+           "model": "fvla_rl.benchmarks.model_step", "align": "fvla_rl.benchmarks.align", "ddp": "fvla_rl.benchmarks.ddp"}
 
 
 def _bench(argv):
