@@ -8,22 +8,13 @@ batch of 8 clips from cached tokens and with the (compact) VAE in the loop, and 
 from __future__ import annotations
 
 import argparse
-import time
 from dataclasses import replace
 
 import torch
 from tensordict import TensorDict
 
 from fvla_rl import keys
-
-
-def _time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats
+from fvla_rl.benchmarks.common import bare_step, time_call
 
 
 def main(argv=None) -> None:
@@ -61,15 +52,8 @@ def main(argv=None) -> None:
     loss_cached = PretrainLoss(graphs.make_pretrain_representation(enc, dec), head, recon_weight=1.0)
     loss_vae = PretrainLoss(graphs.make_pretrain_representation(enc, dec, tokenizer=tok), head, recon_weight=1.0)
 
-    def step(loss_fn, batch):
-        out = loss_fn(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        opt.step()
-
-    t_cached = _time(lambda: step(loss_cached, cached), reps)
-    t_vae = _time(lambda: step(loss_vae, td.exclude(keys.CLIP_TOKENS, keys.RECON_TARGET)), max(1, reps // 3))
+    t_cached = time_call(lambda: bare_step(loss_cached, opt, cached), reps)
+    t_vae = time_call(lambda: bare_step(loss_vae, opt, td.exclude(keys.CLIP_TOKENS, keys.RECON_TARGET)), max(1, reps // 3))
 
     student = presets.build_student(pre)
     teacher = graphs.make_teacher_graph(Teacher(enc, target_tokens=pre.student.adapter.num_queries))
@@ -85,7 +69,7 @@ def main(argv=None) -> None:
         (out["loss_align"] + out["loss_action"]).backward()
         sopt.step()
 
-    t_student = _time(sstep, reps)
+    t_student = time_call(sstep, reps)
     print(f"preset cpu: batch {b}, {pre.resolution}x{pre.resolution} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens}, N_t={lay.num_target_tokens}, threads={torch.get_num_threads()}")
     print(f"pretrain step from cached tokens   : {t_cached * 1e3:8.1f} ms")
     print(f"pretrain step with VAE in the loop : {t_vae * 1e3:8.1f} ms")

@@ -1,9 +1,11 @@
 """The pieces every training stage's loop is made of (the loop itself stays in the stage, readable top to
-bottom): the shared config fields, device / thread setup, resume from a run directory, one optimiser step
-with the NaN check and gradient clipping, the logged metrics of a step, validation losses."""
+bottom): the shared config fields, device / thread setup, resume from a run directory, bf16 autocast on
+CUDA, one optimiser step with the NaN check and gradient clipping, the logged metrics of a step,
+validation losses."""
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
@@ -54,6 +56,14 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     return device
+
+
+def autocast(device: torch.device):
+    """bf16 autocast of the forward pass on CUDA (the paper's training precision; bf16 needs no loss scaling);
+    full precision on the CPU, where bf16 matmuls are slower."""
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def resume(run, models: dict, optimizer, scheduler, generators: dict) -> int:

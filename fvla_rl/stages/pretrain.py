@@ -79,7 +79,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.runs import RunDir, save_checkpoint
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import optimizer_step, resume, setup_device, step_metrics, validation_losses
+    from fvla_rl.runs.train import autocast, optimizer_step, resume, setup_device, step_metrics, validation_losses
 
     # --- 1. data: the store, its split, its tokenizer, batches of training / held-out windows
     device = setup_device(cfg)
@@ -119,7 +119,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     try:
         for step in range(start + 1, cfg.steps + 1):
             batch = train.sample().to(device)
-            out = loss_fn(batch)
+            with autocast(device):
+                out = loss_fn(batch)
             total, grad_norm = optimizer_step(out, opt, sched, model.parameters(), cfg.grad_clip, step, last_ckpt)
             seen += batch.batch_size[0]
             if step % cfg.log_every == 0 or step == cfg.steps:
@@ -127,7 +128,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
                 if model.encoder.has_gate:
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates())})
                 if step % cfg.val_every == 0 or step == cfg.steps:
-                    metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
+                    with autocast(device):
+                        metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{float(total):.4f}")
