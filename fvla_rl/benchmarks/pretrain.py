@@ -155,7 +155,7 @@ def main(argv=None) -> None:
     p.add_argument("--model", choices=["cpu", "paper"], default="cpu", help="paper: bare step + MFU only (no stage)")
     p.add_argument("--batch", type=int, default=None, help="clips per step (default: 8 for cpu, as `fvla bench model`; 256 for paper)")
     p.add_argument("--steps", type=int, default=None, help="stage steps (default 300, the stage's default; 20 with --quick)")
-    p.add_argument("--episodes", type=int, default=None, help="synthetic store episodes (default 20 of 60 frames; 4 of 20 with --quick)")
+    p.add_argument("--episodes", type=int, default=None, help="synthetic store episodes (default 12 of 60 frames; 4 of 20 with --quick)")
     p.add_argument("--logger", default="wandb", help="the stage's logger: wandb (offline, the default) | csv | none")
     p.add_argument("--device", default="auto", help="auto (CUDA when present) | cpu | cuda")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU (0: torch default)")
@@ -179,7 +179,7 @@ def main(argv=None) -> None:
 
             t = time.perf_counter()
             store = Path(tmp) / "store"
-            build_bench_store(store, args.episodes or (4 if args.quick else 20), 20 if args.quick else 60, preset.resolution,
+            build_bench_store(store, args.episodes or (4 if args.quick else 12), 20 if args.quick else 60, preset.resolution,
                               horizon=17)
             print(f"bench store, tokenizer and latent cache: {time.perf_counter() - t:.1f} s")
             cfg = PretrainConfig(store=str(store), run_root=tmp, name="bench", model=args.model, batch_size=batch, steps=steps,
