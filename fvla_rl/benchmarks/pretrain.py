@@ -9,8 +9,8 @@
    split into sampling / forward / backward+clip+step / metrics / logging / validation / checkpoint by
    wrapping those library functions (the stage code is not changed).
 3. The bare step (:func:`fvla_rl.benchmarks.common.bare_step`, as ``fvla bench model`` times it): forward,
-   backward, AdamW step of the same preset on one pre-sampled batch (the stage's first batch), no clipping,
-   scheduler, metrics, logging, validation or checkpoints.
+   backward, AdamW step of the same preset on one pre-sampled batch of the stage's batch shapes, no clipping,
+   scheduler, metrics, logging, validation or checkpoints; timed before and after the stage (the mean is used).
    Stage overhead = 1 - stage samples/s / bare samples/s (target <= 10%).
 4. MFU: FLOPs of the bare step (torch's FlopCounterMode, forward + backward) / its time, as a fraction of the
    FLOP/s of a plain matmul of the encoder MLP's size, ``[B*N, width] @ [width, mlp*width]``, timed in the same
@@ -48,9 +48,8 @@ class LoopTimer:
     def __init__(self):
         self.calls: list[tuple[str, float, float]] = []  # (phase, start, end)
         self.first_batch = self.last_batch = None
-        self.loss_fn = None
 
-    def wrap(self, phase: str, fn, keep_batch: bool = False, keep_loss: bool = False):
+    def wrap(self, phase: str, fn, keep_batch: bool = False):
         def timed(*args, **kwargs):
             if phase == "backward+clip+step" and self.first_batch is None:
                 self.first_batch = self.last_batch  # the batch of the loop's first step
@@ -59,8 +58,6 @@ class LoopTimer:
             self.calls.append((phase, t0, time.perf_counter()))
             if keep_batch:
                 self.last_batch = out
-            if keep_loss and self.loss_fn is None:
-                self.loss_fn = args[0]
             return out
 
         return timed
@@ -91,7 +88,7 @@ def timed_stage(timer: LoopTimer):
     from fvla_rl.runs.logging import RunLogger
 
     targets = [(CachedClipSampler, "sample", "sampling", dict(keep_batch=True)),
-               (PretrainLoss, "forward", "forward", dict(keep_loss=True)),
+               (PretrainLoss, "forward", "forward", {}),
                (train, "optimizer_step", "backward+clip+step", {}), (train, "step_metrics", "metrics", {}),
                (RunLogger, "log", "logging", {}), (train, "validation_losses", "validation", {}),
                (runs, "save_checkpoint", "checkpoint", {})]
@@ -171,12 +168,27 @@ def main(argv=None) -> None:
           + (" (bf16 autocast)" if device.type == "cuda" else f", threads={torch.get_num_threads()}")
           + f"; load average {load_average()}")
 
+    width = preset.jvpm.encoder.width
+    m, k, n = batch * preset.layout.num_tokens, width, int(preset.jvpm.encoder.mlp_ratio * width)
+    loss_fn, sample = bare_loss(preset, device), synthetic_batch(preset, batch, device)
+    opt = torch.optim.AdamW(loss_fn.parameters(), lr=1e-4, weight_decay=0.01)
+    reps, mm_s = (5, 0.5) if args.quick else (30, 2.0)
+
+    def reference() -> tuple[float, float, float]:
+        """(bare step seconds, similar-size matmul FLOP/s, 2048^3 matmul FLOP/s), measured together."""
+        return (time_call(lambda: bare_step(loss_fn, opt, sample, device), reps, warmup=2, device=device),
+                matmul_flops_per_s(m, k, n, device, mm_s), matmul_flops_per_s(2048, 2048, 2048, device, mm_s))
+
+    # The reference is measured before and after the stage and averaged: on a shared machine the load drifts
+    # over the minutes the stage runs, and both figures are printed so that the drift shows.
+    before = reference()
     stage_sps = stage_logged = None
     per: dict[str, float] = {}
-    with tempfile.TemporaryDirectory(prefix="fvla_bench_pretrain_") as tmp:
-        if run_stage:
-            from fvla_rl.stages.pretrain import PretrainConfig, pretrain
+    if run_stage:
+        from fvla_rl import keys
+        from fvla_rl.stages.pretrain import PretrainConfig, pretrain
 
+        with tempfile.TemporaryDirectory(prefix="fvla_bench_pretrain_") as tmp:
             t = time.perf_counter()
             store = Path(tmp) / "store"
             build_bench_store(store, args.episodes or (4 if args.quick else 12), 20 if args.quick else 60, preset.resolution,
@@ -188,30 +200,24 @@ def main(argv=None) -> None:
             with timed_stage(LoopTimer()) as timer:
                 res = pretrain(cfg)
             end_to_end = time.perf_counter() - t
-            loop_s, per = timer.loop()
-            stage_sps = steps * batch / loop_s
-            stage_logged = res.final["time/samples_per_s"]
-            loss_fn, sample = timer.loss_fn, timer.first_batch.to(device)
-            print(f"stage: {steps} steps in {loop_s:.1f} s of loop ({end_to_end:.1f} s end to end, with setup and the model save)")
-        else:
-            loss_fn = bare_loss(preset, device)
-            sample = synthetic_batch(preset, batch, device)
-
-        opt = torch.optim.AdamW(loss_fn.parameters(), lr=1e-4, weight_decay=0.01)
-        loss_fn.train()
-        reps = 5 if args.quick else 30
-        t_bare = time_call(lambda: bare_step(loss_fn, opt, sample, device), reps, warmup=2, device=device)
-        flops = count_flops(lambda: bare_step(loss_fn, opt, sample, device))
-
-    width = preset.jvpm.encoder.width
-    m, k, n = batch * preset.layout.num_tokens, width, int(preset.jvpm.encoder.mlp_ratio * width)
-    mm = matmul_flops_per_s(m, k, n, device, seconds=0.5 if args.quick else 2.0)
-    big = matmul_flops_per_s(2048, 2048, 2048, device, seconds=0.5 if args.quick else 2.0)
+        loop_s, per = timer.loop()
+        stage_sps = steps * batch / loop_s
+        stage_logged = res.final["time/samples_per_s"]
+        for key in (keys.CLIP_TOKENS, keys.RECON_TARGET, keys.ACTION_CHUNK):  # the bare step's batch is the stage's in shape
+            if timer.first_batch[key].shape != sample[key].shape:
+                raise RuntimeError(f"the stage's batch has {key} {tuple(timer.first_batch[key].shape)}, the bare step's "
+                                   f"{tuple(sample[key].shape)}: the bench store's geometry no longer matches the preset")
+        print(f"stage: {steps} steps in {loop_s:.1f} s of loop ({end_to_end:.1f} s end to end, with setup and the model save)")
+    after = reference() if run_stage else before
+    t_bare, mm, big = ((x + y) / 2 for x, y in zip(before, after))
+    flops = count_flops(lambda: bare_step(loss_fn, opt, sample, device))
     achieved = flops / t_bare
     bare_sps = batch / t_bare
 
     print(f"\n| measurement ({args.model} preset, batch {batch}) | value |\n| --- | ---: |")
     print(f"| bare step (forward + backward + AdamW) | {t_bare * 1e3:,.1f} ms = {bare_sps:,.1f} samples/s |")
+    if run_stage:
+        print(f"| bare step before / after the stage | {before[0] * 1e3:,.1f} / {after[0] * 1e3:,.1f} ms |")
     if run_stage:
         print(f"| pretrain stage loop (from its first batch to its last checkpoint) | {stage_sps:,.1f} samples/s |")
         print(f"| pretrain stage, its own logged time/samples_per_s | {stage_logged:,.1f} samples/s |")
