@@ -6,8 +6,10 @@
 2. The real stage, :func:`fvla_rl.stages.pretrain.pretrain`, at its default cadence (log every 10 steps,
    validation on 4 held-out batches every 50, a checkpoint every 100 and at the end; wandb offline), reading
    the latent cache. Its loop is timed from the first batch it samples to the end of its last checkpoint,
-   split into sampling / forward / backward+clip+step / metrics / logging / validation / checkpoint by
-   wrapping those library functions (the stage code is not changed).
+   split into sampling / forward / backward+step / grad clip / metrics / logging / validation / checkpoint
+   by wrapping those library functions (the stage code is not changed). The time outside forward and
+   backward+step is a second overhead figure, measured within the same steps and so immune to the load
+   drifting between the stage and the bare step on a shared machine.
 3. The bare step (:func:`fvla_rl.benchmarks.common.bare_step`, as ``fvla bench model`` times it): forward,
    backward, AdamW step of the same preset on one pre-sampled batch of the stage's batch shapes, no clipping,
    scheduler, metrics, logging, validation or checkpoints; timed before and after the stage (the mean is used).
@@ -23,7 +25,8 @@ the stage is skipped: it needs Wan2.2 weights and a 224x224 store).
     python -m fvla_rl.benchmarks.pretrain [--quick] [--batch 8] [--steps 300]
     python -m fvla_rl.benchmarks.pretrain --model paper --device cuda      # GPU: paper-preset step time and MFU
 
-Last line: ``stage overhead = X.X% (target <= 10%), MFU = Y.Y% of a similar-size matmul``.
+Last line: ``stage overhead = X.X% vs the bare step, Y.Y% from its own phases (target <= 10%), MFU = Z.Z% of a
+similar-size matmul ...``.
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ import torch
 
 from fvla_rl.benchmarks.common import bare_step, count_flops, matmul_flops_per_s, time_call
 
-PHASES = ("sampling", "forward", "backward+clip+step", "metrics", "logging", "validation", "checkpoint")
+STEP = "backward+step"  # backward, AdamW step, scheduler step and the finite-loss check (optimizer_step less its clipping)
+PHASES = ("sampling", "forward", STEP, "grad clip", "metrics", "logging", "validation", "checkpoint")
 
 
 class LoopTimer:
@@ -51,7 +55,7 @@ class LoopTimer:
 
     def wrap(self, phase: str, fn, keep_batch: bool = False):
         def timed(*args, **kwargs):
-            if phase == "backward+clip+step" and self.first_batch is None:
+            if phase == STEP and self.first_batch is None:
                 self.first_batch = self.last_batch  # the batch of the loop's first step
             t0 = time.perf_counter()
             out = fn(*args, **kwargs)
@@ -64,17 +68,25 @@ class LoopTimer:
 
     def loop(self) -> tuple[float, dict[str, float]]:
         """(loop wall seconds, seconds per phase): from the sample before the first optimizer step to the end of
-        the last checkpoint; forward passes inside validation count as validation."""
-        first_step = next(i for i, (p, _, _) in enumerate(self.calls) if p == "backward+clip+step")
+        the last checkpoint; forward passes inside validation count as validation, the clipping inside an
+        optimizer step as "grad clip" only."""
+        first_step = next(i for i, (p, _, _) in enumerate(self.calls) if p == STEP)
         start = max(i for i in range(first_step) if self.calls[i][0] == "sampling")
         calls = self.calls[start:]
         t0 = calls[0][1]
         t1 = max(e for p, _, e in calls if p == "checkpoint")
-        vals = [(s, e) for p, s, e in calls if p == "validation"]
+        spans = {parent: [(s, e) for p, s, e in calls if p == parent] for parent in ("validation", STEP)}
+
+        def inside(s, e, parent):
+            return any(ps <= s and e <= pe for ps, pe in spans[parent])
+
         per = dict.fromkeys(PHASES, 0.0)
         for p, s, e in calls:
-            if e <= t1 and not (p == "forward" and any(vs <= s and e <= ve for vs, ve in vals)):
-                per[p] += e - s
+            if e > t1 or (p == "forward" and inside(s, e, "validation")):
+                continue
+            per[p] += e - s
+            if p == "grad clip" and inside(s, e, STEP):
+                per[STEP] -= e - s
         return t1 - t0, per
 
 
@@ -89,7 +101,8 @@ def timed_stage(timer: LoopTimer):
 
     targets = [(CachedClipSampler, "sample", "sampling", dict(keep_batch=True)),
                (PretrainLoss, "forward", "forward", {}),
-               (train, "optimizer_step", "backward+clip+step", {}), (train, "step_metrics", "metrics", {}),
+               (train, "optimizer_step", STEP, {}), (torch.nn.utils, "clip_grad_norm_", "grad clip", {}),
+               (train, "step_metrics", "metrics", {}),
                (RunLogger, "log", "logging", {}), (train, "validation_losses", "validation", {}),
                (runs, "save_checkpoint", "checkpoint", {})]
     saved = [(owner, name, getattr(owner, name)) for owner, name, _, _ in targets]
@@ -218,7 +231,6 @@ def main(argv=None) -> None:
     print(f"| bare step (forward + backward + AdamW) | {t_bare * 1e3:,.1f} ms = {bare_sps:,.1f} samples/s |")
     if run_stage:
         print(f"| bare step before / after the stage | {before[0] * 1e3:,.1f} / {after[0] * 1e3:,.1f} ms |")
-    if run_stage:
         print(f"| pretrain stage loop (from its first batch to its last checkpoint) | {stage_sps:,.1f} samples/s |")
         print(f"| pretrain stage, its own logged time/samples_per_s | {stage_logged:,.1f} samples/s |")
         loop_s = steps * batch / stage_sps
@@ -226,6 +238,8 @@ def main(argv=None) -> None:
             print(f"| stage {phase} | {per[phase]:.2f} s ({100 * per[phase] / loop_s:.1f}%) |")
         other = loop_s - sum(per.values())
         print(f"| stage other (loop bookkeeping, gates) | {other:.2f} s ({100 * other / loop_s:.1f}%) |")
+        inside = 1 - (per["forward"] + per[STEP]) / loop_s
+        print(f"| stage time outside forward + backward + AdamW (same steps) | {100 * inside:.1f}% |")
     print(f"| FLOPs of one step (FlopCounterMode) | {flops / 1e9:,.3f} GFLOP |")
     print(f"| achieved FLOP/s of the bare step | {achieved / 1e9:,.2f} GFLOP/s |")
     print(f"| plain matmul [{m}, {k}] @ [{k}, {n}] | {mm / 1e9:,.2f} GFLOP/s |")
@@ -234,8 +248,8 @@ def main(argv=None) -> None:
     mfu = f"MFU = {100 * achieved / mm:.1f}% of a similar-size matmul ({100 * achieved / big:.1f}% of 2048^3)"
     if run_stage:
         stage_achieved = flops / (batch / stage_sps)
-        print(f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% (target <= 10%), {mfu}; "
-              f"the stage's MFU = {100 * stage_achieved / mm:.1f}%")
+        print(f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% vs the bare step, {100 * inside:.1f}% from its own "
+              f"phases (target <= 10%), {mfu}; the stage's MFU = {100 * stage_achieved / mm:.1f}%")
     else:
         print(mfu)
 
