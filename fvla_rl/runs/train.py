@@ -1,9 +1,11 @@
 """The pieces every training stage's loop is made of (the loop itself stays in the stage, readable top to
-bottom): the shared config fields, device / thread setup, resume from a run directory, one optimiser step
-with the NaN check and gradient clipping, the logged metrics of a step, validation losses."""
+bottom): the shared config fields, device / thread setup, resume from a run directory, bf16 autocast on
+CUDA, one optimiser step with the NaN check and gradient clipping, the logged metrics of a step,
+validation losses."""
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
