@@ -38,7 +38,7 @@ def time_call(fn, repeats: int, warmup: int = 1, device: torch.device | None = N
 
 def bare_step(loss_fn, optimizer, batch, device: torch.device = torch.device("cpu")) -> None:
     """One training step and nothing else: forward, sum of the ``loss_*`` terms, backward, optimizer step."""
-    with autocast(device):
+    with autocast("auto", device):
         out = loss_fn(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
     optimizer.zero_grad(set_to_none=True)
