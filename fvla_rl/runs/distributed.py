@@ -45,9 +45,17 @@ class Ranks:
 
 
 def init_ranks(device: torch.device) -> tuple[Ranks, torch.device]:
-    """Join the torchrun job this process was started in (if any): ``(ranks, the rank's device)``."""
+    """Join the torchrun job (or the Ray Train worker group) this process was started in, if any:
+    ``(ranks, the rank's device)``."""
     import torch.distributed as dist
 
+    if dist.is_available() and dist.is_initialized():  # a Ray Train worker: Ray Train made the process group
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device.type == "cuda":
+            device = torch.device("cuda", local)
+            torch.cuda.set_device(device)
+        return Ranks(rank, world, local), device
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
         return Ranks(), device

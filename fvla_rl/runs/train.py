@@ -48,8 +48,12 @@ class TrainLoopConfig:
     wandb_mode: str = "offline"
     progress: bool = True
     tags: list[str] = field(default_factory=list)  # wandb tags (a sweep's trial gets its swept values)
+    ray_workers: int = 0  # > 0: train on that many Ray Train workers (TorchTrainer; fvla_rl.runs.ray_train)
+    ray_address: str | None = None  # with ray_workers: join this Ray cluster (e.g. "auto"); None: a private local Ray
 
     def __post_init__(self):
+        if self.ray_workers < 0:
+            raise ValueError("ray_workers must be >= 0 (0: this process, or torchrun's ranks)")
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
             raise ValueError("steps, batch_size and grad_accum must be >= 1")
         if self.precision not in ("auto", "bf16", "fp32"):

@@ -110,6 +110,12 @@ class AlignResult:
 def align(cfg: AlignConfig) -> AlignResult:
     from dataclasses import replace
 
+    from fvla_rl.runs import ray_train
+
+    if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
+        run_dir, final = ray_train.run_on_ray_train("align", align, cfg)
+        return AlignResult(run_dir, run_dir / "model", final)
+
     from tqdm.auto import tqdm
 
     from fvla_rl import keys

@@ -77,6 +77,12 @@ class PretrainResult:
 def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from dataclasses import replace
 
+    from fvla_rl.runs import ray_train
+
+    if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
+        run_dir, final = ray_train.run_on_ray_train("pretrain", pretrain, cfg)
+        return PretrainResult(run_dir, run_dir / "model", cfg.steps, final)
+
     from tqdm.auto import tqdm
 
     from fvla_rl.data.clips import frame_offsets

@@ -93,3 +93,18 @@ def test_align_trains_under_ddp_with_the_cached_teacher_and_as_the_baseline(stor
         assert [r["step"] for r in rows] == [2, 4] and all(r["train/loss"] > 0 for r in rows)
         assert (rows[-1]["train/loss_align"] > 0) == (name == "jvpm")
         assert (tmp_path / "align" / name / "model" / "config.json").exists()
+
+
+@pytest.mark.slow  # a private Ray with 2 Ray Train workers, then closed-loop episodes of the result (~2 min)
+def test_ray_train_runs_align_on_two_workers_and_evaluate_loads_its_model(store, teacher, tmp_path):  # noqa: F811
+    from fvla_rl.stages.align import align
+    from fvla_rl.stages.evaluate import EvaluateConfig, evaluate
+    from tests.stages.test_align_stage import cfg as align_cfg
+
+    res = align(align_cfg(store, teacher, tmp_path, steps=4, batch_size=4, log_every=2, ray_workers=2))
+    rows = [json.loads(l) for l in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4] and res.final["train/loss"] == rows[-1]["train/loss"]
+    assert json.loads((res.run_dir / "checkpoints" / "latest.json").read_text())["step"] == 4
+    out = evaluate(EvaluateConfig(policy=str(res.model_dir), store=str(store), tasks=["PickCube"], episodes_per_task=1,
+                                  max_steps=8, workers=0, videos_per_task=0, run_root=str(tmp_path), progress=False))
+    assert out["overall"]["episodes"] == 1
