@@ -29,3 +29,21 @@ def test_pipeline_chains_every_stage_through_real_checkpoints_and_a_rerun_reuses
     again = subprocess.run(args(root), capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("reused") == 7
+
+
+def test_a_sweep_trial_pipeline_reads_a_shared_store_and_can_leave_out_the_baseline(tmp_path):
+    from fvla_rl.config import compose_stage
+    from fvla_rl.stages.pipeline import stage_overrides
+
+    shared = tmp_path / "store"
+    cfg = compose_stage("pipeline", [f"root={tmp_path / 'trial_0'}", f"store={shared}", "baseline=false", "recon_weight=0.5",
+                                     "experiment=lam"])
+    steps = stage_overrides(cfg)
+    assert list(steps) == ["pretrain", "align_jvpm", "evaluate_jvpm"]  # no collect / tokenizer, no wo/ JVPM student
+    assert f"store={shared}" in steps["pretrain"] and "recon_weight=0.5" in steps["pretrain"]
+    assert all(f"store={shared}" in o for o in steps.values()) and "experiment=lam" in steps["align_jvpm"]
+    assert f"run_root={tmp_path / 'trial_0'}" in steps["pretrain"]
+    full = stage_overrides(compose_stage("pipeline", [f"root={tmp_path / 'p'}"]))
+    assert list(full) == ["collect", "tokenizer", "pretrain", "align_jvpm", "align_wo_jvpm", "evaluate_jvpm", "evaluate_wo_jvpm"]
+    with pytest.raises(ValueError, match="vae_path"):
+        compose_stage("pipeline", ["model=paper"])
