@@ -11,7 +11,11 @@ its cost per replanning step is a trained one's; its success rate means nothing.
 
     python -m fvla_rl.benchmarks.evaluate [--quick] [--episodes 16] [--tasks PushCube] [--policy DIR]
 
-Last line: ``ratio 2w/1w = X.XX (target >= 1.7)``.
+It then measures the steady state too: a :class:`~fvla_rl.collectors.evaluation.PolicyEvaluator` (the pool that
+``eval_every`` keeps alive during training) runs one warm-up episode per worker, then the same episodes; only
+those are timed, so the ratio is the episodes' parallel speed-up without the workers' env start-up.
+
+Last lines: ``ratio 2w/1w = X.XX (target >= 1.7)`` and the steady-state ratio.
 """
 
 from __future__ import annotations
@@ -57,7 +61,12 @@ def main(argv=None) -> None:
     print(f"evaluate {args.tasks}: {episodes} episodes per task, max_steps {max_steps or 'task default'}, execute_steps "
           f"{args.execute_steps}, {args.resolution}x{args.resolution}; load average {os.getloadavg()[0]:.2f}")
 
-    results = {}
+    import time
+
+    from fvla_rl.collectors.evaluation import PolicyEvaluator, seed_range
+    from fvla_rl.envs.maniskill import canonical_task
+
+    results, steady = {}, {}
     with tempfile.TemporaryDirectory(prefix="fvla_bench_evaluate_") as tmp:
         policy = args.policy or str(save_untrained_policy(Path(tmp) / "policy"))
         init_ray(num_cpus=2)  # the larger worker count first: both runs share this Ray
@@ -67,6 +76,15 @@ def main(argv=None) -> None:
                                      episodes_per_task=episodes, execute_steps=args.execute_steps, max_steps=max_steps,
                                      workers=workers, videos_per_task=0, name=f"workers{workers}", run_root=tmp, progress=False)
                 results[workers] = evaluate(cfg)
+            tasks = [canonical_task(t) for t in args.tasks]
+            for workers in (1, 2):
+                warm = seed_range(tasks[:1], 99_990, workers)  # one start-up episode per worker
+                with PolicyEvaluator(warm, args.resolution, workers, args.execute_steps, max_steps) as ev:
+                    ev(policy)
+                    ev.seeds = seed_range(tasks, 100_000, episodes)
+                    t0 = time.perf_counter()
+                    ev(policy)
+                    steady[workers] = len(tasks) * episodes / (time.perf_counter() - t0)
         finally:
             ray.shutdown()
 
@@ -80,6 +98,8 @@ def main(argv=None) -> None:
         print(f"| {w} Ray worker{'s' if w > 1 else ''} | {results[w]['seconds']:.1f} | {rate(w):.3f} |")
     print(f"same episodes with 1 and 2 workers: {'yes' if same else 'NO'}; load average after {os.getloadavg()[0]:.2f}")
     print(f"ratio 2w/1w = {rate(2) / rate(1):.2f} (target >= 1.7)")
+    print(f"steady state (workers started, envs built): 1 worker {steady[1]:.3f}, 2 workers {steady[2]:.3f} episodes/s; "
+          f"ratio 2w/1w = {steady[2] / steady[1]:.2f}")
     if not same:
         raise SystemExit("the 1- and 2-worker evaluations gave different episodes for the same seeds")
 

@@ -37,7 +37,10 @@ class RunDir:
     be raised to continue training while a changed model or learning rate is refused.
     """
 
-    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "progress", "logger")):
+    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "progress", "logger"),
+                 defaults: dict | None = None):
+        """``defaults``: the schema's default values; a key the old run did not have (a field added to the schema
+        since) is no change when the new value is its default, so runs started by older code still resume."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock = open(self.path / ".lock", "a+")
@@ -56,10 +59,11 @@ class RunDir:
         self.resumed = cfg_path.exists()
         if self.resumed:
             old = json.loads(cfg_path.read_text())
-            # a field added to the schema after the run started, at an empty default (e.g. `stores: []`), is no change
+            # a field added to the schema after the run started, at its default (or an empty one), is no change
             changed = {k: (old.get(k), config.get(k)) for k in set(old) | set(config)
                        if k not in ignore_on_resume and old.get(k) != config.get(k)
-                       and not (k not in old and config.get(k) in (None, [], {}))}
+                       and not (k not in old and (config.get(k) in (None, [], {})
+                                                  or (defaults is not None and k in defaults and defaults[k] == config.get(k))))}
             if changed:
                 raise RunError(f"{self.path} was started with another config ({changed} as (old, new)); resume with the "
                                "same settings, or start a new run (another run name)")

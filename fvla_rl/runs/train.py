@@ -133,8 +133,12 @@ def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optim
     from fvla_rl.runs.logging import RunLogger
     from fvla_rl.runs.rundir import RunDir
 
+    from dataclasses import MISSING, fields
+
     path = Path(cfg.run_root) / stage / cfg.name
-    run = RunDir(path, asdict(cfg)) if ranks.main else path
+    defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(cfg)
+                if f.default is not MISSING or f.default_factory is not MISSING}
+    run = RunDir(path, asdict(cfg), defaults=defaults) if ranks.main else path
     if ranks.main:
         for name, obj in files.items():
             run.write_json(name, obj)

@@ -91,6 +91,14 @@ def test_a_run_directory_has_one_writer_and_refuses_another_config(tmp_path):
     again.close()
 
 
+def test_a_run_started_by_older_code_resumes_when_new_fields_are_at_their_defaults(tmp_path):
+    RunDir(tmp_path / "run", {"lr": 1e-3}).close()  # older code: no grad_accum field yet
+    defaults = {"lr": 3e-4, "grad_accum": 1}
+    RunDir(tmp_path / "run", {"lr": 1e-3, "grad_accum": 1}, defaults=defaults).close()  # the default: the same run
+    with pytest.raises(RunError, match="'grad_accum': \\(None, 4\\)"):
+        RunDir(tmp_path / "run", {"lr": 1e-3, "grad_accum": 4}, defaults=defaults)  # a new setting: another run
+
+
 def test_metrics_are_truncated_to_the_checkpoint_on_resume(tmp_path):
     with RunDir(tmp_path, {}) as run:
         for s in range(1, 6):
