@@ -16,6 +16,7 @@ def test_quick_run_prints_both_rates_and_the_ratio_for_the_same_episodes(capsys)
     assert [w for w, _ in rates] == ["1", "2"] and all(float(r) > 0 for _, r in rates)
     assert "same episodes with 1 and 2 workers: yes" in out
     ratio = float(re.search(r"ratio 2w/1w = ([\d.]+)", out).group(1))
-    assert ratio == pytest.approx(float(rates[1][1]) / float(rates[0][1]), abs=0.01)
+    # the rates are printed to 3 decimals: at a few hundredths of an episode per second that alone moves the ratio ~3%
+    assert ratio == pytest.approx(float(rates[1][1]) / float(rates[0][1]), rel=0.05)
     steady = re.search(r"steady state .*: 1 worker ([\d.]+), 2 workers ([\d.]+) episodes/s; ratio 2w/1w = ([\d.]+)", out)
     assert steady and float(steady.group(1)) > 0 and float(steady.group(2)) > 0
