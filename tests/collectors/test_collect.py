@@ -186,9 +186,10 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     """SIGKILL a Ray worker mid-run (it is replaced, its episode redone), then Ctrl-C the driver;
     the store holds whole episodes only, and rerunning continues to the requested count."""
     store_path = tmp_path / "store"
-    # 8 episodes: enough left to interrupt even when the workers keep going while the test polls a loaded machine
-    # (with 4, CI once saw all of them finish before the Ctrl-C arrived)
-    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=8",
+    # 24 episodes: enough left to interrupt. Episodes are committed in seed order, so the killed worker's episode
+    # holds back every later one until it is redone; with 4 or 8, CI saw the surviving worker finish all the rest
+    # while the replacement started (~25 s), and the count jumped to the total before the Ctrl-C.
+    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=24",
             "workers=2", "resolution=32", f"store={store_path}", "progress=false",
             f"hydra.run.dir={tmp_path / 'hydra'}"]
     log_file = tmp_path / "driver.log"
@@ -213,11 +214,11 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     _assert_consistent(store)
     n_before = len(store)
     seeds_before = [e.seed for e in store.meta.episodes]
-    assert 2 <= n_before < 8
+    assert 2 <= n_before < 24
     # resume: the same request, continued (in-process worker this time), no duplicates
-    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=8, workers=0, resolution=32,
+    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=24, workers=0, resolution=32,
                           store=str(store_path), progress=False))
     store = EpisodeStore.open(store_path)
-    assert len(store) == 8
+    assert len(store) == 24
     _assert_consistent(store)
     assert [e.seed for e in store.meta.episodes[:n_before]] == seeds_before  # kept, and continued after
