@@ -158,28 +158,6 @@ def compose_stage(stage: str, overrides: list[str] | tuple[str, ...] = ()):
     return schema(**OmegaConf.to_container(cfg, resolve=True))
 
 
-def sweep_tags() -> list[str]:
-    """Inside a Hydra multirun job: its swept values (``recon_weight=0.5``), which tag its wandb run.
-
-    Swept: the keys given a sweep (``a=1,2``, ``interval(..)``) on the sweep's command line (``multirun.yaml``, which
-    the basic sweeper writes with any launcher); without that record (the Optuna sweeper) every override of the job."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.types import RunMode
-    from omegaconf import OmegaConf
-
-    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
-        return []
-    hc = HydraConfig.get()
-    parser = OverridesParser.create()
-    job = [(o.key_or_group, raw) for o, raw in zip(parser.parse_overrides(list(hc.overrides.task)), hc.overrides.task)]
-    record = Path(hc.sweep.dir) / "multirun.yaml"
-    if not record.exists():
-        return [raw for key, raw in job if not key.startswith("hydra")]
-    swept = {o.key_or_group for o in parser.parse_overrides(list(OmegaConf.load(record).hydra.overrides.task)) if o.is_sweep_override()}
-    return [raw for key, raw in job if key in swept]
-
-
 def objective(result) -> float | None:
     """What a sweeper optimises (the Optuna sweeper reads a job's return value): a stage result's ``objective``
     (pretrain / align: the final held-out action loss, to minimise; the pipeline: closed-loop success, to maximise)."""
@@ -212,11 +190,11 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
     def task(dcfg):
         from fvla_rl.runs import sweeps
 
-        trial = bool(sweep_tags()) or sweeps.in_multirun()
+        trial = sweeps.in_multirun()
         try:
             values = OmegaConf.to_container(dcfg, resolve=True)
-            if "tags" in {f.name for f in fields(schema)}:
-                values["tags"] = list(values.get("tags") or []) + sweep_tags()
+            if trial and "tags" in {f.name for f in fields(schema)}:
+                values["tags"] = list(values.get("tags") or []) + sweeps.sweep_tags()
             result = fn(schema(**values))
         except KeyboardInterrupt:
             print(f"\n{interrupted}", file=sys.stderr)

@@ -31,18 +31,15 @@ def _env() -> dict:
             "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
 
 
-HORIZON = [17]  # set by --horizon (the store's latent cache must be of this horizon)
-
-
-def _common(store: str, steps: int) -> list[str]:
+def _common(store: str, steps: int, horizon: int) -> list[str]:
     # no checkpoint or validation inside the timed steps (the last step's are after the last log)
-    return [f"store={store}", f"steps={steps}", f"horizon={HORIZON[0]}", "logger=none", "progress=false", "threads=1", f"checkpoint_every={steps}",
+    return [f"store={store}", f"steps={steps}", f"horizon={horizon}", "logger=none", "progress=false", "threads=1", f"checkpoint_every={steps}",
             f"val_every={steps}", f"log_every={steps // 2}", "val_batches=1", "warmup_steps=1"]
 
 
-def ddp_samples_per_s(store: str, nproc: int, batch: int, steps: int, root: Path) -> float:
+def ddp_samples_per_s(store: str, nproc: int, batch: int, steps: int, horizon: int, root: Path) -> float:
     """Global samples/s over the second half of the run (past start-up), ``batch`` windows per process."""
-    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), "pretrain", *_common(store, steps), f"batch_size={batch * nproc}",
+    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), "pretrain", *_common(store, steps, horizon), f"batch_size={batch * nproc}",
            f"run_root={root}", f"name=n{nproc}", f"hydra.run.dir={root}/hydra{nproc}"]
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     if out.returncode:
@@ -75,21 +72,21 @@ def allreduce_seconds(numel: int, repeats: int) -> float:
     return dt
 
 
-def _model_numel(store: str) -> int:
+def _model_numel(store: str, horizon: int) -> int:
     from fvla_rl.data.clips import frame_offsets
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.models import presets
     from fvla_rl.models.gating import TokenLayout
 
     meta = EpisodeStore.open(store).meta
-    layout = TokenLayout.from_clip(len(frame_offsets(HORIZON[0], None)), meta.resolution)
+    layout = TokenLayout.from_clip(len(frame_offsets(horizon, None)), meta.resolution)
     return sum(p.numel() for p in presets.build_jvpm(presets.get_preset("cpu"), layout=layout).parameters())
 
 
-def sweep_seconds(store: str, steps: int, launcher: str, root: Path) -> float:
+def sweep_seconds(store: str, steps: int, horizon: int, launcher: str, root: Path) -> float:
     extra = (["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.remote.num_cpus=1"]
              if launcher == "ray" else [])
-    cmd = [sys.executable, "-m", "fvla_rl.stages.pretrain", "-m", *_common(store, steps), "batch_size=16", "recon_weight=0.5,1.5",
+    cmd = [sys.executable, "-m", "fvla_rl.stages.pretrain", "-m", *_common(store, steps, horizon), "batch_size=16", "recon_weight=0.5,1.5",
            f"run_root={root}", "name=trial_${hydra:job.num}", f"hydra.sweep.dir={root}/hydra", *extra]
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
@@ -113,20 +110,19 @@ def main(argv=None) -> None:
     if not a.store:
         p.error("--store STORE is required (a store with a latent cache, e.g. runs/pipeline/store)")
     steps = 10 if a.quick else a.steps
-    HORIZON[0] = a.horizon
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        one = ddp_samples_per_s(a.store, 1, a.batch, steps, root)
-        two = ddp_samples_per_s(a.store, 2, a.batch, steps, root)
-        numel = _model_numel(a.store)
+        one = ddp_samples_per_s(a.store, 1, a.batch, steps, a.horizon, root)
+        two = ddp_samples_per_s(a.store, 2, a.batch, steps, a.horizon, root)
+        numel = _model_numel(a.store, a.horizon)
         ar = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m",
                              "fvla_rl.benchmarks.ddp", "--allreduce", str(numel)], env=_env(), capture_output=True, text=True)
         if ar.returncode:
             raise RuntimeError(ar.stderr[-3000:])
         allreduce = json.loads(ar.stdout.strip().splitlines()[-1])["allreduce_s"]
         step_two = 2 * a.batch / two  # seconds per 2-process step
-        seq = sweep_seconds(a.store, steps, "basic", root / "basic")
-        par = sweep_seconds(a.store, steps, "ray", root / "ray")
+        seq = sweep_seconds(a.store, steps, a.horizon, "basic", root / "basic")
+        par = sweep_seconds(a.store, steps, a.horizon, "ray", root / "ray")
     print_table(f"DDP and sweeps ({steps} steps, {a.batch} windows per process, cpu preset, one thread each; load {os.getloadavg()[0]:.1f})", [
         ("pretrain, 1 process", one, "samples/s"),
         ("pretrain, 2 processes (DDP, gloo)", two, "samples/s"),

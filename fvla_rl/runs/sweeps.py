@@ -29,6 +29,27 @@ def in_multirun() -> bool:
     return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
 
 
+def sweep_tags() -> list[str]:
+    """Inside a Hydra multirun job: its swept values (``recon_weight=0.5``), which tag its wandb run.
+
+    Swept: the keys given a sweep (``a=1,2``, ``interval(..)``) on the sweep's command line (``multirun.yaml``, which
+    the basic sweeper writes with any launcher); without that record (the Optuna sweeper) every override of the job."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    if not in_multirun():
+        return []
+    hc = HydraConfig.get()
+    parser = OverridesParser.create()
+    job = [(o.key_or_group, raw) for o, raw in zip(parser.parse_overrides(list(hc.overrides.task)), hc.overrides.task)]
+    record = Path(hc.sweep.dir) / "multirun.yaml"
+    if not record.exists():
+        return [raw for key, raw in job if not key.startswith("hydra")]
+    swept = {o.key_or_group for o in parser.parse_overrides(list(OmegaConf.load(record).hydra.overrides.task)) if o.is_sweep_override()}
+    return [raw for key, raw in job if key in swept]
+
+
 def record_trial(result=None, value: float | None = None, error: BaseException | None = None) -> None:
     """Write this multirun job's ``trial.json`` (atomically) in its Hydra output directory."""
     from hydra.core.hydra_config import HydraConfig
