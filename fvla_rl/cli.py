@@ -7,6 +7,7 @@
     fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
     fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
     fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
+    fvla rl [hydra overrides...]             PPO fine-tuning of a student on ManiSkill, runs/rl/<name> (conf/rl.yaml)
     fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
     fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
     fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
@@ -112,6 +113,7 @@ COMMANDS = {
     "pretrain": _main_of("fvla_rl.stages.pretrain"),
     "align": _main_of("fvla_rl.stages.align"),
     "evaluate": _main_of("fvla_rl.stages.evaluate"),
+    "rl": _main_of("fvla_rl.stages.rl"),
     "probe": _main_of("fvla_rl.stages.probe"),
     "store-summary": _store_summary,
     "sweep-summary": _sweep_summary,

@@ -77,6 +77,20 @@ class PaperPipeline:
 
 
 @dataclass
+class PaperRL:
+    """``model=paper`` for rl: the paper preset's student (224x224 views) fine-tuned on ManiSkill's batched GPU env
+    (64 envs in one process, CUDA), 512 chunks per iteration; our choice, the paper does no RL."""
+
+    resolution: int = 224
+    num_envs: int = 64
+    frames_per_batch: int = 512
+    minibatch_size: int = 32
+    iterations: int = 200
+    critic_warmup: int = 5
+    eval_episodes: int = 50
+
+
+@dataclass
 class HeadChoice:
     """``head=flow`` (GR00T-style flow-matching head) | ``head=oft`` (OFT-style regression head)."""
 
@@ -113,6 +127,7 @@ GROUPS: dict[str, dict[str, dict[str, Any]]] = {
                  "recon_frame": _RECON},
     "align": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD},
     "pipeline": {"model": {"cpu": YamlValues(), "paper": PaperPipeline()}, "head": _HEAD},
+    "rl": {"model": {"cpu": YamlValues(), "paper": PaperRL()}},
 }
 
 

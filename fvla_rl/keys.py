@@ -19,6 +19,9 @@ Per-step layout (TorchRL env output and one row of the episode store)::
     privileged_state [S] float32         optional: the task's scene state (TCP, object and goal poses,
                                          S = 28, NaN past the task's fields); per-task layout in the
                                          store's metadata (fvla_rl.envs.privileged); absent in imported data
+    step_count    [1] int64              env steps since the reset (RL's macro-step env, fvla_rl.envs.chunks;
+                                         not stored): one macro-step ran ("next", step_count) - step_count steps
+    episode_reward [1] float32           the undiscounted return since the reset (RL's macro-step env)
 
 Clip batch (``fvla_rl.data.clips.ClipSampler``)::
 
@@ -58,6 +61,15 @@ Policy output (``fvla_rl.models.policy.FutureVLAPolicy``, TorchRL's VLA schema):
     ("vla_action", "chunk")  [B, H, A]  the chunk in the env's action units (denormalised)
     action                   [B, A]     its first step (what a one-step env executes)
 
+RL batch (the `rl` stage: one row per Ray worker, one entry per macro-step = one executed chunk)::
+
+    step_count, ("next", step_count)  [W, T, 1]   env steps since the reset; their difference is the steps run
+    ("next", reward)          [W, T, 1]     the chunk's discounted return sum_i gamma^i r_i (fvla_rl.envs.chunks)
+    policy_version            [W, T]        the weight version that acted (stale batches are counted)
+    state_value, ("next", state_value) [W, T, 1]   V(s_t), V(s_{t+1}) (learner, no grad)
+    advantage, value_target   [W, T, 1]     macro-step GAE (fvla_rl.objectives.macro)
+    ref_log_prob              [W, T]        the initial policy's log-prob of the action (KL anchor)
+
 Names follow ``torchrl.data.vla.schema`` where a counterpart exists (``language_instruction``,
 ``("vla_action", "chunk")``). Not mapped, on purpose: ``pixels`` / ``proprio`` are the episode store's
 on-disk column names and the env's outputs (TorchRL's VLA components take their keys as arguments, so
@@ -80,6 +92,8 @@ TRUNCATED = "truncated"
 REWARD = "reward"
 SUCCESS = "success"
 PRIVILEGED_STATE = "privileged_state"
+STEP_COUNT = "step_count"  # env steps since the reset (TorchRL StepCounter; the RL macro-step env)
+EPISODE_REWARD = "episode_reward"  # the undiscounted return since the reset (TorchRL RewardSum; the RL macro-step env)
 
 # --- clip batch
 CLIP_PIXELS = "clip_pixels"
@@ -101,6 +115,12 @@ ADAPTED_EMBEDDING = "adapted_embedding"
 VLM_MASK = "vlm_mask"
 VLM_OUTPUT = "vlm_output"
 ACTION_QUERY_STATES = "action_query_states"
+
+# --- RL learner (fvla_rl.objectives.ppo, the `rl` stage)
+ADVANTAGE = "advantage"  # TorchRL's default names in ClipPPOLoss
+VALUE_TARGET = "value_target"
+REF_LOG_PROB = "ref_log_prob"
+POLICY_VERSION = "policy_version"  # torchrl.envs.transforms.PolicyVersion's key (collector track_policy_version)
 
 VIEWS = ("base_camera", "hand_camera")
 """Camera order along the V axis everywhere in fvla_rl."""

@@ -215,6 +215,7 @@ def make_gym_env(
     obs_mode: str = "rgb",
     max_episode_steps: int | None = None,
     sim_backend: str | None = None,
+    reward_mode: str | None = None,
 ):
     """Build the raw ManiSkill gym env (batched torch outputs, ManiSkill's own obs dict).
 
@@ -245,6 +246,8 @@ def make_gym_env(
         kwargs["sensor_configs"] = dict(width=resolution, height=resolution)
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
+    if reward_mode is not None:  # ManiSkill's default is its first supported mode, normalized_dense for the tasks here
+        kwargs["reward_mode"] = reward_mode
     return gym.make(task, **kwargs)
 
 
@@ -302,6 +305,7 @@ def make_env(
     num_envs: int = 1,
     max_episode_steps: int | None = None,
     device: str | None = None,
+    reward_mode: str | None = None,
 ):
     """The TorchRL env of a ManiSkill task (see the module docstring for the layout)."""
     from torchrl.envs import TransformedEnv
@@ -314,6 +318,7 @@ def make_env(
         lite_wrist_camera=lite_wrist_camera,
         num_envs=num_envs,
         max_episode_steps=max_episode_steps,
+        reward_mode=reward_mode,
     )
     if num_envs == 1:
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper

@@ -23,11 +23,11 @@ def test_worker_rolls_out_a_policy_with_broadcast_weights():
 
 @pytest.mark.slow
 def test_ray_collector_streams_batches_from_two_workers_with_pushed_weights():
-    from fvla_rl.collectors.rollouts import make_ray_collector
+    from fvla_rl.collectors.rollouts import make_ray_collector, maniskill_env_fns
 
     policy = constant_policy()  # the workers get a copy with value 0
-    collector = make_ray_collector("PickCube", policy, frames_per_batch=16, total_frames=32, num_workers=2,
-                                   resolution=32)
+    collector = make_ray_collector(maniskill_env_fns("PickCube", 2, resolution=32), policy, frames_per_batch=16,
+                                   total_frames=32)
     try:
         with torch.no_grad():
             policy.module.value.fill_(0.3)

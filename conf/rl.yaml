@@ -1,0 +1,53 @@
+# Stage `rl` (fvla_rl/stages/rl.py): PPO fine-tuning of a post-trained student on one ManiSkill task (docs/rl.md).
+# One env step of the workers is one executed chunk (execute_steps actions); its reward is the chunk's discounted return.
+defaults:
+  - rl_schema
+  - _self_
+  - model: cpu   # cpu (this file's values: Ray workers, one CPU env each) | paper (224x224, 64 batched GPU envs, CUDA)
+
+policy: runs/align/default/model   # a student model directory (align's model/)
+store: data/store                  # the student's training store: resolution, and the seeds evaluation avoids
+task: PushCube
+name: default
+run_root: runs
+experiment: default
+iterations: 10            # collect -> learn -> push weights
+workers: 2                # Ray workers, one ManiSkill env each
+frames_per_batch: 32      # chunks per iteration over all workers (a multiple of workers)
+execute_steps: 8          # k: env steps per chunk before the policy acts again
+reward: normalized_dense  # normalized_dense (ManiSkill's shaped reward, [0, 1] per step) | sparse (1 on success)
+max_steps: null           # episode time limit in env steps; null: the task's
+resolution: null          # null: the store's
+gamma: 0.99               # per env step: a chunk of n steps bootstraps with gamma^n
+lmbda: 0.95               # GAE lambda over chunks
+epochs: 4
+minibatch_size: 16
+lr: 1e-5                  # the actor (student + noise scale)
+critic_lr: 3e-4
+weight_decay: 0.0
+grad_clip: 1.0
+clip_epsilon: 0.2
+entropy_coef: 0.0
+critic_coef: 0.5
+kl_coef: 0.0              # > 0: KL anchor to the initial policy (loads a frozen copy)
+init_std: 0.1             # initial Gaussian std (OFT) / per-step noise scale (flow), in normalised action units
+critic_warmup: 1          # first iterations train only the critic
+train_backbone: true      # false: freeze the VLM; the head, noise scale and critic still train
+sync: true                # false: asynchronous collection (stale batches are counted)
+num_envs: 1               # > 1: ManiSkill's batched GPU env in this process (CUDA) instead of Ray workers
+eval_episodes: 10         # held-out episodes before and after (0: off)
+eval_seed: 100000         # evaluate's test seeds
+eval_workers: 2
+checkpoint_every: 5
+seed: 0
+threads: 1
+device: auto
+logger: wandb
+wandb_mode: offline
+progress: true
+tags: []
+ray_address: null         # join an existing Ray cluster ("auto"); null: a local Ray
+
+hydra:
+  run:
+    dir: outputs/rl/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,0 +1,95 @@
+"""A ManiSkill task where one step is one action chunk: the macro-step env of RL fine-tuning (docs/rl.md).
+
+    make_chunk_env(task, execute_steps=k, gamma)
+      = make_env(task)                              one env step per action
+        -> StepCounter                              step_count: env steps since the reset
+        -> RewardSum                                episode_reward: the undiscounted return so far (logging)
+        -> ChunkDiscount(gamma, k)                  reward of the i-th step inside a chunk times gamma^i
+        -> MultiAction.from_vla(reward_aggregation="sum")
+                                                    runs the k actions of ("vla_action", "chunk") [k, A]
+                                                    as one step; stops early when the episode ends
+
+So one outer step's ``("next", "reward")`` is the discounted chunk return R_t = sum_{i<n} gamma^i r_{t,i}, and
+the env steps it ran are ``n = ("next", "step_count") - step_count`` (:func:`executed_steps`): ``k``, or fewer
+when the episode terminated or hit its time limit inside the chunk. :func:`fvla_rl.objectives.macro.macro_gae`
+takes R_t and n (the bootstrap uses gamma^n).
+
+Why the inner index is ``step_count mod k``: the policy acts at the reset (step 0) and then every k steps, and
+only a done ends a chunk early, which resets the count; so the i-th step of every chunk has ``step_count = i``
+mod k. :func:`executed_steps` checks the consequence (every chunk that did not end the episode ran k steps).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fvla_rl import keys
+
+REWARD_MODES = ("sparse", "normalized_dense", "dense")
+
+
+def _chunk_discount_cls():
+    from torchrl.envs.transforms import Transform
+
+    class ChunkDiscount(Transform):
+        """Multiplies the reward of a chunk's i-th env step by gamma^i (i = (step_count - 1) mod k after the step)."""
+
+        def __init__(self, gamma: float, execute_steps: int):
+            super().__init__(in_keys=[keys.REWARD, keys.STEP_COUNT], out_keys=[keys.REWARD])
+            self.gamma, self.execute_steps = float(gamma), int(execute_steps)
+
+        def _step(self, tensordict, next_tensordict):
+            index = (next_tensordict.get(keys.STEP_COUNT) - 1) % self.execute_steps
+            reward = next_tensordict.get(keys.REWARD)
+            next_tensordict.set(keys.REWARD, reward * self.gamma ** index.to(reward.dtype).reshape(reward.shape))
+            return next_tensordict
+
+        def _reset(self, tensordict, tensordict_reset):
+            return tensordict_reset
+
+    return ChunkDiscount
+
+
+def make_chunk_env(task: str, *, execute_steps: int, gamma: float, reward_mode: str = "normalized_dense",
+                   resolution: int = 64, control_mode: str = "pd_ee_delta_pose", lite_wrist_camera: bool | None = None,
+                   max_episode_steps: int | None = None, seed: int | None = None, num_envs: int = 1, device: str | None = None):
+    """The macro-step TorchRL env of ``task`` (module docstring); ``.task`` and ``.max_episode_steps`` as make_env's.
+
+    ``seed``: reset once with it, which seeds ManiSkill's own episode RNG, so the scenes of the resets that follow
+    (the collector's) are a fixed sequence per seed. ``num_envs > 1``: ManiSkill's batched GPU env (CUDA only)."""
+    from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
+
+    from fvla_rl.envs.maniskill import make_env
+
+    if reward_mode not in REWARD_MODES:
+        raise ValueError(f"reward_mode must be one of {REWARD_MODES} (sparse: 1 on success; normalized_dense: "
+                         f"ManiSkill's shaped reward in [0, 1] per step), got {reward_mode!r}")
+    if execute_steps < 1:
+        raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+    env = make_env(task, resolution=resolution, control_mode=control_mode, lite_wrist_camera=lite_wrist_camera,
+                   max_episode_steps=max_episode_steps, reward_mode=reward_mode, num_envs=num_envs, device=device)
+    task_name, limit = env.task, env.max_episode_steps
+    env.append_transform(StepCounter(step_count_key=keys.STEP_COUNT))
+    env.append_transform(RewardSum(in_keys=[keys.REWARD], out_keys=[keys.EPISODE_REWARD]))
+    env.append_transform(_chunk_discount_cls()(gamma, execute_steps))
+    env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))
+    env.task, env.max_episode_steps, env.execute_steps = task_name, limit, execute_steps
+    if seed is not None:  # the seed must reach ManiSkill's reset (env.set_seed does not place the objects)
+        env.reset(seed=seed)
+    return env
+
+
+def executed_steps(batch, execute_steps: int) -> torch.Tensor:
+    """Env steps each macro-step ran, ``[...]`` int64, from a batch of macro-steps (``[..., T]``).
+
+    Raises if a macro-step that did not end its episode ran other than ``execute_steps`` steps: the chunk
+    discount's ``step_count mod k`` indexing (module docstring) would then be wrong."""
+    n = (batch.get((keys.NEXT, keys.STEP_COUNT)) - batch.get(keys.STEP_COUNT)).squeeze(-1)
+    done = batch.get((keys.NEXT, keys.DONE)).squeeze(-1)
+    bad = (~done & (n != execute_steps)) | (n < 1) | (n > execute_steps)
+    if bad.any():
+        raise RuntimeError(f"macro-steps ran {n[bad].unique().tolist()} env steps, expected {execute_steps} "
+                           "(fewer only when the episode ended): was the env built by make_chunk_env with this execute_steps?")
+    return n

@@ -1,0 +1,69 @@
+"""The macro-step env of RL (fvla_rl.envs.chunks) against the same actions stepped one by one on real ManiSkill."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from fvla_rl import keys
+
+
+def test_unknown_reward_mode_and_bad_chunk_settings_are_refused_before_building_an_env():
+    from fvla_rl.envs.chunks import make_chunk_env
+
+    with pytest.raises(ValueError, match="reward_mode must be one of"):
+        make_chunk_env("PushCube", execute_steps=4, gamma=0.9, reward_mode="shaped")
+    with pytest.raises(ValueError, match="execute_steps must be >= 1"):
+        make_chunk_env("PushCube", execute_steps=0, gamma=0.9)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        make_chunk_env("PushCube", execute_steps=4, gamma=1.5)
+
+
+def _macro_batch(step_counts, next_counts, done):
+    n = len(step_counts)
+    col = lambda v, dt: torch.tensor(v, dtype=dt).view(n, 1)  # noqa: E731
+    return TensorDict({keys.STEP_COUNT: col(step_counts, torch.int64),
+                       keys.NEXT: TensorDict({keys.STEP_COUNT: col(next_counts, torch.int64),
+                                              keys.DONE: col(done, torch.bool)}, [n])}, [n])
+
+
+def test_executed_steps_are_the_step_count_differences_and_a_short_chunk_must_end_its_episode():
+    from fvla_rl.envs.chunks import executed_steps
+
+    ok = _macro_batch([0, 4, 8, 0], [4, 8, 10, 4], [False, False, True, False])
+    assert executed_steps(ok, 4).tolist() == [4, 4, 2, 4]
+    broken = _macro_batch([0, 3], [3, 7], [False, False])  # a chunk of 3 that did not end the episode
+    with pytest.raises(RuntimeError, match="expected 4"):
+        executed_steps(broken, 4)
+
+
+@pytest.mark.slow
+def test_chunk_rewards_are_the_discounted_sums_of_the_steps_they_ran_and_truncation_cuts_the_last_chunk():
+    from fvla_rl.envs.chunks import executed_steps, make_chunk_env
+    from fvla_rl.envs.maniskill import make_env
+
+    gamma, k, limit, seed = 0.9, 4, 10, 11
+    actions = torch.rand(12, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    steps = make_env("PushCube", resolution=32, max_episode_steps=limit)
+    td = steps.reset(seed=seed)
+    rewards = []
+    for t in range(limit):
+        td = steps.step(td.set(keys.ACTION, actions[t]))
+        rewards.append(float(td[keys.NEXT, keys.REWARD]))
+        td = steps.step_mdp(td)
+    steps.close()
+
+    env = make_chunk_env("PushCube", execute_steps=k, gamma=gamma, resolution=32, max_episode_steps=limit)
+    td = env.reset(seed=seed)
+    outs = []
+    for c in range(3):
+        td = env.step(td.set(keys.ACTION_CHUNK, actions[c * k: (c + 1) * k]))
+        outs.append(td.clone())
+        td = env.step_mdp(td)
+    env.close()
+    traj = torch.stack(outs)
+    assert executed_steps(traj, k).tolist() == [4, 4, 2]
+    expected = [sum(gamma ** i * r for i, r in enumerate(rewards[c * k: min((c + 1) * k, limit)])) for c in range(3)]
+    assert traj[keys.NEXT, keys.REWARD].squeeze(-1).tolist() == pytest.approx(expected, rel=1e-5)
+    assert traj[keys.NEXT, keys.TRUNCATED].squeeze(-1).tolist() == [False, False, True]
+    assert not traj[keys.NEXT, keys.TERMINATED].any()
+    assert float(traj[keys.NEXT, keys.EPISODE_REWARD][-1]) == pytest.approx(sum(rewards), rel=1e-5)  # undiscounted, for logs
