@@ -47,7 +47,6 @@ class FutureVLAPolicy(VLAWrapperBase):
         # the statistics it acts with; a mixture's policy needs the task to choose them (None: it cannot act)
         self.normalizer = normalizer if isinstance(normalizer, Normalizer) else (
             normalizer.for_task(task, normalizer_store) if task is not None or normalizer_store is not None else None)
-        self._cond_keys = student_head_keys(student)
 
     def save(self, directory) -> None:
         """The student and this policy's normaliser statistics, in one model directory."""
@@ -69,25 +68,50 @@ class FutureVLAPolicy(VLAWrapperBase):
             raise ValueError(f"this policy was trained on a mixture of stores {self.normalizers.names}: build it with task=... "
                              "(FutureVLAPolicy.from_pretrained(dir, task=TASK)) so that it acts with that task's store statistics")
         student: StudentVLA = self.model
-        pixels = self._get_image(tensordict)
-        unbatched = pixels.ndim == 4
-        instruction = self._get_instruction(tensordict)
-        if unbatched:
-            pixels = pixels.unsqueeze(0)
-            instruction = [instruction if isinstance(instruction, str) else str(instruction)]
-        elif isinstance(instruction, str):
-            instruction = [instruction] * pixels.shape[0]
-        proprio = None
-        if self.use_state:
-            proprio = self._get_state(tensordict)
-            proprio = self.normalizer.normalize_proprio((proprio.unsqueeze(0) if unbatched else proprio).float())
-        outs = student.backbone(pixels, instruction)
-        named = dict(zip((keys.VLM_STATES, keys.VLM_MASK, keys.VLM_OUTPUT, keys.ACTION_QUERY_STATES), outs))
-        cond_key, mask_key = self._cond_keys
-        cond, mask = named[cond_key], named.get(mask_key) if mask_key else None
+        pixels, instructions, proprio, unbatched = read_observation(tensordict, self.use_state)
+        if proprio is not None:
+            proprio = self.normalizer.normalize_proprio(proprio)
+        cond, mask, _ = head_conditioning(student, pixels, instructions)
         if isinstance(student.head, FlowMatchingHead):
             chunk = student.head.sample(cond, mask, proprio, generator=self.generator)
         else:
             chunk = student.head(cond, mask, proprio)
         chunk = self.normalizer.denormalize_actions(chunk[:, : self.chunk_size].float())
         return chunk[0] if unbatched else chunk
+
+
+def read_observation(td: TensorDictBase, use_state: bool) -> tuple[torch.Tensor, list[str], torch.Tensor | None, bool]:
+    """An env observation as a batch: ``(pixels [B, V, 3, R, R], instructions list[str], proprio [B, P] float | None,
+    unbatched)``. An unbatched observation (ManiSkill's CPU envs, batch size ``[]``) becomes a batch of one."""
+    pixels = td.get(keys.PIXELS)
+    if pixels is None or pixels.ndim not in (4, 5):
+        raise ValueError(f"expected {keys.PIXELS!r} [V, 3, R, R] or [B, V, 3, R, R] in the observation, got "
+                         f"{None if pixels is None else tuple(pixels.shape)}")
+    unbatched = pixels.ndim == 4
+    instruction = td.get(keys.INSTRUCTION, None)
+    if instruction is None:
+        raise KeyError(f"the observation has no {keys.INSTRUCTION!r}: the env needs the instruction transform of fvla_rl.envs.maniskill")
+    # NonTensorData / NonTensorStack -> the text (str() of a NonTensorData is its repr, not the text)
+    instruction = instruction.tolist() if hasattr(instruction, "tolist") else instruction
+    if unbatched:
+        pixels = pixels.unsqueeze(0)
+        instructions = [instruction if isinstance(instruction, str) else str(instruction)]
+    else:
+        instructions = [instruction] * pixels.shape[0] if isinstance(instruction, str) else list(instruction)
+    proprio = None
+    if use_state:
+        proprio = td.get(keys.PROPRIO, None)
+        if proprio is None:
+            raise KeyError(f"this policy's head reads proprio: the observation needs {keys.PROPRIO!r}")
+        proprio = (proprio.unsqueeze(0) if unbatched else proprio).float()
+    return pixels, instructions, proprio, unbatched
+
+
+def head_conditioning(student: StudentVLA, pixels: torch.Tensor, instructions) -> tuple[torch.Tensor, torch.Tensor | None, dict]:
+    """One backbone pass -> ``(cond, cond_valid, outputs)``: what the student's head reads (action-query states for
+    OFT, last-layer states and their mask for flow; :func:`~fvla_rl.models.graphs.student_head_keys`) and every
+    backbone output by key (``vlm_output`` / ``vlm_mask`` feed the RL value head)."""
+    outs = student.backbone(pixels, instructions)
+    named = dict(zip((keys.VLM_STATES, keys.VLM_MASK, keys.VLM_OUTPUT, keys.ACTION_QUERY_STATES), outs))
+    cond_key, mask_key = student_head_keys(student)
+    return named[cond_key], (named[mask_key] if mask_key else None), named

@@ -105,3 +105,20 @@ def test_a_mixture_policy_acts_with_the_statistics_of_the_store_holding_the_task
         FutureVLAPolicy.from_pretrained(tmp_path / "model", task="StackCube-v1")
     forced = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="StackCube-v1", normalizer_store="lerobot")
     torch.testing.assert_close(forced(obs.clone())["vla_action", "chunk"], chunk_b)
+
+
+def test_an_unbatched_observation_prompts_the_backbone_with_the_instruction_text():
+    # ManiSkill's CPU envs give the instruction as NonTensorData, whose str() is its repr, not the text
+    from tensordict import TensorDict
+
+    norm, *_ = env_units()
+    policy = FutureVLAPolicy(tiny_student("oft").eval(), norm)
+    single = TensorDict({keys.PIXELS: current_pixels(1)[0]}, batch_size=[])
+    single.set_non_tensor(keys.INSTRUCTION, "push it")
+    batched = TensorDict({keys.PIXELS: current_pixels(1)}, batch_size=[1])
+    batched[keys.INSTRUCTION] = ["push it"]
+    other = batched.clone()
+    other[keys.INSTRUCTION] = ["pick up the cube"]
+    chunk = policy(single)["vla_action", "chunk"]
+    torch.testing.assert_close(chunk, policy(batched)["vla_action", "chunk"][0], atol=1e-5, rtol=0)
+    assert not torch.allclose(chunk, policy(other)["vla_action", "chunk"][0], atol=1e-3)  # the text matters
