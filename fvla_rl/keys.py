@@ -58,6 +58,15 @@ Policy output (``fvla_rl.models.policy.FutureVLAPolicy``, TorchRL's VLA schema):
     ("vla_action", "chunk")  [B, H, A]  the chunk in the env's action units (denormalised)
     action                   [B, A]     its first step (what a one-step env executes)
 
+RL (``fvla_rl.models.stochastic.RLActor``; all in the head's normalised action space except the chunk)::
+
+    action_sample      OFT [B, k, A]         the Gaussian sample of the k executed steps
+                       flow [B, S+1, H, A]   the whole noisy denoising chain x_0 .. x_S (S = inference steps)
+    action_log_prob    [B]                   its log-probability at collection (ClipPPOLoss's default
+                                             sample_log_prob key with tensordict's composite_lp_aggregate off)
+    state_value        [B, 1]                the critic's value of the observation (TorchRL's default value key)
+    ("vla_action", "chunk")  [B, k, A]       the executed chunk (sample's first k steps / x_S[:, :k]) in env units
+
 Names follow ``torchrl.data.vla.schema`` where a counterpart exists (``language_instruction``,
 ``("vla_action", "chunk")``). Not mapped, on purpose: ``pixels`` / ``proprio`` are the episode store's
 on-disk column names and the env's outputs (TorchRL's VLA components take their keys as arguments, so
@@ -101,6 +110,9 @@ ADAPTED_EMBEDDING = "adapted_embedding"
 VLM_MASK = "vlm_mask"
 VLM_OUTPUT = "vlm_output"
 ACTION_QUERY_STATES = "action_query_states"
+ACTION_SAMPLE = "action_sample"
+SAMPLE_LOG_PROB = "action_log_prob"  # torchrl ClipPPOLoss default (composite_lp_aggregate() False)
+STATE_VALUE = "state_value"  # torchrl ClipPPOLoss / GAE default value key
 
 VIEWS = ("base_camera", "hand_camera")
 """Camera order along the V axis everywhere in fvla_rl."""
