@@ -61,6 +61,15 @@ Policy output (``fvla_rl.models.policy.FutureVLAPolicy``, TorchRL's VLA schema):
     ("vla_action", "chunk")  [B, H, A]  the chunk in the env's action units (denormalised)
     action                   [B, A]     its first step (what a one-step env executes)
 
+RL (``fvla_rl.models.stochastic.RLActor``; all in the head's normalised action space except the chunk)::
+
+    action_sample      OFT [B, k, A]         the Gaussian sample of the k executed steps
+                       flow [B, S+1, H, A]   the whole noisy denoising chain x_0 .. x_S (S = inference steps)
+    action_log_prob    [B]                   its log-probability at collection (ClipPPOLoss's default
+                                             sample_log_prob key with tensordict's composite_lp_aggregate off)
+    state_value        [B, 1]                the critic's value of the observation (TorchRL's default value key)
+    ("vla_action", "chunk")  [B, k, A]       the executed chunk (sample's first k steps / x_S[:, :k]) in env units
+
 RL batch (the `rl` stage: one row per Ray worker, one entry per macro-step = one executed chunk)::
 
     step_count, ("next", step_count)  [W, T, 1]   env steps since the reset; their difference is the steps run
@@ -115,6 +124,9 @@ ADAPTED_EMBEDDING = "adapted_embedding"
 VLM_MASK = "vlm_mask"
 VLM_OUTPUT = "vlm_output"
 ACTION_QUERY_STATES = "action_query_states"
+ACTION_SAMPLE = "action_sample"
+SAMPLE_LOG_PROB = "action_log_prob"  # torchrl ClipPPOLoss default (composite_lp_aggregate() False)
+STATE_VALUE = "state_value"  # torchrl ClipPPOLoss / GAE default value key
 
 # --- RL learner (fvla_rl.objectives.ppo, the `rl` stage)
 ADVANTAGE = "advantage"  # TorchRL's default names in ClipPPOLoss
