@@ -22,11 +22,13 @@ def maniskill_env_fns(task: str, workers: int, make=None, **env_kwargs) -> list[
 
 
 def make_ray_collector(env_fns: list[Callable], policy, *, frames_per_batch: int, total_frames: int = -1,
-                       sync: bool = True, ray_address: str | None = None, track_policy_version: bool = False):
+                       sync: bool = True, ray_address: str | None = None, track_policy_version: bool = False,
+                       trust_policy: bool | None = None):
     """A ``torchrl.collectors.distributed.RayCollector``: one Ray actor (1 CPU) per env constructor of ``env_fns``.
 
     ``frames_per_batch`` counts env steps of the envs (macro-steps for a chunk env) over all workers; with
-    ``sync`` each batch is ``[workers, frames_per_batch / workers]``, collected after the last weight push."""
+    ``sync`` each batch is ``[workers, frames_per_batch / workers]``, collected after the last weight push.
+    ``trust_policy``: the policy reads and writes a TensorDict itself (no wrapping by the collector)."""
     from torchrl.collectors.distributed import RayCollector
 
     from fvla_rl.collectors.pool import init_ray
@@ -40,6 +42,7 @@ def make_ray_collector(env_fns: list[Callable], policy, *, frames_per_batch: int
     return RayCollector(
         list(env_fns),
         policy,
+        trust_policy=trust_policy,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
         num_collectors=workers,

@@ -229,7 +229,7 @@ def rl(cfg: RLConfig) -> RLResult:
 
         env_fns = [functools.partial(make_chunk_env, task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)]
         collector = make_ray_collector(env_fns, _cpu_copy(actor), frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
-                                       ray_address=cfg.ray_address, track_policy_version=True)
+                                       ray_address=cfg.ray_address, track_policy_version=True, trust_policy=True)
 
     def push_weights():
         weights = TensorDict.from_module(actor).data
