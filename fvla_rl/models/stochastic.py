@@ -215,7 +215,11 @@ class RLActor(nn.Module):
     ``forward(td)`` is the collection policy (no grad; a batched ``[B]`` or unbatched ``[]`` observation) and
     writes ``action_sample``, ``action_log_prob``, ``state_value`` and the executed chunk in env units under
     ``("vla_action", "chunk")``. ``get_dist(td)`` / ``value_of(td)`` recompute on a batch ``[B]`` at update time
-    (what ``torchrl.objectives.ClipPPOLoss`` calls). ``generator`` seeds collection's sampling (None: global RNG).
+    (what ``torchrl.objectives.ClipPPOLoss`` calls). ``generator`` seeds collection's sampling (None: global RNG; it
+    must live on the actor's device). :meth:`critic` is ``value_of`` as a TensorDict module for ClipPPOLoss / GAE.
+
+    The head is registered twice (``student.head`` and ``stochastic.head``, the same tensors), so ``state_dict()``
+    names its weights under both prefixes; ``load_state_dict`` and safetensors' ``save_model`` handle the sharing.
     """
 
     def __init__(self, student: StudentVLA, normalizer: Normalizer, execute_steps: int, init_std: float = 0.1,
@@ -286,11 +290,8 @@ class RLActor(nn.Module):
         sample, log_prob, chunk = self.stochastic.sample(cond, cond_valid, proprio, generator=self.generator)
         value = self.value(feats, mask)
         chunk = self.normalizer.denormalize_actions(chunk.float())
-        one = (lambda t: t[0]) if unbatched else (lambda t: t)
-        td.set(keys.ACTION_SAMPLE, one(sample))
-        td.set(keys.SAMPLE_LOG_PROB, one(log_prob))
-        td.set(keys.STATE_VALUE, one(value))
-        td.set(keys.ACTION_CHUNK, one(chunk))
+        for key, t in ((keys.ACTION_SAMPLE, sample), (keys.SAMPLE_LOG_PROB, log_prob), (keys.STATE_VALUE, value), (keys.ACTION_CHUNK, chunk)):
+            td.set(key, t[0] if unbatched else t)
         return td
 
     def critic(self) -> "TensorDictModuleBase":

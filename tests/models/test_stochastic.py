@@ -110,6 +110,7 @@ def test_flow_log_prob_and_entropy_match_the_gaussian_transitions_in_closed_form
     entropy = H * A * (0.5 * math.log(2 * math.pi * math.e) + log_sigma).sum()
     torch.testing.assert_close(dist.entropy(), entropy.view(1))
     torch.testing.assert_close(dist.mode[:, -1], torch.full((1, H, A), 0.4))  # greedy chain from 0
+    assert dist.sample((2,)).shape == (2, 1, steps + 1, H, A)
     with pytest.raises(ValueError, match=r"\[B, S\+1, H, A\]"):
         dist.log_prob(chain[:, -1])
 
