@@ -11,6 +11,7 @@ Whole episodes for a store come from :meth:`fvla_rl.collectors.workers.EpisodeWo
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Callable
 
 
@@ -21,14 +22,17 @@ def maniskill_env_fns(task: str, workers: int, make=None, **env_kwargs) -> list[
     return [functools.partial(make, task, **env_kwargs) for _ in range(workers)]
 
 
-def make_ray_collector(env_fns: list[Callable], policy, *, frames_per_batch: int, total_frames: int = -1,
+def make_ray_collector(env_fns: list[Callable], policy=None, *, policy_factory: Callable | None = None,
+                       frames_per_batch: int, total_frames: int = -1,
                        sync: bool = True, ray_address: str | None = None, track_policy_version: bool = False,
                        trust_policy: bool | None = None):
     """A ``torchrl.collectors.distributed.RayCollector``: one Ray actor (1 CPU) per env constructor of ``env_fns``.
 
     ``frames_per_batch`` counts env steps of the envs (macro-steps for a chunk env) over all workers; with
     ``sync`` each batch is ``[workers, frames_per_batch / workers]``, collected after the last weight push.
-    ``trust_policy``: the policy reads and writes a TensorDict itself (no wrapping by the collector)."""
+    ``policy_factory`` (instead of ``policy``): builds each worker's policy in the worker (nothing large is pickled;
+    push the weights with ``update_policy_weights_`` before the first batch). ``trust_policy``: the policy reads and
+    writes a TensorDict itself (no wrapping by the collector)."""
     from torchrl.collectors.distributed import RayCollector
 
     from fvla_rl.collectors.pool import init_ray
@@ -39,14 +43,19 @@ def make_ray_collector(env_fns: list[Callable], policy, *, frames_per_batch: int
     if frames_per_batch % workers:
         raise ValueError(f"frames_per_batch={frames_per_batch} must be a multiple of the {workers} workers")
     init_ray(num_cpus=workers, address=ray_address)
-    return RayCollector(
-        list(env_fns),
-        policy,
-        trust_policy=trust_policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
-        num_collectors=workers,
-        sync=sync,
-        collector_kwargs=dict(track_policy_version=track_policy_version),
-        remote_configs=dict(num_cpus=1, num_gpus=0),
-    )
+    with warnings.catch_warnings():
+        # with a policy_factory TorchRL warns that weight updates are a no-op: they are not, its Ray weight-sync
+        # scheme sends them (tests/stages/test_rl_stage.py checks the workers act with the pushed weights)
+        warnings.filterwarnings("ignore", message="The policy is not an nn.Module")
+        return RayCollector(
+            list(env_fns),
+            policy,
+            policy_factory=policy_factory,
+            trust_policy=trust_policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            num_collectors=workers,
+            sync=sync,
+            collector_kwargs=dict(track_policy_version=track_policy_version),
+            remote_configs=dict(num_cpus=1, num_gpus=0),
+        )

@@ -33,11 +33,11 @@ class RunDir:
     """Open (create or resume) the run directory ``path`` for writing; one writer at a time.
 
     ``config`` is the resolved stage config (JSON-able). A new run writes it; a resumed run checks that the
-    keys in ``resume_must_match`` (default: all but ``ignore_on_resume``) are unchanged, so ``steps=...`` can
+    keys in ``resume_must_match`` (default: all but ``ignore_on_resume``) are unchanged, so ``steps=...`` (rl: ``iterations``) can
     be raised to continue training while a changed model or learning rate is refused.
     """
 
-    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "progress", "logger"),
+    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "iterations", "progress", "logger"),
                  defaults: dict | None = None):
         """``defaults``: the schema's default values; a key the old run did not have (a field added to the schema
         since) is no change when the new value is its default, so runs started by older code still resume."""

@@ -223,13 +223,17 @@ def rl(cfg: RLConfig) -> RLResult:
         from torchrl.collectors import Collector
 
         collector = Collector(make_chunk_env(task, num_envs=cfg.num_envs, device=str(device), seed=scene_seed, **env_kwargs), actor,
-                              frames_per_batch=cfg.frames_per_batch, total_frames=-1, trust_policy=True, track_policy_version=True)
+                              frames_per_batch=cfg.frames_per_batch, total_frames=cfg.frames_per_batch * (cfg.iterations - start), trust_policy=True, track_policy_version=True)
     else:
         from fvla_rl.collectors.rollouts import make_ray_collector
 
         env_fns = [functools.partial(make_chunk_env, task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)]
-        collector = make_ray_collector(env_fns, _cpu_copy(actor), frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
+        # each worker builds its actor from the policy directory (as evaluation's workers do); the weights come next
+        factory = functools.partial(load_actor, cfg, task)
+        collector = make_ray_collector(env_fns, policy_factory=factory, frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
+                                       total_frames=cfg.frames_per_batch * (cfg.iterations - start),
                                        ray_address=cfg.ray_address, track_policy_version=True, trust_policy=True)
+    pushes_before = state["policy_version"]
 
     def push_weights():
         weights = TensorDict.from_module(actor).data
@@ -241,7 +245,10 @@ def rl(cfg: RLConfig) -> RLResult:
         batch = next_batch().to(device)
         t_collect = time.perf_counter() - t0
         executed = executed_steps(batch, k)
-        stale = bool((batch.get(keys.POLICY_VERSION) < state["policy_version"]).any())
+        # a worker's PolicyVersion counts the pushes after its first (the collector's initial weight sync does not
+        # bump it), from 0 again for the fresh workers of a resumed run: shifted to the learner's count
+        acted = int(batch.get(keys.POLICY_VERSION).min()) + 1 + pushes_before
+        stale = acted < state["policy_version"]
         state["stale_batches"] += int(stale)
         # learn: score with the weights that collected the batch (sync), advantages, PPO epochs over minibatches
         t1 = time.perf_counter()
@@ -277,7 +284,8 @@ def rl(cfg: RLConfig) -> RLResult:
                             "rollout/episode_length": float(nxt[keys.STEP_COUNT][done].float().mean())})
         wall = time.perf_counter() - t0
         metrics.update({"rollout/episodes": int(done.sum()), "rollout/chunk_reward": float(nxt[keys.REWARD].mean()),
-                        "rl/policy_version": state["policy_version"], "rl/stale_batches": state["stale_batches"],
+                        "rl/policy_version": state["policy_version"], "rl/batch_policy_version": acted,
+                        "rl/stale_batches": state["stale_batches"],
                         "rl/logprob_gap": scored["logprob_gap"], "rl/noise_scale": actor.stochastic.noise_scale(),
                         "rl/actor_updates": int(actor_loss), "time/collect_s": t_collect, "time/learn_s": t_learn,
                         "time/sync_s": t_sync, "time/env_frames_per_s": frames / wall, "time/env_frames": state["env_frames"]})
@@ -291,8 +299,8 @@ def rl(cfg: RLConfig) -> RLResult:
     try:
         bar = tqdm(total=cfg.iterations, initial=start, desc=f"rl {cfg.name}", unit="it", disable=not cfg.progress, dynamic_ncols=True)
         try:
-            if start:  # the workers hold the initial weights: send the resumed ones
-                push_weights()
+            push_weights()  # the driver's weights (a resumed run's, the value head's initialisation) before any batch
+            state["policy_version"] += 1
             batches = iter(collector)
             for it in range(start + 1, cfg.iterations + 1):
                 final = iteration(it, next_batch=lambda: next(batches))
@@ -316,13 +324,6 @@ def rl(cfg: RLConfig) -> RLResult:
     print(f"rl {run.path}: {cfg.iterations} iterations, {state['env_frames']} env steps, {state['episodes']} episodes, "
           f"{state['stale_batches']} stale batches; model {model_dir}")
     return RLResult(run.path, model_dir, final, before, after)
-
-
-def _cpu_copy(actor):
-    """The workers' copy of the actor (on the CPU: the Ray workers have no GPU)."""
-    import copy
-
-    return copy.deepcopy(actor).cpu() if next(actor.parameters()).device.type != "cpu" else actor
 
 
 SCHEMA = RLConfig  # what conf/rl.yaml is checked against (tests/test_config.py)

@@ -1,0 +1,103 @@
+"""The `rl` stage: PPO on real ManiSkill with 2 Ray workers, weights pushed every iteration, resume, and the
+errors a user can make (a model directory without a student head, an unknown task, GPU envs on the CPU)."""
+
+import json
+
+import pytest
+import torch
+
+from fvla_rl.models.checkpoint import CheckpointError, save_model
+from fvla_rl.models.policy import FutureVLAPolicy
+from fvla_rl.stages.rl import RLConfig, rl
+from tests.models.conftest import tiny_student
+from tests.models.test_policy import env_units
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("policy") / "model"
+    norm, *_ = env_units()
+    FutureVLAPolicy(tiny_student("flow").eval(), norm).save(d)
+    return d
+
+
+def cfg(policy_dir, run_root, **kw):
+    base = dict(policy=str(policy_dir), store=None, task="PushCube", resolution=32, max_steps=12, execute_steps=4,
+                iterations=3, workers=2, frames_per_batch=8, epochs=2, minibatch_size=8, lr=0.02, eval_episodes=0,
+                checkpoint_every=1, run_root=str(run_root), logger="csv", progress=False)
+    return RLConfig(**{**base, **kw})
+
+
+def rows(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_model_directory_without_a_student_head_is_refused_with_what_to_train(policy_dir, tmp_path):
+    jvpm = tmp_path / "pretrain_model"
+    save_model(jvpm, "jvpm", {}, torch.nn.Linear(2, 2))  # a pretrain model: no student, nothing RL can act with
+    with pytest.raises(CheckpointError, match="holds a 'jvpm' model.*fvla align"):
+        rl(cfg(jvpm, tmp_path))
+    with pytest.raises(CheckpointError, match="no fvla_rl model"):
+        rl(cfg(tmp_path / "nowhere", tmp_path))
+    assert not (tmp_path / "rl").exists()  # refused before a run directory or a worker
+
+
+def test_an_unknown_task_and_impossible_settings_are_refused_before_anything_starts(policy_dir, tmp_path):
+    from fvla_rl.envs.maniskill import UnknownTaskError
+
+    with pytest.raises(UnknownTaskError, match="PushBall"):
+        rl(cfg(policy_dir, tmp_path, task="PushBall"))
+    with pytest.raises(ValueError, match="multiple of the workers"):
+        cfg(policy_dir, tmp_path, frames_per_batch=7)
+    with pytest.raises(ValueError, match="reward must be"):
+        cfg(policy_dir, tmp_path, reward="shaped")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="needs CUDA"):
+            rl(cfg(policy_dir, tmp_path, num_envs=4, frames_per_batch=8))
+    assert not (tmp_path / "rl").exists()
+
+
+@pytest.mark.slow
+def test_ppo_with_two_ray_workers_pushes_weights_every_iteration_and_recomputes_the_workers_log_probs(policy_dir, tmp_path):
+    res = rl(cfg(policy_dir, tmp_path, eval_episodes=1, eval_workers=0))
+    it = [r for r in rows(res.run_dir) if "rl/policy_version" in r]
+    assert [r["step"] for r in it] == [1, 2, 3]
+    for r in it:  # version 1 is the first push; every batch was collected with the weights pushed just before it
+        assert r["rl/batch_policy_version"] == r["step"] and r["rl/policy_version"] == r["step"] + 1
+        assert r["rl/stale_batches"] == 0
+        # the learner recomputes the log-probs the workers recorded: the same policy, weights included
+        assert r["rl/logprob_gap"] < 1e-3
+        assert all(v == v and abs(v) != float("inf") for k, v in r.items() if k.startswith("train/"))
+        assert r["time/env_frames_per_s"] > 0 and r["time/collect_s"] > 0
+    assert it[0]["rl/actor_updates"] == 0 and "train/loss_objective" not in it[0]  # the critic warm-up
+    assert it[1]["rl/actor_updates"] == 1 and "train/clip_fraction" in it[1]
+    # the actor moved a lot within each iteration (the second epoch's ratios left 1), yet every next batch's recorded
+    # log-probs matched the learner's: the workers acted with the weights pushed after the update
+    assert it[1]["train/kl_approx"] > 1e-2 and it[2]["train/kl_approx"] > 1e-2
+    # each macro-step ran k = 4 env steps (or ended its 12-step episode): 8 chunks -> at most 32 env steps per batch
+    assert all(r["time/env_frames"] <= 32 * r["step"] for r in it)
+    eval_rows = [r for r in rows(res.run_dir) if "eval/success_rate" in r]
+    assert [r["step"] for r in eval_rows] == [0, 3]  # before and after
+    assert res.before["overall"]["episodes"] == 1 and res.after["overall"]["episodes"] == 1
+    moved = FutureVLAPolicy.from_pretrained(res.model_dir).model.state_dict()
+    initial = FutureVLAPolicy.from_pretrained(policy_dir).model.state_dict()
+    assert any(not torch.equal(moved[k], initial[k]) for k in initial)  # model/ is the fine-tuned student
+
+
+@pytest.mark.slow
+def test_a_resumed_run_continues_from_its_checkpoint_with_the_learner_state_it_saved(policy_dir, tmp_path):
+    from fvla_rl.models.checkpoint import load_weights
+    from fvla_rl.runs.checkpoint import load_checkpoint
+    from fvla_rl.stages.rl import _ActorCheckpoint, load_actor
+
+    first = rl(cfg(policy_dir, tmp_path, iterations=2))
+    ckpt = load_checkpoint(first.run_dir / "checkpoints")
+    assert ckpt.step == 2 and ckpt.state["extra"]["rl"]["policy_version"] == 3
+    saved = _ActorCheckpoint(load_actor(cfg(policy_dir, tmp_path), "PushCube-v1"))
+    load_weights(saved, ckpt.model_dir("actor"))
+    second = rl(cfg(policy_dir, tmp_path, iterations=3))
+    it = [r for r in rows(second.run_dir) if "rl/policy_version" in r]
+    assert [r["step"] for r in it] == [1, 2, 3]
+    # the fresh workers got the checkpoint's weights (their versions restart at 0 and are shifted)
+    assert it[2]["rl/batch_policy_version"] == 4 and it[2]["rl/stale_batches"] == 0 and it[2]["rl/logprob_gap"] < 1e-3
+    assert it[2]["time/env_frames"] > it[1]["time/env_frames"]  # counters went on from the checkpoint's
