@@ -14,7 +14,7 @@
     fvla export-video STORE EPISODE OUT.mp4  both views side by side
     fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
     fvla check                               can ManiSkill render here?
-    fvla bench {collect,render,clips,demos,model,pretrain,evaluate,align,ddp} [--quick]
+    fvla bench {collect,render,clips,demos,model,pretrain,evaluate,align,ddp,rl} [--quick]
 """
 
 from __future__ import annotations
@@ -96,7 +96,8 @@ def _main_of(module: str):
 BENCHES = {"collect": "fvla_rl.benchmarks.collect", "render": "fvla_rl.benchmarks.render",
            "clips": "fvla_rl.benchmarks.clips", "demos": "fvla_rl.benchmarks.demos",
            "model": "fvla_rl.benchmarks.model_step", "pretrain": "fvla_rl.benchmarks.pretrain",
-           "evaluate": "fvla_rl.benchmarks.evaluate", "align": "fvla_rl.benchmarks.align", "ddp": "fvla_rl.benchmarks.ddp"}
+           "evaluate": "fvla_rl.benchmarks.evaluate", "align": "fvla_rl.benchmarks.align", "ddp": "fvla_rl.benchmarks.ddp",
+           "rl": "fvla_rl.benchmarks.rl"}
 
 
 def _bench(argv):

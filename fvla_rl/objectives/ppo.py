@@ -48,13 +48,14 @@ def score_batch(actor, batch: TensorDictBase, chunk: int, reference=None) -> dic
     feats, masks, values, logps, refs = [], [], [], [], []
     for i in range(0, flat.numel(), chunk):
         mb = flat[i: i + chunk]
-        cond, cond_valid, proprio, vf, vm = actor.features(mb[keys.PIXELS], _instructions(mb), mb.get(keys.PROPRIO, None))
+        obs = _observation(actor, mb)
+        cond, cond_valid, proprio, vf, vm = actor.features(*obs)
         logps.append(actor.stochastic.dist(cond, cond_valid, proprio).log_prob(mb[keys.ACTION_SAMPLE]))
         values.append(actor.value(vf, vm))
         feats.append(vf)
         masks.append(vm)
         if reference is not None:
-            rc, rv, rp, _, _ = reference.features(mb[keys.PIXELS], _instructions(mb), mb.get(keys.PROPRIO, None))
+            rc, rv, rp, _, _ = reference.features(*obs)
             refs.append(reference.stochastic.dist(rc, rv, rp).log_prob(mb[keys.ACTION_SAMPLE]))
     length = max(f.shape[1] for f in feats)
     flat.set(keys.VLM_OUTPUT, torch.cat([_pad(f, length) for f in feats]))
@@ -84,21 +85,24 @@ def _next_values(actor, b: TensorDictBase, values: torch.Tensor, chunk: int) -> 
     own = own.squeeze(-1)
     if own.any():
         sub = b[own]
-        nxt_td = sub[keys.NEXT]
+        nxt_td = sub[keys.NEXT].clone(False)
+        if keys.INSTRUCTION not in nxt_td.keys():  # the same episode's instruction
+            nxt_td.set(keys.INSTRUCTION, sub.get(keys.INSTRUCTION))
         vals = []
         for i in range(0, sub.numel(), chunk):
-            mb = nxt_td[i: i + chunk]
-            *_, vf, vm = actor.features(mb[keys.PIXELS], _instructions(mb), mb.get(keys.PROPRIO, None))
+            *_, vf, vm = actor.features(*_observation(actor, nxt_td[i: i + chunk]))
             vals.append(actor.value(vf, vm))
         nxt[own] = torch.cat(vals)
     nxt[terminated.squeeze(-1)] = 0.0
     return nxt
 
 
-def _instructions(td: TensorDictBase) -> list[str]:
-    raw = td.get(keys.INSTRUCTION)
-    raw = raw.tolist() if hasattr(raw, "tolist") else raw
-    return [raw] * td.numel() if isinstance(raw, str) else [str(s) for s in raw]
+def _observation(actor, td: TensorDictBase):
+    """``(pixels, instructions, proprio)`` of a flat batch, as the actor's own forward reads them."""
+    from fvla_rl.models.policy import read_observation
+
+    pixels, instructions, proprio, _ = read_observation(td, actor.use_state)
+    return pixels, instructions, proprio
 
 
 def _pad(x: torch.Tensor, length: int) -> torch.Tensor:

@@ -245,9 +245,10 @@ def rl(cfg: RLConfig) -> RLResult:
         batch = next_batch().to(device)
         t_collect = time.perf_counter() - t0
         executed = executed_steps(batch, k)
-        # a worker's PolicyVersion counts the pushes after its first (the collector's initial weight sync does not
-        # bump it), from 0 again for the fresh workers of a resumed run: shifted to the learner's count
-        acted = int(batch.get(keys.POLICY_VERSION).min()) + 1 + pushes_before
+        # a Ray worker's PolicyVersion counts the pushes after its first (RayCollector's initial weight sync does not
+        # bump it; the local GPU-env Collector counts every push), from 0 again for the fresh workers of a resumed
+        # run: shifted to the learner's count
+        acted = int(batch.get(keys.POLICY_VERSION).min()) + (0 if cfg.num_envs > 1 else 1) + pushes_before
         stale = acted < state["policy_version"]
         state["stale_batches"] += int(stale)
         # learn: score with the weights that collected the batch (sync), advantages, PPO epochs over minibatches

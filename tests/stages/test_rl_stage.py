@@ -101,3 +101,11 @@ def test_a_resumed_run_continues_from_its_checkpoint_with_the_learner_state_it_s
     # the fresh workers got the checkpoint's weights (their versions restart at 0 and are shifted)
     assert it[2]["rl/batch_policy_version"] == 4 and it[2]["rl/stale_batches"] == 0 and it[2]["rl/logprob_gap"] < 1e-3
     assert it[2]["time/env_frames"] > it[1]["time/env_frames"]  # counters went on from the checkpoint's
+
+
+@pytest.mark.gpu
+def test_batched_gpu_envs_replace_the_ray_workers_on_cuda(policy_dir, tmp_path):
+    res = rl(cfg(policy_dir, tmp_path, num_envs=4, frames_per_batch=16, iterations=2, device="cuda"))
+    it = [r for r in rows(res.run_dir) if "rl/policy_version" in r]
+    assert [r["step"] for r in it] == [1, 2] and all(r["rl/stale_batches"] == 0 for r in it)
+    assert all(r["rl/logprob_gap"] < 1e-2 for r in it)  # bf16-free fp32 on the GPU: same policy on both sides
