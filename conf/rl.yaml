@@ -5,8 +5,8 @@ defaults:
   - _self_
   - model: cpu   # cpu (this file's values: Ray workers, one CPU env each) | paper (224x224, 64 batched GPU envs, CUDA)
 
-policy: runs/align/default/model   # a student model directory (align's model/)
-store: data/store                  # the student's training store: resolution, and the seeds evaluation avoids
+policy: runs/pipeline/align/jvpm/model   # a student model directory (align's model/; this one: the README's `fvla pipeline`)
+store: runs/pipeline/store         # the student's training store: resolution, and the seeds evaluation avoids
 task: PushCube
 name: default
 run_root: runs

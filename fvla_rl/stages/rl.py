@@ -42,8 +42,8 @@ RL_SEED = 300_000  # the workers' first scene seeds: disjoint from the store's (
 
 @dataclass
 class RLConfig:
-    policy: str = "runs/align/default/model"  # a student model directory (align's model/, or an RL run's model/)
-    store: str | None = "data/store"  # the student's training store: resolution and the seeds evaluation must avoid
+    policy: str = "runs/pipeline/align/jvpm/model"  # a student model directory (align's model/; default: the README pipeline's)
+    store: str | None = "runs/pipeline/store"  # the student's training store: resolution and the seeds evaluation must avoid
     task: str = "PushCube"
     name: str = "default"  # the run directory is <run_root>/rl/<name>
     run_root: str = "runs"
