@@ -48,6 +48,7 @@ threads: 1
 device: auto
 precision: auto           # auto: bf16 autocast on CUDA, fp32 on the CPU | bf16 | fp32
 grad_accum: 1             # micro-batches per step; batch_size is the global batch (docs/distributed.md)
+parallel: ddp             # several ranks: ddp (replicas) | fsdp (FSDP2 shards; the paper-size student)
 logger: wandb
 wandb_mode: offline
 progress: true

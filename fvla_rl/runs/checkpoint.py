@@ -57,8 +57,10 @@ def set_rng_state(state: dict) -> None:
 
 
 def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str, Any], optimizer=None, scheduler=None,
-                    generators: dict[str, torch.Generator] | None = None, extra: dict | None = None, keep: int = 2) -> Path:
-    """Write the checkpoint of ``step``; ``models`` maps a name to a module with ``save_pretrained(dir)``."""
+                    generators: dict[str, torch.Generator] | None = None, extra: dict | None = None, keep: int = 2,
+                    optimizer_state: dict | None = None) -> Path:
+    """Write the checkpoint of ``step``; ``models`` maps a name to a module with ``save_pretrained(dir)``.
+    ``optimizer_state``: stored instead of ``optimizer.state_dict()`` (a sharded optimiser's gathered state)."""
     root = Path(checkpoints)
     root.mkdir(parents=True, exist_ok=True)
     for stale in root.glob("*.partial"):
@@ -69,7 +71,7 @@ def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str,
     for model_name, model in models.items():
         model.save_pretrained(tmp / model_name)
     state = {"step": step, "rng": rng_state(), "generators": {k: g.get_state() for k, g in (generators or {}).items()},
-             "optimizer": optimizer.state_dict() if optimizer is not None else None,
+             "optimizer": optimizer_state if optimizer_state is not None else optimizer.state_dict() if optimizer is not None else None,
              "scheduler": scheduler.state_dict() if scheduler is not None else None, "extra": extra or {}}
     with open(tmp / "state.pt", "wb") as f:
         torch.save(state, f)

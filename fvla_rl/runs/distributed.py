@@ -16,15 +16,24 @@ process, exactly as before. Under torchrun:
   the checkpoint to resume. A checkpoint carries every rank's RNG and sampler state, so a resumed DDP run
   repeats the uninterrupted one.
 - A non-finite loss on any rank stops every rank (the check is all-reduced), so no rank hangs in a collective.
+
+``parallel=fsdp`` shards instead of replicating (FSDP2, ``torch.distributed.fsdp.fully_shard``): each rank holds
+1/world of every parameter, gradient and AdamW state; a block's weights are all-gathered just before its forward
+(and again for its backward) and its gradients reduce-scattered after. Batches, streams, logging and resume are
+those of DDP. Saving gathers the full weights and optimiser state to rank 0's CPU (every rank takes part), which
+writes the usual model directory and checkpoint; validation runs on every rank, each on its slice of the held-out
+batches. On CUDA with bf16 the blocks compute in bf16 and reduce gradients in fp32 (docs/distributed.md).
 """
 
 from __future__ import annotations
 
 import os
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import torch
+
+PARALLEL = ("ddp", "fsdp")  # the `parallel` choices of a multi-rank job
 
 
 @dataclass(frozen=True)
@@ -93,22 +102,159 @@ class _Outputs(torch.nn.Module):
         return dict(self.loss(batch).items())
 
 
-def wrap(loss: torch.nn.Module, ranks: Ranks) -> torch.nn.Module:
-    """The loss module to train through: in DistributedDataParallel when the job has several ranks.
+class _ShardedLoss(torch.nn.Module):
+    """FSDP's root: it owns ``model`` (whose parameters are every trained one) and calls ``loss``, which FSDP must
+    not walk: a TorchRL loss module's ``named_parameters`` takes none of the arguments FSDP passes, and a frozen
+    teacher or tokenizer inside it is better left whole on every rank than gathered at every step."""
 
-    ``find_unused_parameters``: parts of a model may not take part in a loss (a VLM's unused output head, a
+    def __init__(self, loss: torch.nn.Module, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+        object.__setattr__(self, "_loss", loss)  # not a submodule
+
+    def forward(self, batch) -> dict:
+        return dict(self._loss(batch).items())
+
+
+def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torch.nn.Module | None = None,
+         bf16: bool = False) -> torch.nn.Module:
+    """The loss module to train through: itself in one process; with several ranks in DistributedDataParallel
+    (``parallel="ddp"``) or sharded by FSDP2 (``"fsdp"``: ``model``, which holds every trained parameter of the loss,
+    block by block (:func:`shard_units`), then the rest of it as the root; ``bf16``: compute in bf16, reduce
+    gradients in fp32).
+
+    DDP's ``find_unused_parameters``: parts of a model may not take part in a loss (a VLM's unused output head, a
     frozen teacher has no gradients anyway); buffers are constants here (normaliser statistics), not broadcast."""
     if not ranks.active:
         return loss
+    if parallel == "fsdp":
+        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+        mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if bf16 else MixedPrecisionPolicy()
+        if model is None:
+            raise ValueError("parallel='fsdp' needs the model whose parameters the loss trains (wrap(..., model=...))")
+        for unit in shard_units(model):
+            fully_shard(unit, mp_policy=mp)
+        return fully_shard(_ShardedLoss(loss, model), mp_policy=mp)
+    if parallel != "ddp":
+        raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [ranks.local_rank] if next(loss.parameters()).device.type == "cuda" else None
     return DistributedDataParallel(_Outputs(loss), device_ids=device_ids, find_unused_parameters=True, broadcast_buffers=False)
 
 
+def shard_units(model: torch.nn.Module) -> list[torch.nn.Module]:
+    """The blocks FSDP gathers one at a time: the Transformer blocks a Hugging Face model names in
+    ``_no_split_modules`` (Qwen3-VL's decoder layers and vision blocks), our own Transformer layers, cross-attention
+    and DiT blocks, and the student's adapter. The rest (embeddings, output head, action head, gates) is the
+    root's. Each is entered through its ``forward`` (which is what FSDP hooks): the action heads are not (the
+    losses call ``head.loss``), so they stay with the root."""
+    from fvla_rl.models.heads import DiTBlock
+    from fvla_rl.models.layers import CrossAttention
+    from fvla_rl.models.student import Adapter
+
+    hf_blocks = {name for m in model.modules() for name in (getattr(m, "_no_split_modules", None) or [])}
+    ours = (torch.nn.TransformerEncoderLayer, CrossAttention, DiTBlock, Adapter)
+    units = [m for m in model.modules() if (type(m).__name__ in hf_blocks or isinstance(m, ours)) and m is not model]
+    return units[::-1]  # inner blocks first: a block sharded after its parent would find its parameters taken
+
+
+def sharded(module: torch.nn.Module) -> bool:
+    """Whether ``module``'s parameters are FSDP shards (DTensors): then its state and forward are collective."""
+    from torch.distributed.tensor import DTensor
+
+    return any(isinstance(p, DTensor) for p in module.parameters())
+
+
+def full_tensor(t: torch.Tensor) -> torch.Tensor:
+    """A plain tensor of ``t``, gathered if it is a shard (collective then: every rank calls it)."""
+    from torch.distributed.tensor import DTensor
+
+    return t.full_tensor() if isinstance(t, DTensor) else t
+
+
+def _full_options(**kw):
+    from torch.distributed.checkpoint.state_dict import StateDictOptions
+
+    return StateDictOptions(full_state_dict=True, **kw)
+
+
+@contextmanager
+def full_weights(model: torch.nn.Module, ranks: Ranks):
+    """Inside, rank 0's ``model.state_dict()`` holds the full weights (gathered to its CPU) of a sharded model, so
+    its ``save_pretrained`` writes the usual model directory. Every rank must enter (the gather is collective);
+    a model that is not sharded is left as it is."""
+    if not sharded(model):
+        yield
+        return
+    from torch.distributed.checkpoint.state_dict import get_model_state_dict
+
+    full = get_model_state_dict(model, options=_full_options(cpu_offload=True))  # {} on ranks > 0
+    # a gathered tensor can be a view into a padded all-gather buffer, which safetensors refuses to write
+    full = {k: v.clone() if v.untyped_storage().nbytes() != v.numel() * v.element_size() else v for k, v in full.items()}
+    for names in _tied(model):  # one tensor again, so that the file stores it once, as an unsharded model's would
+        full.update({n: full[names[0]] for n in names[1:] if names[0] in full})
+    if not ranks.main:
+        yield
+        return
+    handle = model.register_state_dict_post_hook(lambda m, sd, prefix, meta: sd.update(full) if prefix == "" else None)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def full_optimizer_state(model: torch.nn.Module, optimizer) -> dict:
+    """The whole optimiser state of a sharded ``model`` on rank 0's CPU, keyed by parameter name (collective)."""
+    from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
+
+    return get_optimizer_state_dict(model, optimizer, options=_full_options(cpu_offload=True))
+
+
+def load_full_state(model: torch.nn.Module, weights: dict, optimizer=None, optimizer_state: dict | None = None) -> None:
+    """Every rank takes its shards of full ``weights`` (and of :func:`full_optimizer_state`'s ``optimizer_state``).
+
+    A model directory stores one of each pair of tied tensors (a VLM's embedding and output head); the other
+    name gets the same tensor."""
+    from torch.distributed.checkpoint.state_dict import set_model_state_dict, set_optimizer_state_dict
+
+    weights = dict(weights)
+    for names in _tied(model):
+        have = next((n for n in names if n in weights), None)
+        weights.update({n: weights[have] for n in names if have is not None and n not in weights})
+    set_model_state_dict(model, weights, options=_full_options())
+    if optimizer is not None:
+        set_optimizer_state_dict(model, optimizer, optimizer_state, options=_full_options())
+
+
+def _tied(model: torch.nn.Module) -> list[list[str]]:
+    """The names of each parameter that the model holds under several names (tied weights)."""
+    names: dict[int, list[str]] = {}
+    for name, p in model.named_parameters(remove_duplicate=False):
+        names.setdefault(id(p), []).append(name)
+    return [n for n in names.values() if len(n) > 1]
+
+
 def no_sync(module: torch.nn.Module, last: bool):
-    """Skip DDP's gradient all-reduce for every micro-batch but the last (gradient accumulation)."""
-    return module.no_sync() if hasattr(module, "no_sync") and not last else nullcontext()
+    """Skip the gradient all-reduce (DDP) or reduce-scatter (FSDP) for every micro-batch but the last
+    (gradient accumulation)."""
+    if last:
+        return nullcontext()
+    if hasattr(module, "no_sync"):
+        return module.no_sync()
+    if hasattr(module, "set_requires_gradient_sync"):
+        return _fsdp_no_sync(module)
+    return nullcontext()
+
+
+@contextmanager
+def _fsdp_no_sync(module):
+    module.set_requires_gradient_sync(False)
+    try:
+        yield
+    finally:
+        module.set_requires_gradient_sync(True)
 
 
 def any_rank(flag: bool, ranks: Ranks) -> bool:

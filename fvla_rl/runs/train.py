@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 
 from fvla_rl.data.mixture import StoreSpec, store_specs
-from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, stream_seeds
+from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, mean_over_ranks, no_sync, sharded, stream_seeds
 
 
 @dataclass
@@ -50,8 +50,15 @@ class TrainLoopConfig:
     tags: list[str] = field(default_factory=list)  # wandb tags (a sweep's trial gets its swept values)
     ray_workers: int = 0  # > 0: train on that many Ray Train workers (TorchTrainer; fvla_rl.runs.ray_train)
     ray_address: str | None = None  # with ray_workers: join this Ray cluster (e.g. "auto"); None: a private local Ray
+    # several ranks: ddp (every rank holds the whole model) | fsdp (FSDP2: each holds 1/world of the weights,
+    # gradients and optimiser state; for the paper-size student). One process ignores it (docs/distributed.md)
+    parallel: str = "ddp"
 
     def __post_init__(self):
+        from fvla_rl.runs.distributed import PARALLEL
+
+        if self.parallel not in PARALLEL:
+            raise ValueError(f"parallel must be one of {', '.join(PARALLEL)}, got {self.parallel!r}")
         if self.ray_workers < 0:
             raise ValueError("ray_workers must be >= 0 (0: this process, or torchrun's ranks)")
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
@@ -100,13 +107,18 @@ def mixture_metrics(sources: list) -> dict:
     return {k: sum(p[k] for p in parts) / len(parts) for k in parts[0]} if parts else {}
 
 
+def uses_bf16(precision: str, device: torch.device) -> bool:
+    """Whether the forward passes run in bf16 (:func:`autocast`)."""
+    return precision == "bf16" or (precision == "auto" and device.type == "cuda")
+
+
 def autocast(precision: str, device: torch.device):
     """The forward pass's precision: bf16 autocast on CUDA for ``auto``/``bf16`` (weights and optimiser stay fp32;
     attention runs through PyTorch's SDPA kernels either way), fp32 elsewhere. bf16 on the CPU is refused: it is
     slower than fp32 there."""
     from contextlib import nullcontext
 
-    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
+    if not uses_bf16(precision, device):
         return nullcontext()
     if device.type != "cuda":
         raise ValueError("precision=bf16 needs a CUDA device; on the CPU use precision=auto (fp32)")
@@ -153,18 +165,29 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
     """Load the run's last checkpoint into ``models`` / optimizer / scheduler / generators: the step to go on from.
 
     ``run``: the :class:`~fvla_rl.runs.RunDir` on rank 0, its path on the other ranks (which only read). Under
-    DDP each rank restores its own RNG and sampler states (:func:`save_rank_checkpoint` stores all of them)."""
+    DDP each rank restores its own RNG and sampler states (:func:`save_rank_checkpoint` stores all of them); under
+    FSDP each takes its shards of the full weights and optimiser state."""
     from pathlib import Path
 
-    from fvla_rl.models.checkpoint import load_weights
+    from fvla_rl.models.checkpoint import load_weights, read_config
     from fvla_rl.runs.checkpoint import load_checkpoint
+    from fvla_rl.runs.distributed import load_full_state
 
     ckpt = load_checkpoint(Path(getattr(run, "path", run)) / "checkpoints")
     if ckpt is None:
         return 0
+    shards = [name for name, module in models.items() if sharded(module)]
+    if len(shards) > 1:
+        raise ValueError(f"one optimiser over several sharded models ({shards}) is not supported: shard one model")
     for name, module in models.items():
-        load_weights(module, ckpt.model_dir(name))
-    ckpt.restore(optimizer, scheduler, generators)
+        if name in shards:
+            from safetensors.torch import load_file
+
+            weights = load_file(ckpt.model_dir(name) / read_config(ckpt.model_dir(name))["weights"])
+            load_full_state(module, weights, optimizer, ckpt.state["optimizer"])
+        else:
+            load_weights(module, ckpt.model_dir(name))
+    ckpt.restore(None if shards else optimizer, scheduler, generators)
     per_rank = ckpt.state["extra"].get("rank_states")
     if ranks.active:
         if per_rank is None or len(per_rank) != ranks.world:
@@ -192,13 +215,22 @@ def _restore_rank_state(state: dict, generators: dict) -> None:
 
 
 def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> None:
-    """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states."""
+    """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states
+    (and, under FSDP, the weights and optimiser state gathered from every rank's shards)."""
+    from contextlib import ExitStack
+
     from fvla_rl.runs import save_checkpoint
+    from fvla_rl.runs.distributed import full_optimizer_state, full_weights
 
     states = gather(_rank_state(generators), ranks) if ranks.active else None
-    if ranks.main:
-        save_checkpoint(run.checkpoints, step, models, optimizer, scheduler, generators,
-                        extra={"rank_states": states} if states else None)
+    shards = [m for m in models.values() if sharded(m)]
+    opt_state = full_optimizer_state(shards[0], optimizer) if shards else None
+    with ExitStack() as stack:
+        for m in shards:
+            stack.enter_context(full_weights(m, ranks))
+        if ranks.main:
+            save_checkpoint(run.checkpoints, step, models, optimizer, scheduler, generators,
+                            extra={"rank_states": states} if states else None, optimizer_state=opt_state)
     barrier(ranks)
 
 
@@ -241,10 +273,23 @@ def step_metrics(out, total, optimizer, grad_norm, samples: int, t0: float) -> d
     return metrics
 
 
-def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda b: b) -> dict:
-    """``val/<term>`` averaged over fixed held-out ``batches`` (eval mode, no grad)."""
+def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda b: b, ranks: Ranks = Ranks()) -> dict:
+    """``val/<term>`` averaged over fixed held-out ``batches`` (eval mode, no grad).
+
+    Through a sharded (FSDP) loss every rank must take part: each evaluates its 1/world slice of every batch and
+    the terms are averaged over ranks (the batch means, the slices being equal)."""
+    if sharded(loss_fn):
+        n = len(batches[0]) // ranks.world
+        if n == 0 or any(len(b) != n * ranks.world for b in batches):
+            raise ValueError(f"held-out batches of {[len(b) for b in batches]} windows do not split over {ranks.world} ranks: "
+                             "use a batch_size that is a multiple of the number of processes")
+        batches = [b[ranks.rank * n:(ranks.rank + 1) * n] for b in batches]
     module.eval()
     with torch.no_grad():
         outs = [loss_fn(prepare(b)) for b in batches]
     module.train()
-    return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
+    val = {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
+    if not sharded(loss_fn):
+        return val
+    loss_fn.reshard()  # FSDP's root keeps its weights gathered after a forward that has no backward to free them
+    return mean_over_ranks(val, ranks)

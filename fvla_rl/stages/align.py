@@ -135,7 +135,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.runs.best import BestCheckpoint
     from fvla_rl.runs.plots import plot_metrics
     from fvla_rl.runs.train import (make_normalizer, mixture_metrics, open_run, sampler_generators, save_rank_checkpoint, setup_device,
-                                    step_metrics, train_step, validation_losses)
+                                    step_metrics, train_step, uses_bf16, validation_losses)
 
     # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
     ranks, device = distributed.init_ranks(setup_device(cfg))
@@ -190,7 +190,8 @@ def align(cfg: AlignConfig) -> AlignResult:
     if teacher is not None:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks)
+    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device))
+    fsdp = distributed.sharded(student)  # then validation and saving are collective: every rank takes part
     opt = torch.optim.AdamW([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     run, start, logger = open_run("align", cfg, ranks, {"student": student}, opt, sched, samplers,
@@ -226,13 +227,15 @@ def align(cfg: AlignConfig) -> AlignResult:
             if step % cfg.log_every == 0 or step == cfg.steps:
                 metrics = {**distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks), "train/beta": beta,
                            **mixture_metrics(streams)}
-                if ranks.main and (step % cfg.val_every == 0 or step == cfg.steps):
-                    metrics.update(validation_losses(loss_fn, student, val_batches, batch_to))  # at this step's beta
+                if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):  # at this step's beta
+                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, student, val_batches, batch_to, ranks))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
-            if evaluator is not None and (step % cfg.eval_every == 0 or step == cfg.steps):  # rank 0 only
-                evaluate_student(step)
+            if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
+                with distributed.full_weights(student, ranks):  # FSDP: every rank gathers, rank 0 saves and evaluates
+                    if evaluator is not None:
+                        evaluate_student(step)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_rank_checkpoint(run, step, {"student": student}, opt, sched, samplers, ranks)
                 last_ckpt = step
@@ -245,8 +248,10 @@ def align(cfg: AlignConfig) -> AlignResult:
         if ranks.main:
             plot_metrics(run.read_metrics(), run.path / "plots")
     run_path = Path(cfg.run_root) / "align" / cfg.name
+    with distributed.full_weights(student, ranks):
+        if ranks.main:
+            FutureVLAPolicy(student, normalizer).save(run_path / "model")
     if ranks.main:
-        FutureVLAPolicy(student, normalizer).save(run_path / "model")
         run.close()
         print(f"align {run_path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
         if best is not None and best.best is not None:

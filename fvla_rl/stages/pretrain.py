@@ -96,7 +96,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.runs import distributed
     from fvla_rl.runs.plots import plot_metrics
     from fvla_rl.runs.train import (make_normalizer, mixture_metrics, open_run, sampler_generators, save_rank_checkpoint, setup_device,
-                                    step_metrics, train_step, validation_losses)
+                                    step_metrics, train_step, uses_bf16, validation_losses)
 
     # --- 1. data: the store(s), each one's split, the tokenizer, batches of training / held-out windows
     # (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
@@ -123,7 +123,8 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     model = presets.build_jvpm(preset, layout=layout).to(device)
     rep = graphs.make_pretrain_representation(model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = PretrainLoss(rep, model.head, cfg.recon_weight, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks)
+    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, model, uses_bf16(cfg.precision, device))
+    fsdp = distributed.sharded(model)  # then validation, the gates and saving are collective: every rank takes part
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     run, start, logger = open_run("pretrain", cfg, ranks, {"model": model}, opt, sched, samplers,
@@ -145,9 +146,10 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
                 metrics = {**distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks),
                            **mixture_metrics(streams)}
                 if model.encoder.has_gate:
-                    metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(model.encoder.gates().detach())})
-                if ranks.main and (step % cfg.val_every == 0 or step == cfg.steps):
-                    metrics.update(validation_losses(loss_fn, model, val_batches, lambda b: b.to(device)))
+                    gates = distributed.full_tensor(model.encoder.gates().detach())
+                    metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(gates)})
+                if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
+                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, model, val_batches, lambda b: b.to(device), ranks))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
@@ -161,10 +163,12 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
         if ranks.main:
             plot_metrics(run.read_metrics(), run.path / "plots")
     run_path = Path(cfg.run_root) / "pretrain" / cfg.name
+    with distributed.full_weights(model, ranks):
+        if ranks.main:
+            model.save_pretrained(run_path / "model", extra={**normalizer_extra(normalizer), "step": cfg.steps, "store": str(store.path),
+                                                             "recon_frame": cfg.recon_frame, "tokenizer_dir": tok_dir,
+                                                             **({"stores": [str(s.path) for s in mix.stores]} if mix.is_mixture else {})})
     if ranks.main:
-        model.save_pretrained(run_path / "model", extra={**normalizer_extra(normalizer), "step": cfg.steps, "store": str(store.path),
-                                                         "recon_frame": cfg.recon_frame, "tokenizer_dir": tok_dir,
-                                                         **({"stores": [str(s.path) for s in mix.stores]} if mix.is_mixture else {})})
         run.close()
         print(f"pretrain {run_path}: {cfg.steps} steps; " + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k))
     distributed.barrier(ranks)
