@@ -21,8 +21,8 @@ process, exactly as before. Under torchrun:
 1/world of every parameter, gradient and AdamW state; a block's weights are all-gathered just before its forward
 (and again for its backward) and its gradients reduce-scattered after. Batches, streams, logging and resume are
 those of DDP. Saving gathers the full weights and optimiser state to rank 0's CPU (every rank takes part), which
-writes the usual model directory and checkpoint; validation runs on every rank, each on its slice of the held-out
-batches. On CUDA with bf16 the blocks compute in bf16 and reduce gradients in fp32 (docs/distributed.md).
+writes the usual model directory and checkpoint; validation runs on every rank (its forward is collective), each
+scoring the same held-out batches. On CUDA with bf16 the blocks compute in bf16 and reduce gradients in fp32 (docs/distributed.md).
 """
 
 from __future__ import annotations
@@ -145,17 +145,20 @@ def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torc
 
 
 def shard_units(model: torch.nn.Module) -> list[torch.nn.Module]:
-    """The blocks FSDP gathers one at a time: the Transformer blocks a Hugging Face model names in
+    """The blocks FSDP gathers one at a time, innermost first: the Transformer blocks a Hugging Face model names in
     ``_no_split_modules`` (Qwen3-VL's decoder layers and vision blocks), our own Transformer layers, cross-attention
-    and DiT blocks, and the student's adapter. The rest (embeddings, output head, action head, gates) is the
-    root's. Each is entered through its ``forward`` (which is what FSDP hooks): the action heads are not (the
-    losses call ``head.loss``), so they stay with the root."""
+    and DiT blocks, the student's VLM backbone (the rest of it: embeddings, output head, action queries) and its
+    adapter. The root keeps what is left (the action head, the gates, positions).
+
+    Each unit is entered through its ``forward`` (what FSDP hooks), and the parameters a unit holds directly have
+    one dtype (FSDP's requirement): the paper preset's VLM is bf16, its adapter and action head fp32. The action
+    heads are not units: the losses call ``head.loss``, not its forward."""
     from fvla_rl.models.heads import DiTBlock
     from fvla_rl.models.layers import CrossAttention
-    from fvla_rl.models.student import Adapter
+    from fvla_rl.models.student import Adapter, VLMBackbone
 
     hf_blocks = {name for m in model.modules() for name in (getattr(m, "_no_split_modules", None) or [])}
-    ours = (torch.nn.TransformerEncoderLayer, CrossAttention, DiTBlock, Adapter)
+    ours = (torch.nn.TransformerEncoderLayer, CrossAttention, DiTBlock, Adapter, VLMBackbone)
     units = [m for m in model.modules() if (type(m).__name__ in hf_blocks or isinstance(m, ours)) and m is not model]
     return units[::-1]  # inner blocks first: a block sharded after its parent would find its parameters taken
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 
 from fvla_rl.data.mixture import StoreSpec, store_specs
-from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, mean_over_ranks, no_sync, sharded, stream_seeds
+from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, sharded, stream_seeds
 
 
 @dataclass
@@ -273,23 +273,15 @@ def step_metrics(out, total, optimizer, grad_norm, samples: int, t0: float) -> d
     return metrics
 
 
-def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda b: b, ranks: Ranks = Ranks()) -> dict:
+def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda b: b) -> dict:
     """``val/<term>`` averaged over fixed held-out ``batches`` (eval mode, no grad).
 
-    Through a sharded (FSDP) loss every rank must take part: each evaluates its 1/world slice of every batch and
-    the terms are averaged over ranks (the batch means, the slices being equal)."""
-    if sharded(loss_fn):
-        n = len(batches[0]) // ranks.world
-        if n == 0 or any(len(b) != n * ranks.world for b in batches):
-            raise ValueError(f"held-out batches of {[len(b) for b in batches]} windows do not split over {ranks.world} ranks: "
-                             "use a batch_size that is a multiple of the number of processes")
-        batches = [b[ranks.rank * n:(ranks.rank + 1) * n] for b in batches]
+    Through a sharded (FSDP) loss every rank must call this (each layer's forward gathers its weights from all
+    ranks); every rank scores the same whole batches, so the numbers are those DDP's rank 0 and one process get."""
     module.eval()
     with torch.no_grad():
         outs = [loss_fn(prepare(b)) for b in batches]
     module.train()
-    val = {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
-    if not sharded(loss_fn):
-        return val
-    loss_fn.reshard()  # FSDP's root keeps its weights gathered after a forward that has no backward to free them
-    return mean_over_ranks(val, ranks)
+    if sharded(loss_fn):
+        loss_fn.reshard()  # FSDP's root keeps its weights gathered after a forward that has no backward to free them
+    return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}

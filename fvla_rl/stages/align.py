@@ -228,7 +228,7 @@ def align(cfg: AlignConfig) -> AlignResult:
                 metrics = {**distributed.mean_over_ranks(step_metrics(out, total, opt, grad_norm, seen, t0), ranks), "train/beta": beta,
                            **mixture_metrics(streams)}
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):  # at this step's beta
-                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, student, val_batches, batch_to, ranks))
+                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, student, val_batches, batch_to))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")

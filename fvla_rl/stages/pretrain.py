@@ -149,7 +149,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
                     gates = distributed.full_tensor(model.encoder.gates().detach())
                     metrics.update({f"train/gate_{i}": float(g) for i, g in enumerate(gates)})
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
-                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, model, val_batches, lambda b: b.to(device), ranks))
+                    metrics.update(validation_losses(train_loss if fsdp else loss_fn, model, val_batches, lambda b: b.to(device)))
                 logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
