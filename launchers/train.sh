@@ -3,6 +3,7 @@
 #
 #   launchers/train.sh 2 pretrain store=data/store batch_size=32     # 2 processes here (gloo), 16 windows each
 #   launchers/train.sh 8 align store=... teacher=... model=paper     # the 8 GPUs of this node (NCCL)
+#   launchers/train.sh 8 align ... model=paper parallel=fsdp          # FSDP2: weights / AdamW state sharded over the ranks
 #
 # batch_size is the global batch (split over the ranks and grad_accum micro-batches). Only rank 0 writes the run
 # directory, logs and checkpoints; rerunning the same command with the same NPROC resumes.

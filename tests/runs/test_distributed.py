@@ -139,7 +139,7 @@ def assert_same_training(ddp_dir, fsdp_dir):
 def assert_same_weights(a: dict, b: dict):
     assert a.keys() == b.keys()
     worst = max(float((a[k] - b[k]).abs().max()) for k in a)
-    assert worst < 1e-4, worst  # measured 8e-6 (pretrain) and 2e-6 (align) after a few AdamW steps
+    assert worst < 1e-4, worst  # measured 8e-6 after 8 pretrain steps, 2e-6 after 4 align steps
 
 
 @pytest.mark.slow  # four torchrun jobs of 2 processes and a SIGKILL (~90 s)
@@ -215,3 +215,11 @@ def test_fsdp_trains_the_student_in_bf16_on_two_gpus_and_saves_fp32_weights(stor
     assert [r["step"] for r in rows] == [2, 4] and all(0 < r["train/loss"] < 1e3 for r in rows)
     weights = FutureVLAPolicy.from_pretrained(tmp_path / "align" / "default" / "model").model.state_dict()
     assert {w.dtype for w in weights.values() if w.is_floating_point()} == {torch.float32}  # the tiny student's own dtype
+
+
+def test_an_unknown_parallel_choice_is_refused_with_the_choices():
+    from fvla_rl.runs.train import TrainLoopConfig
+
+    assert TrainLoopConfig(parallel="fsdp").parallel == "fsdp"
+    with pytest.raises(ValueError, match="ddp, fsdp"):
+        TrainLoopConfig(parallel="zero3")
