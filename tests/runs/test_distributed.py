@@ -142,23 +142,25 @@ def assert_same_weights(a: dict, b: dict):
     assert worst < 1e-4, worst  # measured 8e-6 after 8 pretrain steps, 2e-6 after 4 align steps
 
 
-@pytest.mark.slow  # four torchrun jobs of 2 processes and a SIGKILL (~90 s)
+@pytest.mark.slow  # four torchrun jobs of 2 processes and a SIGKILL (~3 min)
 def test_fsdp_pretrains_with_ddps_losses_saves_the_same_model_and_resumes_exactly(store, tmp_path):
     from fvla_rl.models.jvpm import JVPModel
 
+    # 2 micro-batches per rank: FSDP skips the reduce-scatter on the first (set_requires_gradient_sync), as DDP's no_sync
+    args = ("steps=12", "head=oft", "batch_size=8", "grad_accum=2")
     for name, extra in (("ddp", []), ("fsdp", ["parallel=fsdp"])):
-        proc = launch(2, store, tmp_path / name, "steps=12", "head=oft", *extra)
+        proc = launch(2, store, tmp_path / name, *args, *extra)
         assert proc.wait(timeout=600) == 0, proc.stderr.read()[-3000:]
     ddp, fsdp = (tmp_path / n / "pretrain" / "default" for n in ("ddp", "fsdp"))
     assert_same_training(ddp, fsdp)
     # rank 0 wrote the model from the gathered shards: the usual directory, the pretrain loader reads it
     assert_same_weights(JVPModel.from_pretrained(ddp / "model").state_dict(), JVPModel.from_pretrained(fsdp / "model").state_dict())
     # the checkpoint's gathered optimiser state puts every rank back on its shards: the losses repeat exactly
-    assert kill_after_a_checkpoint_and_rerun(store, tmp_path / "again", "steps=12", "head=oft", "parallel=fsdp") == losses(fsdp)
+    assert kill_after_a_checkpoint_and_rerun(store, tmp_path / "again", *args, "parallel=fsdp") == losses(fsdp)
 
 
-@pytest.mark.slow  # three torchrun jobs of 2 processes with the tiny Qwen3-VL student (~90 s)
-def test_fsdp_aligns_the_student_with_ddps_losses_and_evaluate_loads_its_model(store, teacher, tmp_path):  # noqa: F811
+@pytest.mark.slow  # three torchrun jobs of 2 processes with the tiny Qwen3-VL student (~2.5 min)
+def test_fsdp_aligns_the_student_with_ddps_losses_and_saves_the_policy_ddp_saves(store, teacher, tmp_path):  # noqa: F811
     from fvla_rl.models.policy import FutureVLAPolicy
 
     runs = {"ddp": [f"teacher={teacher}"], "fsdp": [f"teacher={teacher}", "parallel=fsdp"], "base": ["align_weight=0", "parallel=fsdp"]}
