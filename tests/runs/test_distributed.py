@@ -126,7 +126,7 @@ def metric_rows(run_dir):
 
 
 def assert_same_training(ddp_dir, fsdp_dir):
-    """Training and validation terms to 1e-5 (the gradient sums' order differs; measured <= 1e-7 on the training
+    """Training and validation terms to 1e-5 (the gradient sums' order differs; measured ~1e-7 on the training
     terms). Validation scores the same whole held-out batches on every rank, so it is DDP's rank 0's."""
     a, b = metric_rows(ddp_dir), metric_rows(fsdp_dir)
     assert [r["step"] for r in a] == [r["step"] for r in b] and len(a) >= 2 and any("val/loss_action" in r for r in a)
