@@ -186,9 +186,11 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     """SIGKILL a Ray worker mid-run (it is replaced, its episode redone), then Ctrl-C the driver;
     the store holds whole episodes only, and rerunning continues to the requested count."""
     store_path = tmp_path / "store"
-    # 24 episodes: enough left to interrupt. Episodes are committed in seed order, so the killed worker's episode
-    # holds back every later one until it is redone; with 4 or 8, CI saw the surviving worker finish all the rest
-    # while the replacement started (~25 s), and the count jumped to the total before the Ctrl-C.
+    # Episodes are committed in seed order, so the killed worker's episode holds back every later one until its
+    # replacement (~25 s to start) has redone it. Waiting for a commit after the kill raced: on a quiet machine the
+    # surviving worker finished all the rest first and the count jumped to the total before the Ctrl-C (seen with
+    # 4, 8 and 24 episodes). So the Ctrl-C comes as soon as the driver has logged the replacement: nothing can be
+    # committed until the replacement redoes the held-back episode, so the run cannot have finished.
     args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=24",
             "workers=2", "resolution=32", f"store={store_path}", "progress=false",
             f"hydra.run.dir={tmp_path / 'hydra'}"]
@@ -201,7 +203,6 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
             assert pids, "no Ray worker process of this driver found"
             os.kill(pids[0], signal.SIGKILL)
             _wait_for(lambda: "replacing" in log_file.read_text(), 120, "the driver to replace the dead worker")
-            _wait_for(lambda: _episodes(store_path) >= 2, 300, "an episode after the kill")
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=120)
         finally:
@@ -214,7 +215,7 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     _assert_consistent(store)
     n_before = len(store)
     seeds_before = [e.seed for e in store.meta.episodes]
-    assert 2 <= n_before < 24
+    assert 1 <= n_before < 24
     # resume: the same request, continued (in-process worker this time), no duplicates
     collect(CollectConfig(tasks=["PickCube"], episodes_per_task=24, workers=0, resolution=32,
                           store=str(store_path), progress=False))
