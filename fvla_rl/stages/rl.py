@@ -215,7 +215,7 @@ def rl(cfg: RLConfig) -> RLResult:
     if before is not None and not start:
         logger.log(eval_metrics(before), 0)
 
-    # --- 2. the workers: a chunk env each, a copy of the actor, weights pushed after every update
+    # --- 2. the workers: a chunk env and an actor (built from the policy directory) each, weights pushed after every update
     k = cfg.execute_steps
     env_kwargs = dict(execute_steps=k, gamma=cfg.gamma, reward_mode=cfg.reward, resolution=resolution, max_episode_steps=cfg.max_steps)
     scene_seed = RL_SEED + 10_000 * cfg.seed + start * max(cfg.workers, cfg.num_envs)
