@@ -196,7 +196,10 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
             f"hydra.run.dir={tmp_path / 'hydra'}"]
     log_file = tmp_path / "driver.log"
     with open(log_file, "w") as log:
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True)
+        # unbuffered: Hydra logs to stdout, which a file makes block-buffered; the "replacing" line must reach the
+        # file when it is logged, not when the run ends (seen in CI: the wait returned after all 24 episodes)
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
         try:
             _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
             pids = _ray_worker_pids(proc.pid)
