@@ -181,48 +181,60 @@ def _ray_worker_pids(driver_pid):
     return [int(r[0]) for r in rows if len(r) == 3 and "ray::EpisodeWorker" in r[2] and descends(int(r[0]))]
 
 
-@pytest.mark.slow
-def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
-    """SIGKILL a Ray worker mid-run (it is replaced, its episode redone), then Ctrl-C the driver;
-    the store holds whole episodes only, and rerunning continues to the requested count."""
-    store_path = tmp_path / "store"
-    # Episodes are committed in seed order, so the killed worker's episode holds back every later one until its
-    # replacement (~25 s to start) has redone it. Waiting for a commit after the kill raced: on a quiet machine the
-    # surviving worker finished all the rest first and the count jumped to the total before the Ctrl-C (seen with
-    # 4, 8 and 24 episodes). So the Ctrl-C comes as soon as the driver has logged the replacement: nothing can be
-    # committed until the replacement redoes the held-back episode, so the run cannot have finished.
-    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", "episodes_per_task=24",
-            "workers=2", "resolution=32", f"store={store_path}", "progress=false",
-            f"hydra.run.dir={tmp_path / 'hydra'}"]
-    log_file = tmp_path / "driver.log"
+def _run_collect(store_path, episodes, log_file, tmp_path, during):
+    """``fvla collect`` of PickCube in a subprocess with 2 Ray workers; ``during(proc)`` acts on it while it runs."""
+    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", f"episodes_per_task={episodes}",
+            "workers=2", "resolution=32", f"store={store_path}", "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
     with open(log_file, "w") as log:
-        # unbuffered: Hydra logs to stdout, which a file makes block-buffered; the "replacing" line must reach the
-        # file when it is logged, not when the run ends (seen in CI: the wait returned after all 24 episodes)
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        # unbuffered: Hydra logs to stdout, which a file makes block-buffered; a log line must reach the file when
+        # it is logged, not when the run ends
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         try:
-            _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
-            pids = _ray_worker_pids(proc.pid)
-            assert pids, "no Ray worker process of this driver found"
-            os.kill(pids[0], signal.SIGKILL)
-            _wait_for(lambda: "replacing" in log_file.read_text(), 120, "the driver to replace the dead worker")
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=120)
+            during(proc)
+            proc.wait(timeout=600)
         finally:
             if proc.poll() is None:
                 proc.kill()
-    out = log_file.read_text()
-    assert "died" in out and "interrupted" in out, out[-2000:]
-    assert proc.returncode == 130
+    return proc.returncode, log_file.read_text()
+
+
+@pytest.mark.slow
+def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
+    """SIGKILL a Ray worker mid-run: it is replaced, its episode redone, the run completes. Then Ctrl-C a run that
+    continues the store: it holds whole episodes only, and rerunning continues to the requested count.
+
+    Two runs, because one raced: episodes are committed in seed order, so the killed worker's episode holds back
+    every later one until it is redone, and the surviving worker could finish all the rest meanwhile; a Ctrl-C
+    after the kill then came after the last commit (seen in CI at 4, 8 and 24 episodes)."""
+    store_path = tmp_path / "store"
+
+    def kill_a_worker(proc):
+        _wait_for(lambda: _episodes(store_path) >= 1, 300, "the first episode")
+        pids = _ray_worker_pids(proc.pid)
+        assert pids, "no Ray worker process of this driver found"
+        os.kill(pids[0], signal.SIGKILL)
+
+    code, out = _run_collect(store_path, 12, tmp_path / "kill.log", tmp_path, kill_a_worker)
+    assert code == 0 and "died" in out and "replacing" in out, out[-2000:]
+    store = EpisodeStore.open(store_path)
+    _assert_consistent(store)
+    assert len(store) == 12 and [e.seed for e in store.meta.episodes] == sorted(e.seed for e in store.meta.episodes)
+
+    def interrupt(proc):  # two commits into 24 more episodes: ~10 s of work left on 2 workers
+        _wait_for(lambda: _episodes(store_path) >= 14, 300, "two episodes of the continued run")
+        proc.send_signal(signal.SIGINT)
+
+    code, out = _run_collect(store_path, 36, tmp_path / "ctrl_c.log", tmp_path, interrupt)
+    assert code == 130 and "interrupted" in out, out[-2000:]
     store = EpisodeStore.open(store_path)
     _assert_consistent(store)
     n_before = len(store)
     seeds_before = [e.seed for e in store.meta.episodes]
-    assert 1 <= n_before < 24
+    assert 14 <= n_before < 36
     # resume: the same request, continued (in-process worker this time), no duplicates
-    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=24, workers=0, resolution=32,
+    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=36, workers=0, resolution=32,
                           store=str(store_path), progress=False))
     store = EpisodeStore.open(store_path)
-    assert len(store) == 24
+    assert len(store) == 36
     _assert_consistent(store)
     assert [e.seed for e in store.meta.episodes[:n_before]] == seeds_before  # kept, and continued after
