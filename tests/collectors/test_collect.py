@@ -220,21 +220,21 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     _assert_consistent(store)
     assert len(store) == 12 and [e.seed for e in store.meta.episodes] == sorted(e.seed for e in store.meta.episodes)
 
-    def interrupt(proc):  # two commits into 24 more episodes: ~10 s of work left on 2 workers
+    def interrupt(proc):  # two commits into 88 more episodes: far more work left than a Ctrl-C takes to land
         _wait_for(lambda: _episodes(store_path) >= 14, 300, "two episodes of the continued run")
         proc.send_signal(signal.SIGINT)
 
-    code, out = _run_collect(store_path, 36, tmp_path / "ctrl_c.log", tmp_path, interrupt)
+    code, out = _run_collect(store_path, 100, tmp_path / "ctrl_c.log", tmp_path, interrupt)
     assert code == 130 and "interrupted" in out, out[-2000:]
     store = EpisodeStore.open(store_path)
     _assert_consistent(store)
     n_before = len(store)
     seeds_before = [e.seed for e in store.meta.episodes]
-    assert 14 <= n_before < 36
-    # resume: the same request, continued (in-process worker this time), no duplicates
-    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=36, workers=0, resolution=32,
+    assert 14 <= n_before < 100
+    # resume: continued (in-process worker this time; two more episodes), no duplicates
+    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=n_before + 2, workers=0, resolution=32,
                           store=str(store_path), progress=False))
     store = EpisodeStore.open(store_path)
-    assert len(store) == 36
+    assert len(store) == n_before + 2
     _assert_consistent(store)
     assert [e.seed for e in store.meta.episodes[:n_before]] == seeds_before  # kept, and continued after
