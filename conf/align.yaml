@@ -26,6 +26,7 @@ frames: null
 window_stride: 4          # windows every 4 frames of each episode: the latent cache's grid (tokenizer cache_stride), which must hold it
 shift: 4                  # random-shift augmentation of the current views, +-4 px (training batches only); 0: off
 proprio: true             # the action head reads the proprioception
+proprio_dropout: 0.0      # fraction of training samples whose proprio is set to its mean (the views must carry the rest)
 steps: 300
 batch_size: 16
 lr: 1e-3

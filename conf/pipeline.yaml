@@ -14,6 +14,7 @@ episodes_per_task: 25
 workers: 2
 resolution: 64
 tokenizer_steps: 150      # the compact VAE's fit (null: conf/tokenizer.yaml's 300): minutes go to demos and training
+tokenizer_probe: false    # the tokenizer's linear probe (tokens -> object positions): a diagnostic, about a minute here
 pretrain_steps: 300
 align_steps: 1000
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0

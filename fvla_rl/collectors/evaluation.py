@@ -197,7 +197,7 @@ class PolicyEvaluator:
         n = max(len(s) for s in self.seeds.values())
         order = [(t, s[k], k) for k in range(n) for t, s in self.seeds.items() if k < len(s)]
         if demonstrator:
-            jobs, method = [(t, seed) for t, seed, _ in order], "demo"
+            jobs, method = [(t, seed, False) for t, seed, _ in order], "demo"  # no frames: rendering changes no physics
         else:
             jobs, method = [(t, seed, policy, self.execute_steps, self.limits[t], k < videos_per_task, self.normalizer_store)
                             for t, seed, k in order], "evaluate"

@@ -53,19 +53,20 @@ class EpisodeWorker:
     def pid(self) -> int:
         return os.getpid()
 
-    def demo(self, task: str, seed: int) -> EpisodeResult:
-        """A motion-planning demonstration converted to the policy control mode."""
+    def demo(self, task: str, seed: int, frames: bool = True) -> EpisodeResult:
+        """A motion-planning demonstration converted to the policy control mode; ``frames=False``: re-executed without
+        rendering and without the episode (the demonstrator row of an evaluation needs only success and length)."""
         from fvla_rl.data.demos import DemoRecorder
 
         t0 = time.perf_counter()
-        rec = self._recorders.get(task)
+        rec = self._recorders.get((task, frames))
         if rec is None:
-            rec = self._recorders[task] = DemoRecorder(task, **self.env_kwargs)
+            rec = self._recorders[task, frames] = DemoRecorder(task, **self.env_kwargs, frames=frames)
         res = rec.record(seed)
         info = dict(planner_success=res.planner_success, converted_success=res.converted_success,
                     length=res.length, plan_seconds=res.plan_seconds, total_seconds=res.total_seconds,
                     control_freq=rec.control_freq, privileged_layout=state_layout(rec.task))
-        ok = res.episode is not None
+        ok = res.episode is not None if frames else res.converted_success
         return EpisodeResult(task, seed, self.worker_id, res.episode, ok, info, time.perf_counter() - t0)
 
     def rollout(self, task: str, seed: int, policy_factory: Callable, policy_state: dict | None = None,

@@ -146,7 +146,7 @@ class DemoResult:
     episode: Any  # TensorDict [L] in the per-step layout of fvla_rl.keys, or None
     planner_success: bool
     converted_success: bool
-    length: int  # frames in ``episode`` (0 when None)
+    length: int  # frames in ``episode`` (0 when None; the executed steps of a successful re-execution without frames)
     plan_seconds: float
     total_seconds: float
     seed: int
@@ -229,6 +229,7 @@ def _frame_recorder_cls():
         """
 
         task: str = ""  # canonical id: picks the fields of the privileged state
+        frames: bool = True  # False: a state-only env, only actions / rewards / successes are recorded
 
         def start(self, obs):
             self.pixels, self.proprio, self.states = [], [], []
@@ -238,6 +239,8 @@ def _frame_recorder_cls():
         def _add_obs(self, obs):
             import torch
 
+            if not self.frames:
+                return
             pixels, proprio = two_views(obs, torch)
             self.pixels.append(pixels.reshape(pixels.shape[-4:]).cpu().numpy())
             self.proprio.append(proprio.reshape(-1).cpu().numpy())
@@ -266,6 +269,9 @@ class DemoRecorder:
     ``reconfigure=True`` rebuilds both scenes at every reset so that a seed's demo does not depend on
     the episodes recorded before it (see the module docstring). ``record(seed)`` never raises for a
     failed plan or conversion: the returned :class:`DemoResult` says which step failed.
+
+    ``frames=False`` re-executes in a state-only env (nothing rendered, no episode returned): what the demonstrator
+    row of an evaluation needs, since rendering does not change the physics; ``length`` is then the executed steps.
     """
 
     def __init__(
@@ -276,8 +282,10 @@ class DemoRecorder:
         lite_wrist_camera: bool | None = None,
         reconfigure: bool = True,
         render_backend: str | None = None,
+        frames: bool = True,
     ):
         self.task = supported_task(task)
+        self.frames = frames
         self.reconfigure = reconfigure
         if lite_wrist_camera is None:
             lite_wrist_camera = software_rendering()
@@ -306,12 +314,12 @@ class DemoRecorder:
                 resolution=resolution,
                 control_mode=control_mode,
                 lite_wrist_camera=lite_wrist_camera,
-                obs_mode="rgb",
+                obs_mode="rgb" if frames else "state",
                 max_episode_steps=_NO_LIMIT,
                 render_backend=render_backend,
             )
         )
-        self._target.task = self.task
+        self._target.task, self._target.frames = self.task, frames
         self.make_seconds = time.perf_counter() - t0
 
     @property
@@ -337,11 +345,11 @@ class DemoRecorder:
         t0 = time.perf_counter()
         result = dict(seed=int(seed), task=self.task, planner_success=False, converted_success=False)
 
-        def done(episode=None, **kw):
+        def done(episode=None, length=0, **kw):
             kw = {**result, **kw}
             return DemoResult(
                 episode=episode,
-                length=0 if episode is None else int(episode.batch_size[0]),
+                length=length if episode is None else int(episode.batch_size[0]),
                 total_seconds=time.perf_counter() - t0,
                 **kw,
             )
@@ -382,6 +390,8 @@ class DemoRecorder:
             result["converted_success"] = True
         if not result["converted_success"]:
             return done()
+        if not self.frames:
+            return done(length=len(target.actions))
         return done(episode=self._episode(target))
 
     def _episode(self, rec):

@@ -85,6 +85,11 @@ class Normalizer(nn.Module):
     def normalize_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
         return proprio if self.proprio is None else self.proprio.normalize(proprio)
 
+    def proprio_mean(self, td: TensorDictBase) -> torch.Tensor:
+        """``[B, P]``: the proprio that normalises to 0 for each sample of ``td`` (what a dropped proprio becomes)."""
+        proprio = td.get(keys.PROPRIO)
+        return proprio if self.proprio is None else self.proprio.loc.to(proprio).expand_as(proprio)
+
     def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
         """A clip batch for the losses: its action chunk (and proprio, if present) normalised, in place."""
         td.set(keys.ACTION_CHUNK, self.normalize_actions(td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK, None)))
@@ -149,6 +154,15 @@ class StoreNormalizers(nn.Module):
         if has_proprio:
             td.set(keys.PROPRIO, new_proprio)
         return td
+
+    def proprio_mean(self, td: TensorDictBase) -> torch.Tensor:
+        """``[B, P]``: each sample's store's proprio mean (normalises to 0)."""
+        which, out = td.get(keys.STORE_INDEX), td.get(keys.PROPRIO).clone()
+        for i, norm in enumerate(self.normalizers):
+            sel = which == i
+            if bool(sel.any()):
+                out[sel] = norm.proprio_mean(td[sel])
+        return out
 
     def for_task(self, task: str | None, store: str | None = None) -> Normalizer:
         """The normaliser to act on ``task`` with (rule in the class docstring); ``store``: a store name, forced."""

@@ -172,6 +172,9 @@ class BackboneConfig:
     tiny_patch_size: int = 16
     tiny_vision_hidden: int = 32
     tiny_vision_depth: int = 2
+    # how the tiny vision tower embeds pixels: "patch" (Qwen's linear patch embedding: each patch token sees only its
+    # own p x p pixels) or "conv" (a convolutional stem over the whole view, ViT-hybrid style, see ConvPatchStem)
+    tiny_vision_stem: str = "patch"
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -183,6 +186,47 @@ class BackboneConfig:
             raise ValueError(f"num_layers must be >= 1 or null, got {self.num_layers}")
         if self.image_size <= 0:
             raise ValueError(f"image_size must be positive, got {self.image_size}")
+        if self.tiny_vision_stem not in ("patch", "conv"):
+            raise ValueError(f"tiny_vision_stem must be 'patch' or 'conv', got {self.tiny_vision_stem!r}")
+        if self.tiny_vision_stem == "conv" and self.preset != "tiny":
+            raise ValueError("tiny_vision_stem='conv' replaces the tiny tower's patch embedding; a pretrained backbone keeps its own")
+
+
+class ConvPatchStem(nn.Module):
+    """A convolutional stem in place of Qwen3-VL's linear patch embedding (ViT-hybrid, Dosovitskiy et al. 2021; early
+    convolutions, Xiao et al. 2021): the tiny tower trains from scratch on a few dozen demos, where a patch token that
+    sees only its own p x p pixels localises a 4-pixel cube poorly and a conv stem gives the locality a CNN has.
+
+    Same interface as ``Qwen3VLVisionPatchEmbed``: ``[N, 3*tp*p*p]`` patch rows in Qwen's (image, block_h, block_w,
+    merge_h, merge_w) order -> ``[N, hidden]`` in the same order. The rows are put back into ``[M, 3, S, S]`` images
+    (the first temporal slice: a still image fills the temporal patch), run through log2(p) stride-2 3x3 convs
+    (widths doubling up to ``hidden``) and flattened back into the patch order, so the rest of the tower (position
+    embeddings, 2x2 merge, DeepStack) is unchanged.
+    """
+
+    def __init__(self, hidden: int, patch_size: int, merge_size: int, temporal_patch_size: int, grid: int, in_channels: int = 3):
+        super().__init__()
+        if patch_size < 2 or patch_size & (patch_size - 1):
+            raise ValueError(f"the conv stem downsamples by stride-2 convs: patch size must be a power of 2 >= 2, got {patch_size}")
+        if grid % merge_size:
+            raise ValueError(f"the patch grid {grid} must be a multiple of the merge size {merge_size}")
+        self.p, self.merge, self.tp, self.c, self.grid, self.embed_dim = patch_size, merge_size, temporal_patch_size, in_channels, grid, hidden
+        n = patch_size.bit_length() - 1
+        layers, c_in = [], in_channels
+        for i in range(n):
+            w = max(hidden // 2 ** (n - 1 - i), 16)
+            layers += [nn.Conv2d(c_in, w, 3, stride=2, padding=1), nn.GELU()]
+            c_in = w
+        self.conv = nn.Sequential(*layers, nn.Conv2d(c_in, hidden, 1))
+
+    def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
+        p, m, c, g, b = self.p, self.merge, self.c, self.grid, self.grid // self.merge
+        rows = hidden_states.view(-1, c, self.tp, p, p)[:, :, 0].to(self.conv[0].weight.dtype)  # [N, C, p, p]
+        # rows of one image: (block_h, block_w, merge_h, merge_w) -> [M, C, g*p, g*p]
+        imgs = rows.view(-1, b, b, m, m, c, p, p).permute(0, 5, 1, 3, 6, 2, 4, 7).reshape(-1, c, g * p, g * p)
+        out = self.conv(imgs)  # [M, D, g, g]
+        out = out.view(out.shape[0], self.embed_dim, b, m, b, m).permute(0, 2, 4, 3, 5, 1)  # M, bh, bw, mh, mw, D
+        return out.reshape(-1, self.embed_dim)
 
 
 def _load_text_tokenizer(directory: str | Path | None, preset: str):
@@ -243,6 +287,11 @@ class VLMBackbone(nn.Module):
                 )
             with torch.device("meta"):
                 self.vlm = Qwen3VLForConditionalGeneration(qwen3_vl_4b_config()).to(torch_dtype)
+        if c.tiny_vision_stem == "conv":
+            vc = self.vlm.config.vision_config
+            with torch.device(device or "cpu"):
+                self.vlm.model.visual.patch_embed = ConvPatchStem(vc.hidden_size, vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size,
+                                                                  c.image_size // vc.patch_size).to(torch_dtype)
         self.text_tokenizer = None if str(device) == "meta" and source is None and c.preset != "tiny" else _load_text_tokenizer(source, c.preset)
         text_cfg = self.vlm.config.text_config
         if c.num_layers is not None:

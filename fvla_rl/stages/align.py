@@ -183,7 +183,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     # --- 3. the loop (fvla_rl.runs.train.fit: the one training loop of every stage)
     # the student's views are shifted in training batches; clip_pixels are gathered only for a teacher reading pixels
     # (make_clip_source), so there is nothing to drop
-    prepare = make_prepare(cfg, device, generators["augment"])
+    prepare = make_prepare(cfg, device, generators["augment"], normalizer)
 
     def set_beta(step):
         # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and

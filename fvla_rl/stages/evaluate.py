@@ -66,7 +66,10 @@ class EvaluateConfig:
             raise ValueError("episodes_per_task and execute_steps must be >= 1 and workers >= 0")
 
 
-def evaluate(cfg: EvaluateConfig) -> dict:
+def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
+    """Evaluate ``cfg.policy`` on its seeds (module docstring). ``evaluators``: a dict that keeps the
+    :class:`~fvla_rl.collectors.evaluation.PolicyEvaluator` (its Ray workers and their envs) of each setting for the
+    next call, as the pipeline does for its rows; the caller closes them. None: one pool, closed on return."""
     from fvla_rl.atomic import atomic_write_json
     from fvla_rl.collectors.evaluation import PolicyEvaluator, check_seeds_unused, seed_range, store_render
     from fvla_rl.data.export import write_mp4
@@ -105,9 +108,18 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     def video(task, seed, frames):
         write_mp4(as_numpy_video(frames), out / "videos" / f"{task}_seed{seed}.mp4", fps=4, scale=2)
 
-    with PolicyEvaluator(seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address, cfg.normalizer_store,
-                         **render) as evaluator:
+    args = (seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address, cfg.normalizer_store)
+    key = repr((args, sorted(render.items())))
+    evaluator = evaluators.get(key) if evaluators is not None else None
+    if evaluator is None:
+        evaluator = PolicyEvaluator(*args, **render)
+        if evaluators is not None:
+            evaluators[key] = evaluator
+    try:
         results = evaluator(cfg.policy, cfg.videos_per_task, video, cfg.progress)
+    finally:
+        if evaluators is None:
+            evaluator.close()
     results = {"policy": str(cfg.policy), "config": asdict(cfg), **results}
     atomic_write_json(out / "results.json", results)
     print(format_results(results))

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 
@@ -48,6 +49,7 @@ class PipelineConfig:
     workers: int = 2
     resolution: int = 64
     tokenizer_steps: int | None = 150  # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
+    tokenizer_probe: bool = False  # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
     pretrain_steps: int = 300
     align_steps: int = 1000
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
@@ -135,6 +137,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
                     f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"] + model,
         "tokenizer": [f"store={store}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}", f"cache_stride={cfg.window_stride}"]
                      + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else [])
+                     + ([] if cfg.tokenizer_probe else ["probe=false"])
                      + (model + [f"pretrained_path={cfg.vae_path}"] if paper else []) + clip + target,
         "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}", f"recon_weight={cfg.recon_weight}"] + common
                     + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []) + variant + target + clip,
@@ -154,7 +157,6 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
 
 def pipeline(cfg: PipelineConfig) -> dict:
     from fvla_rl.atomic import atomic_write_json
-    from fvla_rl.config import compose_stage
     from fvla_rl.stages.align import align
     from fvla_rl.stages.collect import collect
     from fvla_rl.stages.evaluate import evaluate
@@ -169,8 +171,30 @@ def pipeline(cfg: PipelineConfig) -> dict:
     done = json.loads(marker.read_text()) if marker.exists() else {}
     run_fn = {"collect": collect, "tokenizer": tokenizer_stage, "pretrain": pretrain, "align": align, "reference": reference,
               "evaluate": evaluate}
-    results, timings = {}, {}
-    steps, ran = stage_overrides(cfg), set()
+    evaluators: dict = {}  # every row is evaluated by one pool of workers (same seeds, limit and rendering)
+    run_fn["evaluate"] = partial(evaluate, evaluators=evaluators)
+    try:
+        results = run_steps(cfg, stage_overrides(cfg), run_fn, done, marker)
+    finally:
+        for evaluator in evaluators.values():
+            evaluator.close()
+    summary = make_summary(cfg, done, results)
+    atomic_write_json(root / "summary.json", summary)
+    print("\n[pipeline] closed-loop success on the same held-out seeds, episode limit and execute_steps")
+    print(format_table({ROW_NAMES.get(name, name): r for name, r in results.items()}))
+    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
+          f"reference/cnn, evaluate/{{demonstrator,reference,jvpm,wo_jvpm}} (results.json, videos/), summary.json")
+    return summary
+
+
+def run_steps(cfg: PipelineConfig, steps: dict[str, list[str]], run_fn: dict, done: dict, marker: Path) -> dict[str, dict]:
+    """Run the ``steps`` not ``done`` with the same settings, each recorded in ``done`` and ``marker`` as it finishes;
+    returns the evaluations' results by row (those done earlier read back from their results.json)."""
+    from fvla_rl.atomic import atomic_write_json
+    from fvla_rl.config import compose_stage
+
+    root = Path(cfg.root)
+    results, timings, ran = {}, {}, set()
     for step, overrides in steps.items():
         stage = step.split("_")[0]
         if step in ran:
@@ -200,13 +224,7 @@ def pipeline(cfg: PipelineConfig) -> dict:
             results[step.removeprefix("evaluate_")] = out
         done[step] = {"overrides": overrides, "seconds": timings[step]}
         atomic_write_json(marker, done)
-    summary = make_summary(cfg, done, results)
-    atomic_write_json(root / "summary.json", summary)
-    print("\n[pipeline] closed-loop success on the same held-out seeds, episode limit and execute_steps")
-    print(format_table({ROW_NAMES.get(name, name): r for name, r in results.items()}))
-    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
-          f"reference/cnn, evaluate/{{demonstrator,reference,jvpm,wo_jvpm}} (results.json, videos/), summary.json")
-    return summary
+    return results
 
 
 def make_summary(cfg: PipelineConfig, done: dict, results: dict[str, dict]) -> dict:

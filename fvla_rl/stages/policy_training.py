@@ -7,7 +7,9 @@ student, the wo/ JVPM student and the reference see the same windows, pixels and
   ``cache_stride`` holds); the same stride and seed draw the same windows in every stage.
 - Augmentation: a random shift of the current views by up to ``shift`` pixels (:mod:`fvla_rl.models.augment`), on
   training batches only, from its own generator (saved in checkpoints: a resumed run shifts as the uninterrupted one).
-- Proprioception: the policy's head reads the normalised proprio of the window's first frame when ``proprio``.
+- Proprioception: the policy's head reads the normalised proprio of the window's first frame when ``proprio``;
+  ``proprio_dropout`` replaces it by its mean on that fraction of the training samples, so the views must carry
+  what proprio alone cannot (a student fed proprio on every sample learned to ignore its views).
 - ``eval_every``: closed-loop episodes on the validation seeds (200000..) every N steps and at the last, logged as
   ``eval/*``, the best policy by success kept in ``model_best/`` (:mod:`fvla_rl.runs.best`).
 """
@@ -31,6 +33,9 @@ class PolicyTrainConfig(TrainLoopConfig):
     window_stride: int = 4
     shift: int = 4  # random-shift augmentation of the current views, +-shift pixels (training batches only); 0: off
     proprio: bool = True  # the action head reads the proprioception (OpenVLA-OFT and pi0 feed it)
+    # the fraction of training samples whose proprio is replaced by its mean (normalised 0): without it a student
+    # can fit the demos from proprio alone and ignore its views (docs/results.md "Levers"); 0: off
+    proprio_dropout: float = 0.0
     eval_every: int | None = None  # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
     eval_episodes: int = 5  # per task of the store
     eval_seed: int = VALIDATION_SEED  # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
@@ -45,6 +50,8 @@ class PolicyTrainConfig(TrainLoopConfig):
         super().__post_init__()
         if self.window_stride < 1 or self.shift < 0:
             raise ValueError(f"window_stride must be >= 1 and shift >= 0, got {self.window_stride} and {self.shift}")
+        if not 0.0 <= self.proprio_dropout < 1.0:
+            raise ValueError(f"proprio_dropout is a fraction of the training samples in [0, 1), got {self.proprio_dropout}")
         if self.eval_every is not None:
             if self.eval_every < 1 or self.eval_episodes < 1 or self.eval_execute_steps < 1 or self.eval_workers < 0:
                 raise ValueError("eval_every, eval_episodes and eval_execute_steps must be >= 1 and eval_workers >= 0 "
@@ -76,14 +83,21 @@ def augment_generator(cfg: PolicyTrainConfig, ranks) -> dict[str, torch.Generato
     return {"augment": torch.Generator().manual_seed(cfg.seed * 1009 + 17 + ranks.rank)}
 
 
-def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator):
-    """The loop's ``prepare`` hook: a batch on ``device``, its current views shifted when it is a training batch."""
+def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator, normalizer=None):
+    """The loop's ``prepare`` hook: a batch on ``device``; a training batch gets its current views shifted and, with
+    ``proprio_dropout``, that fraction of its samples' proprio set to the ``normalizer``'s mean (normalised 0)."""
     from fvla_rl import keys
     from fvla_rl.models.augment import random_shift
+
+    if cfg.proprio_dropout and normalizer is None:
+        raise ValueError("proprio_dropout needs the normaliser (its proprio mean stands for a dropped proprio)")
 
     def prepare(td, train=True):
         if train and cfg.shift:
             td.set(keys.PIXELS, random_shift(td.get(keys.PIXELS), cfg.shift, generator))
+        if train and cfg.proprio_dropout and keys.PROPRIO in td.keys():
+            drop = torch.rand(td.batch_size[0], generator=generator) < cfg.proprio_dropout
+            td.set(keys.PROPRIO, torch.where(drop.unsqueeze(-1), normalizer.proprio_mean(td), td.get(keys.PROPRIO)))
         return td.to(device)
 
     return prepare

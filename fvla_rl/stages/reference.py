@@ -96,7 +96,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     # --- 3. the loop
     try:
         final = fit(TrainLoop("reference", cfg, net, "policy", loss_fn, train_loss, streams, val_batches, opt, sched, generators, run,
-                              start, logger, ranks, device, prepare=make_prepare(cfg, device, generators["augment"]),
+                              start, logger, ranks, device, prepare=make_prepare(cfg, device, generators["augment"], normalizer),
                               after_log=evaluation.hook(run, net, normalizer, logger), save=FutureVLAPolicy(net, normalizer).save))
     finally:
         evaluation.close()

@@ -80,3 +80,17 @@ def test_pick_cube_demo_episode(pick_cube_demo):
     assert bool(done[-1]) and not bool(done[:-1].any())  # done only at the end
     assert bool(nxt[keys.SUCCESS][-1, 0]) and not bool(nxt[keys.SUCCESS][:-1].any())  # ends at first success
     assert not bool(nxt[keys.TRUNCATED].any())
+
+
+@pytest.mark.slow  # ~15 s: a state-only env build and one unrendered episode
+def test_a_demo_reexecuted_without_frames_has_the_rendered_one_s_outcome(pick_cube_demo):
+    """The demonstrator row of an evaluation re-executes without rendering (frames=False): rendering changes no
+    physics, so success and length equal the rendered demo's, and no episode is returned."""
+    _, rendered = pick_cube_demo
+    rec = DemoRecorder("PickCube", resolution=R, frames=False)
+    try:
+        res = rec.record(seed=0)
+    finally:
+        rec.close()
+    assert res.episode is None and res.converted_success and res.planner_success
+    assert res.length == rendered.length > 10
