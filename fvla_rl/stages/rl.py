@@ -239,205 +239,347 @@ def worker_actor(cfg: RLConfig, task: str, worker: int, iteration: int):
     return actor
 
 
-def rl(cfg: RLConfig) -> RLResult:
-    import functools
+@dataclass(frozen=True)
+class TaskSetup:
+    """What the chunk envs and both evaluations share (:func:`make_task`): the canonical task, one episode limit, the
+    frame size, and how to render (the store's record)."""
 
-    from tensordict import TensorDict
-    from tqdm.auto import tqdm
+    task: str
+    limit: int
+    resolution: int
+    render: dict
+    store: object  # the student's training EpisodeStore (the seeds evaluation must avoid), or None
 
-    from fvla_rl import keys
-    from fvla_rl.collectors.evaluation import (PolicyEvaluator, check_seeds_unused, eval_metrics, format_results, seed_range,
-                                               store_render)
-    from fvla_rl.atomic import atomic_write_json
+
+@dataclass
+class RLState:
+    """The learner's state: what an iteration updates and a checkpoint holds.
+
+    The critic (``actor.value``) and its value statistics (PopArt-style target mean / std) live inside the actor and
+    are saved with it. A checkpoint stores the actor under ``actor`` (:meth:`models`), the optimiser and scheduler, the
+    minibatch generator under ``minibatch`` (:meth:`generators`), the global RNGs, and :meth:`counters` as
+    ``extra["rl"]``: the layout every run of this stage has written, so older run directories resume."""
+
+    actor: torch.nn.Module  # fvla_rl.models.stochastic.RLActor
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    clip_groups: dict  # {"actor": params, "critic": params}, each clipped to grad_clip on its own
+    minibatches: torch.Generator  # the replay buffer's sampler draws every epoch's order from it
+    device: torch.device
+    policy_version: int = 0  # weight pushes so far: 1 after the push before the first batch
+    stale_batches: int = 0  # batches collected with older weights than the learner's (async)
+    env_frames: int = 0
+    episodes: int = 0
+    # not checkpointed: the policy version this process started from (its fresh workers count their pushes from 0),
+    # and the last checkpoint written (named when a non-finite loss stops the run)
+    resumed_version: int = 0
+    last_checkpoint: int | None = None
+
+    COUNTERS = ("policy_version", "stale_batches", "env_frames", "episodes")
+
+    def models(self) -> dict:
+        return {"actor": _ActorCheckpoint(self.actor)}
+
+    def generators(self) -> dict:
+        return {"minibatch": self.minibatches}
+
+    def counters(self) -> dict:
+        return {name: getattr(self, name) for name in self.COUNTERS}
+
+    def load_counters(self, counters: dict) -> None:
+        for name in self.COUNTERS:
+            setattr(self, name, counters[name])
+
+    def resume(self, checkpoints, start: int) -> None:
+        """After :func:`~fvla_rl.runs.train.open_run` restored the weights, optimiser and generators of step ``start``
+        (0: a fresh run): the counters, from the same checkpoint."""
+        from fvla_rl.runs.checkpoint import load_checkpoint
+
+        if start:
+            self.load_counters(load_checkpoint(checkpoints).state["extra"]["rl"])
+        self.resumed_version, self.last_checkpoint = self.policy_version, start or None
+
+    def save(self, checkpoints, iteration: int) -> None:
+        from fvla_rl.runs import save_checkpoint
+
+        save_checkpoint(checkpoints, iteration, self.models(), self.optimizer, self.scheduler, self.generators(),
+                        extra={"rl": self.counters()})
+        self.last_checkpoint = iteration
+
+
+def make_task(cfg: RLConfig) -> TaskSetup:
+    """The task, its episode limit (``max_steps`` or the imitation limit: one for training and both evaluations),
+    the resolution and render settings (the store's unless given); refuses a missing resolution and a GPU-rendered
+    store on a machine without CUDA."""
+    from fvla_rl.collectors.evaluation import store_render
     from fvla_rl.data.store import EpisodeStore
-    from fvla_rl.envs.chunks import executed_steps, make_chunk_env
     from fvla_rl.envs.maniskill import canonical_task, imitation_limit
-    from fvla_rl.models.checkpoint import read_config
-    from fvla_rl.models.normalizer import normalizer_from_extra
-    from fvla_rl.models.policy import FutureVLAPolicy
-    from fvla_rl.objectives.ppo import ChunkPPOLoss, add_advantages, minibatch_buffer, score_batch
-    from fvla_rl.runs import save_checkpoint
-    from fvla_rl.runs.checkpoint import load_checkpoint
-    from fvla_rl.runs.distributed import Ranks
-    from fvla_rl.runs.plots import plot_metrics
-    from fvla_rl.runs.train import open_run, setup_device, train_step
 
-    # --- 1. task, store, actor (all checked before any worker starts)
-    device = setup_device(cfg)
-    if cfg.num_envs > 1 and device.type != "cuda":
-        raise ValueError(f"num_envs={cfg.num_envs} runs ManiSkill's batched GPU env, which needs CUDA; on the CPU use "
-                         "num_envs=1 and workers=N (one Ray worker per env)")
     task = canonical_task(cfg.task)
-    limit = cfg.max_steps or imitation_limit(task)  # one limit for training and both evaluations
+    limit = cfg.max_steps or imitation_limit(task)
     store = EpisodeStore.open(cfg.store) if cfg.store else None
     resolution = cfg.resolution or (store.meta.resolution if store else None)
     if resolution is None:
         raise ValueError("pass resolution=... (the student's training frame size) or store=...")
     render = store_render(store, cfg.allow_render_mismatch)  # {} without a store or a record: this machine's defaults
-    actor = load_actor(cfg, task).to(device)
-    settings = head_settings(cfg, policy_head(cfg.policy))
-    log.info("rl: %s head, lr %g, clip_epsilon %g, init_std %g, sigma_lr %g", policy_head(cfg.policy), settings.lr,
-             settings.clip_epsilon, settings.init_std, cfg.sigma_lr)
-    normalizers = normalizer_from_extra(read_config(cfg.policy, "student")["extra"])  # every store's, for model/
-    reference = load_actor(cfg, task).to(device).requires_grad_(False) if cfg.kl_coef > 0 else None
-    seeds = seed_range([task], cfg.eval_seed, cfg.eval_episodes) if cfg.eval_episodes else None
-    if seeds and store is not None:
-        check_seeds_unused(store, seeds, "choose another eval_seed=... (evaluate's test seeds start at 100000)")
+    return TaskSetup(task, limit, resolution, render, store)
+
+
+def eval_seeds(cfg: RLConfig, setup: TaskSetup) -> dict | None:
+    """The held-out seeds of both evaluations (None: ``eval_episodes=0``), refused if the training store holds one."""
+    from fvla_rl.collectors.evaluation import check_seeds_unused, seed_range
+
+    seeds = seed_range([setup.task], cfg.eval_seed, cfg.eval_episodes) if cfg.eval_episodes else None
+    if seeds and setup.store is not None:
+        check_seeds_unused(setup.store, seeds, "choose another eval_seed=... (evaluate's test seeds start at 100000)")
+    return seeds
+
+
+def make_state(cfg: RLConfig, actor, settings: HeadSettings, device: torch.device) -> RLState:
+    """A fresh learner around ``actor``: the backbone frozen unless ``train_backbone``, the optimiser
+    (:func:`make_optimizer`), a constant scheduler and the minibatch generator seeded by ``seed``."""
     if not cfg.train_backbone:
         actor.student.backbone.requires_grad_(False)
     opt, clip_groups = make_optimizer(actor, cfg, settings)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)  # constant: what the checkpoint format expects
-    minibatches = torch.Generator(device=device).manual_seed(cfg.seed)  # the replay buffer's sampler draws from it
-    loss_fn = ChunkPPOLoss(actor, settings.clip_epsilon, cfg.entropy_coef, cfg.critic_coef, cfg.kl_coef)
-    saved = _ActorCheckpoint(actor)
-    run, start, logger = open_run("rl", cfg, Ranks(), {"actor": saved}, opt, sched, {"minibatch": minibatches},
-                                  {"eval_seeds.json": seeds or {}})
-    ckpt = load_checkpoint(run.checkpoints) if start else None
-    state = dict(ckpt.state["extra"]["rl"]) if ckpt else {"policy_version": 0, "stale_batches": 0, "env_frames": 0, "episodes": 0}
+    minibatches = torch.Generator(device=device).manual_seed(cfg.seed)
+    return RLState(actor, opt, sched, clip_groups, minibatches, device)
 
-    def evaluate(policy_dir, which):
-        path = run.path / f"eval_{which}.json"
-        if path.exists():  # a resumed run does not evaluate twice
-            import json
 
-            return json.loads(path.read_text())
-        with PolicyEvaluator(seeds, resolution, cfg.eval_workers, cfg.execute_steps, limit, cfg.ray_address, **render) as evaluator:
-            results = evaluator(policy_dir, progress=cfg.progress, desc=f"evaluate {which}")
-        atomic_write_json(path, {"policy": str(policy_dir), **results})
-        return results
+def evaluate(cfg: RLConfig, setup: TaskSetup, seeds: dict, run_dir: Path, policy_dir, which: str) -> dict:
+    """Closed-loop evaluation of ``policy_dir`` on the held-out ``seeds`` (as `fvla evaluate`), written to
+    ``eval_<which>.json``; a resumed run reads that file instead of evaluating twice."""
+    from fvla_rl.atomic import atomic_write_json
+    from fvla_rl.collectors.evaluation import PolicyEvaluator
 
-    if cfg.num_envs == 1:  # Ray with CPUs for the larger of the two worker groups (evaluation, then collection)
-        from fvla_rl.collectors.pool import init_ray
+    path = run_dir / f"eval_{which}.json"
+    if path.exists():
+        import json
 
-        init_ray(num_cpus=max(cfg.workers, cfg.eval_workers), address=cfg.ray_address)
-    before = evaluate(cfg.policy, "before") if seeds else None
-    if before is not None and not start:
-        logger.log(eval_metrics(before), 0)
+        return json.loads(path.read_text())
+    with PolicyEvaluator(seeds, setup.resolution, cfg.eval_workers, cfg.execute_steps, setup.limit, cfg.ray_address,
+                         **setup.render) as evaluator:
+        results = evaluator(policy_dir, progress=cfg.progress, desc=f"evaluate {which}")
+    atomic_write_json(path, {"policy": str(policy_dir), **results})
+    return results
 
-    # --- 2. the workers: a chunk env and an actor (built from the policy directory) each, weights pushed after every update
-    k = cfg.execute_steps
+
+def make_collector(cfg: RLConfig, setup: TaskSetup, actor, start: int, device: torch.device):
+    """The batches' source for iterations ``start + 1 ..``: ``workers`` Ray workers (a chunk env and an actor built
+    from the policy directory each; :func:`worker_actor`), or with ``num_envs > 1`` one TorchRL ``Collector`` on
+    ManiSkill's batched GPU env in this process, acting with ``actor``. Either tracks the policy version of every
+    frame; the weights come from :func:`push_weights`."""
+    import functools
+
+    from fvla_rl.envs.chunks import make_chunk_env
+
     # the store's camera model; its renderer too for the one-env workers (ManiSkill's batched GPU env, num_envs > 1,
     # keeps its GPU renderer: CPU rendering of a GPU sim is not a combination run here)
-    env_render = dict(render) if cfg.num_envs == 1 else {"lite_wrist_camera": render.get("lite_wrist_camera")}
-    env_kwargs = dict(execute_steps=k, gamma=cfg.gamma, reward_mode=cfg.reward, resolution=resolution, max_episode_steps=limit,
-                      **env_render)
+    env_render = dict(setup.render) if cfg.num_envs == 1 else {"lite_wrist_camera": setup.render.get("lite_wrist_camera")}
+    env_kwargs = dict(execute_steps=cfg.execute_steps, gamma=cfg.gamma, reward_mode=cfg.reward, resolution=setup.resolution,
+                      max_episode_steps=setup.limit, **env_render)
     scene_seed = RL_SEED + 10_000 * cfg.seed + start * max(cfg.workers, cfg.num_envs)
+    total_frames = cfg.frames_per_batch * (cfg.iterations - start)
     if cfg.num_envs > 1:
         from torchrl.collectors import Collector
 
         actor.generator = torch.Generator(device=device).manual_seed(noise_seed(cfg.seed, 0, start))
-        collector = Collector(make_chunk_env(task, num_envs=cfg.num_envs, device=str(device), seed=scene_seed, **env_kwargs), actor,
-                              frames_per_batch=cfg.frames_per_batch, total_frames=cfg.frames_per_batch * (cfg.iterations - start), trust_policy=True, track_policy_version=True)
-    else:
-        from fvla_rl.collectors.rollouts import make_ray_collector
+        env = make_chunk_env(setup.task, num_envs=cfg.num_envs, device=str(device), seed=scene_seed, **env_kwargs)
+        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, trust_policy=True,
+                         track_policy_version=True)
+    from fvla_rl.collectors.rollouts import make_ray_collector
 
-        env_fns = [functools.partial(make_chunk_env, task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)]
-        # each worker builds its actor from the policy directory (as evaluation's workers do), with its own seeded
-        # noise generator; the weights come next
-        factories = [functools.partial(worker_actor, cfg, task, w, start) for w in range(cfg.workers)]
-        collector = make_ray_collector(env_fns, policy_factory=factories, frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
-                                       total_frames=cfg.frames_per_batch * (cfg.iterations - start),
-                                       ray_address=cfg.ray_address, track_policy_version=True, trust_policy=True)
-    pushes_before = state["policy_version"]
+    env_fns = [functools.partial(make_chunk_env, setup.task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)]
+    # each worker builds its actor from the policy directory (as evaluation's workers do), with its own seeded noise
+    # generator; the weights come next
+    factories = [functools.partial(worker_actor, cfg, setup.task, w, start) for w in range(cfg.workers)]
+    return make_ray_collector(env_fns, policy_factory=factories, frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
+                              total_frames=total_frames, ray_address=cfg.ray_address, track_policy_version=True,
+                              trust_policy=True)
 
-    def push_weights():
-        weights = TensorDict.from_module(actor).data
-        collector.update_policy_weights_(weights if device.type == "cpu" or cfg.num_envs > 1 else weights.to("cpu"))
 
-    def iteration(it: int, next_batch) -> dict:
-        """Collect one batch, learn on it, push the new weights: the iteration's metrics."""
-        t0 = time.perf_counter()
-        batch = next_batch().to(device)
-        t_collect = time.perf_counter() - t0
-        executed = executed_steps(batch, k)
-        # a Ray worker's PolicyVersion counts the pushes after its first (RayCollector's initial weight sync does not
-        # bump it; the local GPU-env Collector counts every push), from 0 again for the fresh workers of a resumed
-        # run: shifted to the learner's count
-        acted = int(batch.get(keys.POLICY_VERSION).min()) + (0 if cfg.num_envs > 1 else 1) + pushes_before
-        stale = acted < state["policy_version"]
-        state["stale_batches"] += int(stale)
-        # learn: score with the weights that collected the batch (sync), advantages, PPO epochs over minibatches
-        t1 = time.perf_counter()
-        actor.eval()  # the workers' forward (the student has no dropout; eval mode keeps it so)
-        # every log-prob scores the steps each macro-step ran; advantages standardised over the whole batch
-        scored = score_batch(actor, batch, cfg.minibatch_size, reference, executed=executed)
-        batch_stats = add_advantages(batch, executed, cfg.gamma, cfg.lmbda, k, normalize=True)
-        if cfg.value_norm:  # the critic's units follow this batch's targets too (its outputs are preserved)
-            actor.value.update_target_stats(batch[keys.VALUE_TARGET])
-        flat = batch.reshape(-1).exclude(keys.NEXT)
-        actor_loss = it > cfg.critic_warmup
-        loss = functools.partial(loss_fn, actor_loss=actor_loss)
-        # advantages are computed once per batch, so one extend serves every epoch; a fresh buffer per batch (its
-        # feature length may change), drawing from the checkpointed generator
-        buffer = minibatch_buffer(flat.numel(), cfg.minibatch_size, minibatches, device)
-        buffer.extend(flat)
-        outs = []
-        for _ in range(cfg.epochs):
-            for mb in buffer:  # one pass: every chunk once
-                out, total, norms = train_step(loss, [mb], opt, sched, clip_groups, cfg.grad_clip, it, last_ckpt[0])
-                outs.append({**{name: float(v) for name, v in out.items()}, "loss": float(total),
-                             **{f"grad_norm_{name}": float(v) for name, v in norms.items()}})
-        t_learn = time.perf_counter() - t1
-        t2 = time.perf_counter()
-        push_weights()
-        state["policy_version"] += 1
-        t_sync = time.perf_counter() - t2
-        # what happened: the batch's finished episodes, losses, times
-        nxt = batch[keys.NEXT]
-        done = nxt[keys.DONE].squeeze(-1).bool()
-        frames = int(executed.sum())
-        state["env_frames"] += frames
-        state["episodes"] += int(done.sum())
-        metrics = {f"train/{name}": sum(o[name] for o in outs) / len(outs) for name in outs[0]}
-        if done.any():
-            metrics.update({"rollout/return": float(nxt[keys.EPISODE_REWARD][done].mean()),
-                            "rollout/success_rate": float(nxt[keys.SUCCESS][done].float().mean()),
-                            "rollout/episode_length": float(nxt[keys.STEP_COUNT][done].float().mean())})
-        wall = time.perf_counter() - t0
-        metrics.update({"rollout/episodes": int(done.sum()), "rollout/chunk_reward": float(nxt[keys.REWARD].mean()),
-                        "rl/policy_version": state["policy_version"], "rl/batch_policy_version": acted,
-                        "rl/stale_batches": state["stale_batches"],
-                        "rl/logprob_gap": scored["logprob_gap"], "train/sigma": actor.stochastic.noise_scale(),
-                        "train/lr": settings.lr, "train/sigma_lr": cfg.sigma_lr, "train/clip_epsilon": settings.clip_epsilon,
-                        "rl/explained_variance": batch_stats["explained_variance"],
-                        "rl/advantage_std": batch_stats["advantage_std"],
-                        "rl/value_mean": float(actor.value.target_mean), "rl/value_std": float(actor.value.target_std),
-                        "rl/actor_updates": int(actor_loss), "time/collect_s": t_collect, "time/learn_s": t_learn,
-                        "time/sync_s": t_sync, "time/env_frames_per_s": frames / wall, "time/env_frames": state["env_frames"]})
-        logger.log(metrics, it)
-        return metrics
+def push_weights(state: RLState, collector, cfg: RLConfig) -> None:
+    """The learner's weights to every worker (the Ray workers take them on the CPU); one more policy version."""
+    from tensordict import TensorDict
 
-    # --- 3. the loop
+    weights = TensorDict.from_module(state.actor).data
+    collector.update_policy_weights_(weights if state.device.type == "cpu" or cfg.num_envs > 1 else weights.to("cpu"))
+    state.policy_version += 1
+
+
+def batch_policy_version(state: RLState, batch, cfg: RLConfig) -> int:
+    """The learner's policy version of the oldest weights that acted in ``batch``."""
+    from fvla_rl import keys
+
+    # a Ray worker's PolicyVersion counts the pushes after its first (RayCollector's initial weight sync does not bump
+    # it; the local GPU-env Collector counts every push), from 0 again for the fresh workers of a resumed run: shifted
+    # to the learner's count
+    return int(batch.get(keys.POLICY_VERSION).min()) + (0 if cfg.num_envs > 1 else 1) + state.resumed_version
+
+
+def compute_advantages(state: RLState, batch, executed: torch.Tensor, cfg: RLConfig, reference=None) -> dict:
+    """Score ``batch [W, T]`` with the weights that collected it (sync), add the macro-step GAE advantages
+    (standardised over the whole batch) and value targets, and move the critic's target statistics to them:
+    ``{"logprob_gap", "explained_variance", "advantage_std", ...}``."""
+    from fvla_rl import keys
+    from fvla_rl.objectives.ppo import add_advantages, score_batch
+
+    # every log-prob scores the steps each macro-step ran
+    scored = score_batch(state.actor, batch, cfg.minibatch_size, reference, executed=executed)
+    stats = add_advantages(batch, executed, cfg.gamma, cfg.lmbda, cfg.execute_steps, normalize=True)
+    if cfg.value_norm:  # the critic's units follow this batch's targets too (its outputs are preserved)
+        state.actor.value.update_target_stats(batch[keys.VALUE_TARGET])
+    return {**scored, **stats}
+
+
+def ppo_update(state: RLState, batch, loss_fn, cfg: RLConfig, iteration: int, actor_loss: bool = True) -> dict:
+    """``epochs`` passes over ``batch`` (scored, with advantages) in minibatches drawn without replacement, one
+    optimiser step each (:func:`fvla_rl.runs.train.train_step`, the actor's and the critic's gradients clipped
+    apart); ``actor_loss=False``: the critic alone (warm-up). The ``train/*`` terms averaged over the steps."""
+    import functools
+
+    from fvla_rl import keys
+    from fvla_rl.objectives.ppo import minibatch_buffer
+    from fvla_rl.runs.train import train_step
+
+    flat = batch.reshape(-1).exclude(keys.NEXT)
+    loss = functools.partial(loss_fn, actor_loss=actor_loss)
+    # advantages are computed once per batch, so one extend serves every epoch; a fresh buffer per batch (its feature
+    # length may change), drawing from the checkpointed generator
+    buffer = minibatch_buffer(flat.numel(), cfg.minibatch_size, state.minibatches, state.device)
+    buffer.extend(flat)
+    outs = []
+    for _ in range(cfg.epochs):
+        for mb in buffer:  # one pass: every chunk once
+            out, total, norms = train_step(loss, [mb], state.optimizer, state.scheduler, state.clip_groups, cfg.grad_clip,
+                                           iteration, state.last_checkpoint)
+            outs.append({**{name: float(v) for name, v in out.items()}, "loss": float(total),
+                         **{f"grad_norm_{name}": float(v) for name, v in norms.items()}})
+    return {f"train/{name}": sum(o[name] for o in outs) / len(outs) for name in outs[0]}
+
+
+def rollout_metrics(batch) -> dict:
+    """The batch's finished episodes (return, success, length in env steps; absent when none finished), their
+    count and the mean chunk reward."""
+    from fvla_rl import keys
+
+    nxt = batch[keys.NEXT]
+    done = nxt[keys.DONE].squeeze(-1).bool()
+    metrics = {}
+    if done.any():
+        metrics.update({"rollout/return": float(nxt[keys.EPISODE_REWARD][done].mean()),
+                        "rollout/success_rate": float(nxt[keys.SUCCESS][done].float().mean()),
+                        "rollout/episode_length": float(nxt[keys.STEP_COUNT][done].float().mean())})
+    metrics.update({"rollout/episodes": int(done.sum()), "rollout/chunk_reward": float(nxt[keys.REWARD].mean())})
+    return metrics
+
+
+def train_iteration(cfg: RLConfig, state: RLState, loss_fn, reference, batches, collector, settings: HeadSettings,
+                    iteration: int) -> dict:
+    """Iteration ``iteration``: collect one batch from ``batches``, learn on it, push the new weights; its metrics."""
+    from fvla_rl.envs.chunks import executed_steps
+
+    t0 = time.perf_counter()
+    batch = next(batches).to(state.device)
+    t_collect = time.perf_counter() - t0
+    executed = executed_steps(batch, cfg.execute_steps)
+    acted = batch_policy_version(state, batch, cfg)
+    state.stale_batches += int(acted < state.policy_version)
+    t1 = time.perf_counter()
+    state.actor.eval()  # the workers' forward (the student has no dropout; eval mode keeps it so)
+    scored = compute_advantages(state, batch, executed, cfg, reference)
+    actor_loss = iteration > cfg.critic_warmup
+    train = ppo_update(state, batch, loss_fn, cfg, iteration, actor_loss)
+    t_learn = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    push_weights(state, collector, cfg)
+    t_sync = time.perf_counter() - t2
+    rollout = rollout_metrics(batch)
+    frames = int(executed.sum())
+    state.env_frames += frames
+    state.episodes += rollout["rollout/episodes"]
+    wall = time.perf_counter() - t0
+    return {**train, **rollout,
+            "rl/policy_version": state.policy_version, "rl/batch_policy_version": acted, "rl/stale_batches": state.stale_batches,
+            "rl/logprob_gap": scored["logprob_gap"], "train/sigma": state.actor.stochastic.noise_scale(),
+            "train/lr": settings.lr, "train/sigma_lr": cfg.sigma_lr, "train/clip_epsilon": settings.clip_epsilon,
+            "rl/explained_variance": scored["explained_variance"], "rl/advantage_std": scored["advantage_std"],
+            "rl/value_mean": float(state.actor.value.target_mean), "rl/value_std": float(state.actor.value.target_std),
+            "rl/actor_updates": int(actor_loss), "time/collect_s": t_collect, "time/learn_s": t_learn, "time/sync_s": t_sync,
+            "time/env_frames_per_s": frames / wall, "time/env_frames": state.env_frames}
+
+
+def rl(cfg: RLConfig) -> RLResult:
+    from tqdm.auto import tqdm
+
+    from fvla_rl.collectors.evaluation import eval_metrics, format_results
+    from fvla_rl.models.checkpoint import read_config
+    from fvla_rl.models.normalizer import normalizer_from_extra
+    from fvla_rl.models.policy import FutureVLAPolicy
+    from fvla_rl.objectives.ppo import ChunkPPOLoss
+    from fvla_rl.runs.distributed import Ranks
+    from fvla_rl.runs.plots import plot_metrics
+    from fvla_rl.runs.train import open_run, setup_device
+
+    # --- 1. task, actor, learner (all checked before any worker starts)
+    device = setup_device(cfg)
+    if cfg.num_envs > 1 and device.type != "cuda":
+        raise ValueError(f"num_envs={cfg.num_envs} runs ManiSkill's batched GPU env, which needs CUDA; on the CPU use "
+                         "num_envs=1 and workers=N (one Ray worker per env)")
+    setup = make_task(cfg)
+    actor = load_actor(cfg, setup.task).to(device)
+    settings = head_settings(cfg, policy_head(cfg.policy))
+    log.info("rl: %s head, lr %g, clip_epsilon %g, init_std %g, sigma_lr %g", policy_head(cfg.policy), settings.lr,
+             settings.clip_epsilon, settings.init_std, cfg.sigma_lr)
+    normalizers = normalizer_from_extra(read_config(cfg.policy, "student")["extra"])  # every store's, for model/
+    # loaded after the actor: both draw their fresh value heads from the seeded global RNG, in this order
+    reference = load_actor(cfg, setup.task).to(device).requires_grad_(False) if cfg.kl_coef > 0 else None
+    seeds = eval_seeds(cfg, setup)
+    state = make_state(cfg, actor, settings, device)
+    loss_fn = ChunkPPOLoss(actor, settings.clip_epsilon, cfg.entropy_coef, cfg.critic_coef, cfg.kl_coef)
+    run, start, logger = open_run("rl", cfg, Ranks(), state.models(), state.optimizer, state.scheduler, state.generators(),
+                                  {"eval_seeds.json": seeds or {}})
+    state.resume(run.checkpoints, start)
+
+    # --- 2. evaluation before, then the workers (Ray gets CPUs for the larger of the two groups)
+    if cfg.num_envs == 1:
+        from fvla_rl.collectors.pool import init_ray
+
+        init_ray(num_cpus=max(cfg.workers, cfg.eval_workers), address=cfg.ray_address)
+    before = evaluate(cfg, setup, seeds, run.path, cfg.policy, "before") if seeds else None
+    if before is not None and not start:
+        logger.log(eval_metrics(before), 0)
+    collector = make_collector(cfg, setup, actor, start, device)
+
+    # --- 3. the loop: collect -> learn -> push weights, a checkpoint every checkpoint_every iterations and at the end
     final, after = {}, None
-    last_ckpt = [start or None]  # the NaN stop names it
     model_dir = run.path / "model"
     try:
         bar = tqdm(total=cfg.iterations, initial=start, desc=f"rl {cfg.name}", unit="it", disable=not cfg.progress, dynamic_ncols=True)
         try:
-            push_weights()  # the driver's weights (a resumed run's, the value head's initialisation) before any batch
-            state["policy_version"] += 1
+            push_weights(state, collector, cfg)  # the driver's weights (a resumed run's, the value head's init) before any batch
             batches = iter(collector)
             for it in range(start + 1, cfg.iterations + 1):
-                final = iteration(it, next_batch=lambda: next(batches))
+                final = train_iteration(cfg, state, loss_fn, reference, batches, collector, settings, it)
+                logger.log(final, it)
                 bar.set_postfix(ret=f"{final.get('rollout/return', float('nan')):.2f}", fps=f"{final['time/env_frames_per_s']:.1f}")
                 bar.update(1)
                 if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
-                    save_checkpoint(run.checkpoints, it, {"actor": saved}, opt, sched, {"minibatch": minibatches}, extra={"rl": dict(state)})
-                    last_ckpt[0] = it
+                    state.save(run.checkpoints, it)
         finally:
             bar.close()
             collector.shutdown()  # before the evaluation's workers take the CPUs
         FutureVLAPolicy(actor.student, normalizers).save(model_dir)
         if seeds:
-            after = evaluate(model_dir, "after")
+            after = evaluate(cfg, setup, seeds, run.path, model_dir, "after")
             logger.log(eval_metrics(after), cfg.iterations)
             print(f"before ({cfg.policy}):\n{format_results(before)}\nafter ({model_dir}):\n{format_results(after)}")
     finally:
         logger.close()
         plot_metrics(run.read_metrics(), run.path / "plots")
     run.close()
-    print(f"rl {run.path}: {cfg.iterations} iterations, {state['env_frames']} env steps, {state['episodes']} episodes, "
-          f"{state['stale_batches']} stale batches; model {model_dir}")
+    print(f"rl {run.path}: {cfg.iterations} iterations, {state.env_frames} env steps, {state.episodes} episodes, "
+          f"{state.stale_batches} stale batches; model {model_dir}")
     return RLResult(run.path, model_dir, final, before, after)
 
 
