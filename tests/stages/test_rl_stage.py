@@ -200,6 +200,28 @@ def test_training_and_both_evaluations_share_one_episode_limit_and_each_worker_g
         assert [f.args[2:] for f in factories] == [(0, 0), (1, 0)]  # (worker, iteration the run started at)
 
 
+def test_the_learner_state_checkpoints_its_counters_in_the_layout_every_run_wrote_and_resumes_them(policy_dir, tmp_path):
+    from fvla_rl.runs.checkpoint import load_checkpoint
+    from fvla_rl.stages.rl import load_actor, make_state
+
+    run = cfg(policy_dir, tmp_path)
+    settings = head_settings_of(run)
+    state = make_state(run, load_actor(run, "PushCube-v1"), settings, torch.device("cpu"))
+    state.policy_version, state.stale_batches, state.env_frames, state.episodes = 3, 1, 40, 2
+    state.save(tmp_path / "checkpoints", 2)
+    assert state.last_checkpoint == 2
+    ckpt = load_checkpoint(tmp_path / "checkpoints")
+    # extra["rl"] keeps the keys the stage has written since its first version, so older run directories resume
+    assert ckpt.state["extra"]["rl"] == {"policy_version": 3, "stale_batches": 1, "env_frames": 40, "episodes": 2}
+    assert set(ckpt.state["generators"]) == {"minibatch"} and (ckpt.path / "actor").is_dir()
+    fresh = make_state(run, load_actor(run, "PushCube-v1"), settings, torch.device("cpu"))
+    fresh.resume(tmp_path / "checkpoints", 2)
+    assert fresh.counters() == state.counters()
+    assert (fresh.resumed_version, fresh.last_checkpoint) == (3, 2)  # the fresh workers' versions are shifted by 3
+    fresh.resume(tmp_path / "nothing", 0)  # a fresh run: the counters stay, nothing is read
+    assert fresh.last_checkpoint is None
+
+
 @pytest.mark.slow
 def test_ppo_with_two_ray_workers_pushes_weights_every_iteration_and_recomputes_the_workers_log_probs(policy_dir, tmp_path):
     res = rl(cfg(policy_dir, tmp_path, eval_episodes=1, eval_workers=0))
