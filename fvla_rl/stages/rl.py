@@ -30,6 +30,11 @@ run (re)started at) (:func:`noise_seed`), its scenes from (seed, worker, that it
 order from a checkpointed generator: the same command repeated collects the same first batch and, in sync mode
 on the CPU simulator, the same run.
 
+Structure (as TorchRL's PPO recipes): :func:`make_task`, :func:`load_actor`, :func:`make_state` (the learner's
+:class:`RLState`), :func:`make_collector`, then :func:`train_iteration` per iteration (collect,
+:func:`compute_advantages`, :func:`ppo_update` over replay-buffer minibatches, :func:`push_weights`), with
+:func:`evaluate` before and after; :func:`rl` is the driver.
+
 Resume: the same command continues from the last checkpoint with the learner's state exactly as saved (weights,
 value statistics, optimiser, RNGs, the minibatch generator, policy version, counters). The simulators' mid-episode
 states and the workers' noise generators are not saved: the fresh workers start fresh episodes and noise streams,
@@ -510,6 +515,10 @@ def train_iteration(cfg: RLConfig, state: RLState, loss_fn, reference, batches, 
 
 
 def rl(cfg: RLConfig) -> RLResult:
+    """The stage: the ``make_*`` calls, the evaluation before, ``iterations`` of :func:`train_iteration`, ``model/``
+    and the evaluation after. Not :func:`fvla_rl.runs.train.fit`: an iteration is a collected batch used for several
+    epochs of minibatch steps, which fit's one sampled batch per step and validation losses do not describe; the
+    stage shares its pieces instead (``open_run``, ``train_step``, the checkpoint writer)."""
     from tqdm.auto import tqdm
 
     from fvla_rl.collectors.evaluation import eval_metrics, format_results
