@@ -12,6 +12,7 @@
     fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
     fvla analyze paac MODEL_DIR [...] --out DIR   Fig. 8: PAAC of the top-3 embedding neighbours (docs/analyses.md)
     fvla analyze robustness MODEL_DIR [...] --out DIR   Tab. 14: M_f and action drift under colour jitter / pixel noise
+    fvla analyze views POLICY_DIR [...]   does a policy act on its views or on its proprio alone? (docs/analyses.md)
     fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
     fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
     fvla ablation-table SWEEP_DIR [...] [--table gating|lambda|recon_frame|frames] [--json]
@@ -113,7 +114,8 @@ def _bench(argv):
     return _main_of(BENCHES[argv[0]])(argv[1:])
 
 
-ANALYSES = {"paac": "fvla_rl.analysis.paac_cli", "robustness": "fvla_rl.analysis.robustness_cli"}  # the paper's analyses (docs/analyses.md)
+ANALYSES = {"paac": "fvla_rl.analysis.paac_cli", "robustness": "fvla_rl.analysis.robustness_cli",
+            "views": "fvla_rl.analysis.views_cli"}  # the paper's analyses (docs/analyses.md)
 
 
 def _analyze(argv):

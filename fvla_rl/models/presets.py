@@ -71,7 +71,7 @@ def get_preset(name: str, head: str = "flow") -> ModelPreset:
             # patch 8: each 64x64 view reaches the language model as 16 tokens (4 with patch 16, too coarse to place a
             # 4-pixel cube); a 64-wide vision tower (docs/results.md "Levers")
             backbone=BackboneConfig(preset="tiny", image_size=64, align_layer=1, tiny_hidden_size=64, tiny_layers=2,
-                                    tiny_patch_size=8, tiny_vision_hidden=64, tiny_vision_stem="conv"),
+                                    tiny_patch_size=8, tiny_vision_hidden=64),
             adapter_width=64, adapter_layers=1, adapter_queries=80,
         )
     elif name == "paper":
