@@ -111,3 +111,33 @@ def test_student_oft_head_must_read_action_queries():
     cfg = tiny_student_config("oft")
     with pytest.raises(ValueError, match="reads='queries'"):
         StudentConfig(backbone=cfg.backbone, adapter=cfg.adapter, head=replace(cfg.head, reads="pool"))
+
+
+def test_the_conv_stem_sees_the_whole_view_in_qwens_patch_order():
+    """tiny_vision_stem=conv: Qwen's patch rows are reassembled into the image exactly, convolved, and the features come
+    back in the patch order the rest of the tower expects; a saved student with the stem loads with it."""
+    from fvla_rl.models.student import ConvPatchStem
+
+    imgs = torch.randn(3, 3, 64, 64)
+    rows, _ = patchify_images(imgs, 8, 2, 2)
+    stem = ConvPatchStem(32, 8, 2, 2, grid=8)
+    want = stem.conv(imgs).view(3, 32, 4, 2, 4, 2).permute(0, 2, 4, 3, 5, 1).reshape(-1, 32)  # image, block h/w, merge h/w
+    assert torch.allclose(stem(rows), want, atol=1e-6)
+    with pytest.raises(ValueError, match="power of 2"):
+        ConvPatchStem(32, 6, 2, 2, grid=8)
+    with pytest.raises(ValueError, match="pretrained backbone"):
+        BackboneConfig(preset="qwen3-vl-4b", tiny_vision_stem="conv")
+
+
+def test_a_student_with_the_conv_stem_saves_and_loads_it(tmp_path):
+    from fvla_rl.models.student import ConvPatchStem
+
+    torch.manual_seed(0)
+    cfg = StudentConfig(backbone=BackboneConfig(tiny_patch_size=8, tiny_vision_stem="conv"))
+    student = StudentVLA(cfg).eval()
+    assert isinstance(student.backbone.vlm.model.visual.patch_embed, ConvPatchStem)
+    student.save_pretrained(tmp_path / "s")
+    again = StudentVLA.from_pretrained(tmp_path / "s").eval()
+    px = torch.randint(0, 255, (2, 2, 3, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(student.backbone(px, ["a", "b"])[2], again.backbone(px, ["a", "b"])[2])
