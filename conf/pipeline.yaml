@@ -26,7 +26,7 @@ horizon: 17               # clip window in frames, 4N+1 (Fig. 5): tokenizer cach
 frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); null: every frame of the window
 baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 references: true          # the table's reference rows: the demonstrator (motion planner, same seeds) and the CNN reference policy
-reference_steps: 1500     # the reference's steps at batch 32: about a student's 1000 steps at batch 16 in wall time
+reference_steps: 1100     # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)
 window_stride: 4          # the latent cache's stride and the windows every policy trains on
 concurrent: 2             # training steps side by side, one process each (one core each); 1: one after the other
 vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretrained_path)

@@ -83,7 +83,12 @@ def get_preset(name: str, head: str = "flow") -> ModelPreset:
         )
     else:
         raise ValueError(f"model preset must be 'cpu' or 'paper', got {name!r}")
-    return pre if head == "flow" else pre.with_head(head)
+    if head == "flow":
+        return pre
+    pre = pre.with_head(head)
+    if name == "cpu" and head == "oft":  # the tiny student's OFT queries read the image tokens through a readout
+        pre = replace(pre, student=replace(pre.student, backbone=replace(pre.student.backbone, image_readout=True)))
+    return pre
 
 
 def build_jvpm(preset: ModelPreset, device=None, layout: TokenLayout | None = None) -> JVPModel:

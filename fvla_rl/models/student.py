@@ -54,6 +54,7 @@ from typing import Literal, Sequence
 import torch
 from torch import nn
 
+from fvla_rl import keys
 from fvla_rl.models.checkpoint import load_weights, read_config, save_model
 from fvla_rl.models.heads import FlowHeadConfig, HeadConfig, OFTHeadConfig, build_action_head, head_config
 from fvla_rl.models.layers import CrossAttentionStack
@@ -175,6 +176,10 @@ class BackboneConfig:
     # how the tiny vision tower embeds pixels: "patch" (Qwen's linear patch embedding: each patch token sees only its
     # own p x p pixels) or "conv" (a convolutional stem over the whole view, ViT-hybrid style, see ConvPatchStem)
     tiny_vision_stem: str = "patch"
+    # OFT only: a linear readout of the last layer's image tokens (all views, flattened in order) added to every
+    # action-query state, the position-specific map a CNN's flatten + linear gives; the queries' attention alone did
+    # not learn to look from scratch (docs/results.md "Levers")
+    image_readout: bool = False
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -318,6 +323,13 @@ class VLMBackbone(nn.Module):
         if action_queries:
             with torch.device(device or "cpu"):
                 self.action_queries = nn.Parameter(torch.randn(action_queries, self.hidden_size, dtype=torch_dtype) * 0.02)
+        self.image_readout = None
+        if c.image_readout:
+            if not action_queries:
+                raise ValueError("image_readout adds the image tokens' readout to the OFT head's action queries: use head=oft")
+            with torch.device(device or "cpu"):  # the data contract's views (keys.VIEWS), each tokens_per_image tokens
+                self.image_readout = nn.Linear(len(keys.VIEWS) * self.tokens_per_image * self.hidden_size, self.hidden_size,
+                                               dtype=torch_dtype)
         mean, std = _image_stats(source)
         self.register_buffer("image_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -385,7 +397,11 @@ class VLMBackbone(nn.Module):
         prompt_mask = mask.bool() & ~queries
         if not self.num_action_queries:
             return states, prompt_mask, last
-        return states, prompt_mask, last, last[queries].view(pixels.shape[0], self.num_action_queries, -1)
+        query_states = last[queries].view(pixels.shape[0], self.num_action_queries, -1)
+        if self.image_readout is not None:
+            image = last[ids == self.vlm.config.image_token_id].view(pixels.shape[0], -1)  # [B, V * tokens * D]
+            query_states = query_states + self.image_readout(image).unsqueeze(1)
+        return states, prompt_mask, last, query_states
 
 
 @dataclass

@@ -60,7 +60,7 @@ class PipelineConfig:
     frames: int | None = None  # frame-index strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); None: every frame of the window
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
     references: bool = True  # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
-    reference_steps: int = 1500  # the reference's steps at batch 32: about a student's 1000 steps at batch 16 in wall time
+    reference_steps: int = 1100  # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (measured)
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
     concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
     head: str = "flow"

@@ -141,3 +141,25 @@ def test_a_student_with_the_conv_stem_saves_and_loads_it(tmp_path):
     px = torch.randint(0, 255, (2, 2, 3, 64, 64), dtype=torch.uint8)
     with torch.no_grad():
         assert torch.equal(student.backbone(px, ["a", "b"])[2], again.backbone(px, ["a", "b"])[2])
+
+
+def test_the_image_readout_adds_every_image_token_to_the_action_queries_and_needs_them():
+    """image_readout=True (OFT): the action-query states depend on each image token through a position-specific linear
+    map; a flow student (no action queries) is refused."""
+    from dataclasses import replace
+
+    from fvla_rl.models import presets
+
+    torch.manual_seed(0)
+    pre = presets.get_preset("cpu", head="oft")
+    assert pre.student.backbone.image_readout  # the cpu preset's OFT student reads its image tokens
+    student = presets.build_student(pre).eval()
+    px = torch.randint(0, 255, (1, 2, 3, 64, 64), dtype=torch.uint8)
+    base = student.backbone(px, ["push"])[3]
+    with torch.no_grad():
+        student.backbone.image_readout.weight.zero_()
+        student.backbone.image_readout.bias.zero_()
+    assert not torch.allclose(student.backbone(px, ["push"])[3], base)  # the readout contributed
+    flow = presets.get_preset("cpu", head="flow")
+    with pytest.raises(ValueError, match="head=oft"):
+        presets.build_student(replace(flow, student=replace(flow.student, backbone=replace(flow.student.backbone, image_readout=True))))
