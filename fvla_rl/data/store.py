@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from fvla_rl import keys
+from fvla_rl.atomic import LockHeld, atomic_write, atomic_write_bytes, lock_file
 
 FORMAT_VERSION = 1
 META = "meta.json"
@@ -203,31 +204,12 @@ class _Column:
         return math.prod(self.shape) * torch.empty((), dtype=self.dtype).element_size()
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _disk_full(path: Path, needed: int, committed: int) -> StoreError:
     free = shutil.disk_usage(path).free
     return StoreError(
         f"disk full: {needed / MB:.1f} MB needed at {path}, {free / MB:.1f} MB free. The {committed} committed "
         "episodes are intact; free some space (or write into a store on a larger disk) and rerun."
     )
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``path`` as a whole or not at all: temporary file in the same directory, fsync, rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 class StoreFullError(StoreError):
@@ -402,13 +384,8 @@ class EpisodeStore:
             if self.writable:
                 want = rows * c.row_bytes
                 if not c.file.exists():
-                    c.file.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = c.file.with_name(c.file.name + ".tmp")
-                    with open(tmp, "wb") as f:  # sparse: blocks are reserved per episode by _reserve
-                        f.truncate(want)
-                        os.fsync(f.fileno())
-                    os.replace(tmp, c.file)
-                    _fsync_dir(c.file.parent)
+                    # sparse: blocks are reserved per episode by _reserve
+                    atomic_write(c.file, lambda f: f.truncate(want))
                 elif c.file.stat().st_size < want:  # committed rows are intact (checked): extend the tail
                     os.truncate(c.file, want)
             if rows == 0:
@@ -583,7 +560,7 @@ class EpisodeStore:
     def _commit(self) -> None:
         """``meta.json`` is the commit point and the only metadata file a commit writes."""
         try:
-            atomic_write(self.path / META, json.dumps(self.meta.to_json(), indent=1).encode())
+            atomic_write_bytes(self.path / META, json.dumps(self.meta.to_json(), indent=1).encode())
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
                 raise _disk_full(self.path, len(json.dumps(self.meta.to_json())), len(self.meta.episodes)) from exc
@@ -739,30 +716,20 @@ def _read_meta(meta_file: Path) -> StoreMeta:
 
 def _acquire_writer_lock(path: Path):
     """Exclusive ``flock`` on ``<store>/writer.lock``, holding the writer's pid; the writability check too."""
-    import fcntl
-
     lock = path / LOCK
     try:
-        f = open(lock, "a+b", buffering=0)
+        return lock_file(lock, note=f"{os.getpid()}\n")
+    except LockHeld as held:
+        raise StoreError(
+            f"the store at {path} is being written by process {held.holder or 'unknown'} (lock {lock}): a store has "
+            "one writer at a time. Wait for that process to finish (or stop it), or write into another store; readers "
+            "need no lock."
+        ) from None
     except OSError as exc:
         raise StoreError(
             f"the store at {path} cannot be written ({exc.strerror}): open it read-only to read it, or copy it "
             "to a writable location to add to it."
         ) from exc
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        holder = f.read(32).decode(errors="replace").strip() or "unknown"
-        f.close()
-        raise StoreError(
-            f"the store at {path} is being written by process {holder} (lock {lock}): a store has one writer at "
-            "a time. Wait for that process to finish (or stop it), or write into another store; readers need "
-            "no lock."
-        ) from None
-    f.truncate(0)
-    f.write(f"{os.getpid()}\n".encode())
-    return f
 
 
 def format_summary(summary: dict) -> str:

@@ -20,17 +20,16 @@ one and draws the same windows. Nothing here imports a model: the teacher is pas
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import logging
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
 import torch
 
 from fvla_rl import keys
+from fvla_rl.atomic import locked
 from fvla_rl.data.latents import CacheError, LatentCache, WindowCache
 
 log = logging.getLogger(__name__)
@@ -44,16 +43,10 @@ class TeacherCache(WindowCache):
     KIND = "teacher-embedding cache"
     REBUILD = "rerun `fvla align` with teacher_cache=true, which builds it again"
 
-    @contextmanager
     def writer_lock(self):
         """Exclusive ``flock`` of the one builder; a second builder of the same fingerprint waits, then reuses."""
         self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / f"{self.fingerprint}.lock", "a+b") as f:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+        return locked(self.root / f"{self.fingerprint}.lock", wait=True)
 
 
 def latents_digest(latents: LatentCache) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
@@ -12,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fvla_rl.atomic import atomic_write_json, atomic_write_text
+from fvla_rl.atomic import LockHeld, atomic_write_json, atomic_write_text, lock_file
 
 
 class RunError(RuntimeError):
@@ -74,18 +73,11 @@ class RunDir:
         since) is no change when the new value is its default, so runs started by older code still resume."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.path / ".lock", "a+")
         try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self._lock.seek(0)
-            holder = self._lock.read().strip() or "another process"
-            self._lock.close()
-            raise RunError(f"the run directory {self.path} is being written by {holder}; wait for it or use another run name") from None
-        self._lock.seek(0)
-        self._lock.truncate()
-        self._lock.write(f"pid {os.getpid()}\n")
-        self._lock.flush()
+            self._lock = lock_file(self.path / ".lock", note=f"pid {os.getpid()}\n")
+        except LockHeld as held:
+            raise RunError(f"the run directory {self.path} is being written by {held.holder or 'another process'}; "
+                           "wait for it or use another run name") from None
         cfg_path = self.path / "config.json"
         self.resumed = cfg_path.exists()
         if self.resumed:
@@ -146,8 +138,7 @@ class RunDir:
             self._metrics.close()
             self._metrics = None
         if not self._lock.closed:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
+            self._lock.close()  # releases the flock
 
     def __enter__(self) -> "RunDir":
         return self
