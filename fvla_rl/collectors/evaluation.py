@@ -188,7 +188,7 @@ class PolicyEvaluator:
 
         from fvla_rl.models.checkpoint import read_config
         from fvla_rl.models.policy import POLICY_KINDS
-        from fvla_rl.runs.checkpoint import rng_state, set_rng_state
+        from fvla_rl.rng import rng_state, set_rng_state
 
         demonstrator = str(policy_dir) == DEMONSTRATOR
         if not demonstrator:

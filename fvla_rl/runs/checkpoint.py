@@ -21,16 +21,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-import random
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from fvla_rl.atomic import atomic_write_json, fsync_dir
+from fvla_rl.rng import rng_state, set_rng_state
 from fvla_rl.runs.rundir import RunError
 
 LATEST = "latest.json"
@@ -60,21 +59,6 @@ def check_finite(losses: dict[str, torch.Tensor | float], step: int, last_checkp
     if bad:
         kept = f"the last good checkpoint (step {last_checkpoint}) is kept" if last_checkpoint else "no checkpoint was written yet"
         raise NonFiniteLossError(f"non-finite loss at step {step}: {bad}; the run stopped and {kept}.")
-
-
-def rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str, Any], optimizer=None, scheduler=None,

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 
 from fvla_rl.data.mixture import StoreSpec, store_specs
+from fvla_rl.rng import rng_state, set_rng_state
 from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, sharded, stream_seeds
 
 
@@ -200,14 +201,10 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
 
 
 def _rank_state(generators: dict) -> dict:
-    from fvla_rl.runs.checkpoint import rng_state
-
     return {"rng": rng_state(), "generators": {k: g.get_state() for k, g in generators.items()}}
 
 
 def _restore_rank_state(state: dict, generators: dict) -> None:
-    from fvla_rl.runs.checkpoint import set_rng_state
-
     for k, g in generators.items():
         g.set_state(state["generators"][k])
     set_rng_state(state["rng"])
