@@ -12,31 +12,9 @@ from collections import deque
 from typing import Iterable, Iterator
 
 from fvla_rl.collectors.workers import EpisodeResult, EpisodeWorker, ray_worker_class
+from fvla_rl.ray_init import init_ray  # also reached as fvla_rl.collectors.pool.init_ray by the stages (and tests)
 
 log = logging.getLogger(__name__)
-
-
-def init_ray(num_cpus: int | None = None, address: str | None = None) -> None:
-    """Start (or join) Ray; with Ray already up, check it has ``num_cpus`` CPUs for the workers.
-
-    Each worker actor asks for one CPU: on a Ray with fewer CPUs than workers the extra actors would
-    wait forever for a CPU, so that is an error here rather than a hang.
-    """
-    import ray
-
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=num_cpus, log_to_driver=False, include_dashboard=False,
-                     configure_logging=True, logging_level=logging.WARNING)
-    have = ray.cluster_resources().get("CPU", 0)
-    if num_cpus and have < num_cpus:
-        raise RuntimeError(
-            f"Ray is already running with {have:g} CPUs but {num_cpus} workers need one each: "
-            "call fvla_rl.collectors.pool.init_ray(num_cpus=N) with the largest worker count first, "
-            "ray.shutdown() before starting more workers, or join a cluster with enough CPUs."
-        )
 
 
 class WorkerPool:

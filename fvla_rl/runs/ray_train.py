@@ -19,6 +19,8 @@ import os
 from dataclasses import asdict, replace
 from pathlib import Path
 
+from fvla_rl.ray_init import init_ray
+
 
 def in_ray_train() -> bool:
     """True inside a Ray Train worker (where the stage runs as one rank)."""
@@ -31,8 +33,6 @@ def run_on_ray_train(stage: str, fn, cfg):
     import torch
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
-
-    from fvla_rl.collectors.pool import init_ray
 
     init_ray(None if cfg.ray_address else cfg.ray_workers, cfg.ray_address)
     run_root = Path(cfg.run_root).resolve()
