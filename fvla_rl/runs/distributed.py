@@ -117,11 +117,11 @@ class _ShardedLoss(torch.nn.Module):
 
 
 def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torch.nn.Module | None = None,
-         bf16: bool = False) -> torch.nn.Module:
+         bf16: bool = False, units: tuple[type[torch.nn.Module], ...] = ()) -> torch.nn.Module:
     """The loss module to train through: itself in one process; with several ranks in DistributedDataParallel
     (``parallel="ddp"``) or sharded by FSDP2 (``"fsdp"``: ``model``, which holds every trained parameter of the loss,
-    block by block (:func:`shard_units`), then the rest of it as the root; ``bf16``: compute in bf16, reduce
-    gradients in fp32).
+    block by block (:func:`shard_units` of ``units``, the stage's :data:`fvla_rl.models.sharding.FSDP_UNITS`), then
+    the rest of it as the root; ``bf16``: compute in bf16, reduce gradients in fp32).
 
     DDP's ``find_unused_parameters``: parts of a model may not take part in a loss (a VLM's unused output head, a
     frozen teacher has no gradients anyway); buffers are constants here (normaliser statistics), not broadcast."""
@@ -133,7 +133,7 @@ def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torc
         mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if bf16 else MixedPrecisionPolicy()
         if model is None:
             raise ValueError("parallel='fsdp' needs the model whose parameters the loss trains (wrap(..., model=...))")
-        for unit in shard_units(model):
+        for unit in shard_units(model, units):
             fully_shard(unit, mp_policy=mp)
         return fully_shard(_ShardedLoss(loss, model), mp_policy=mp)
     if parallel != "ddp":
@@ -144,23 +144,15 @@ def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torc
     return DistributedDataParallel(_Outputs(loss), device_ids=device_ids, find_unused_parameters=True, broadcast_buffers=False)
 
 
-def shard_units(model: torch.nn.Module) -> list[torch.nn.Module]:
+def shard_units(model: torch.nn.Module, units: tuple[type[torch.nn.Module], ...] = ()) -> list[torch.nn.Module]:
     """The blocks FSDP gathers one at a time, innermost first: the Transformer blocks a Hugging Face model names in
-    ``_no_split_modules`` (Qwen3-VL's decoder layers and vision blocks), our own Transformer layers, cross-attention
-    and DiT blocks, the student's VLM backbone (the rest of it: embeddings, output head, action queries) and its
-    adapter. The root keeps what is left (the action head, the gates, positions).
-
-    Each unit is entered through its ``forward`` (what FSDP hooks), and the parameters a unit holds directly have
-    one dtype (FSDP's requirement): the paper preset's VLM is bf16, its adapter and action head fp32. The action
-    heads are not units: the losses call ``head.loss``, not its forward."""
-    from fvla_rl.models.heads import DiTBlock
-    from fvla_rl.models.layers import CrossAttention
-    from fvla_rl.models.student import Adapter, VLMBackbone
-
+    ``_no_split_modules`` (Qwen3-VL's decoder layers and vision blocks) and every submodule of one of the classes
+    ``units`` (the stages pass :data:`fvla_rl.models.sharding.FSDP_UNITS`: our Transformer layers, cross-attention
+    and DiT blocks, the student's VLM backbone and its adapter; why those: that module's docstring). The root keeps
+    what is left (the action head, the gates, positions). Passed in, so that this runner imports no model class."""
     hf_blocks = {name for m in model.modules() for name in (getattr(m, "_no_split_modules", None) or [])}
-    ours = (torch.nn.TransformerEncoderLayer, CrossAttention, DiTBlock, Adapter, VLMBackbone)
-    units = [m for m in model.modules() if (type(m).__name__ in hf_blocks or isinstance(m, ours)) and m is not model]
-    return units[::-1]  # inner blocks first: a block sharded after its parent would find its parameters taken
+    found = [m for m in model.modules() if (type(m).__name__ in hf_blocks or isinstance(m, units)) and m is not model]
+    return found[::-1]  # inner blocks first: a block sharded after its parent would find its parameters taken
 
 
 def sharded(module: torch.nn.Module) -> bool:

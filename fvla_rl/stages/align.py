@@ -113,6 +113,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.gating import TokenLayout
     from fvla_rl.models.policy import FutureVLAPolicy
+    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.teacher import Teacher
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import AlignLoss
@@ -173,7 +174,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     if teacher is not None:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device))
+    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     generators = {**samplers, **augment_generator(cfg, ranks)}

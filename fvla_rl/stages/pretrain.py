@@ -87,6 +87,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.gating import TokenLayout
     from fvla_rl.models.normalizer import normalizer_extra
+    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
@@ -118,7 +119,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     model = presets.build_jvpm(preset, layout=layout).to(device)
     rep = graphs.make_pretrain_representation(model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = PretrainLoss(rep, model.head, cfg.recon_weight, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, model, uses_bf16(cfg.precision, device))
+    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, model, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     run, start, logger = open_run("pretrain", cfg, ranks, {"model": model}, opt, sched, samplers,

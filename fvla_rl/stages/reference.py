@@ -60,6 +60,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     from fvla_rl.data.mixture import StoreMixture
     from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.reference import ReferenceConfig, ReferencePolicyNet
+    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.objectives import BCLoss
     from fvla_rl.runs import distributed
     from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
@@ -86,7 +87,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
                                              layers=cfg.layers, action_dim=action_dim, proprio_dim=proprio_dim(cfg, mix),
                                              resolution=store.meta.resolution)).to(device)
     loss_fn = BCLoss(net, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, net, uses_bf16(cfg.precision, device))
+    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, net, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     generators = {**samplers, **augment_generator(cfg, ranks)}

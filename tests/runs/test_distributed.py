@@ -181,11 +181,12 @@ def test_fsdp_units_are_the_students_blocks_backbone_and_adapter_each_holding_on
     from dataclasses import replace
 
     from fvla_rl.models import presets
+    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.student import Adapter, VLMBackbone
 
     p = presets.get_preset("cpu", head="flow")
     student = presets.build_student(replace(p, student=replace(p.student, backbone=replace(p.student.backbone, dtype="bfloat16"))))
-    units = shard_units(student)
+    units = shard_units(student, FSDP_UNITS)
     kinds = [type(u).__name__ for u in units]
     assert kinds.count("Qwen3VLTextDecoderLayer") == len(student.backbone.vlm.model.language_model.layers)
     assert "Qwen3VLVisionBlock" in kinds and student.head not in units
