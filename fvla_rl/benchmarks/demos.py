@@ -6,7 +6,7 @@
 Prints a markdown table (one row per task) and, on its last line, the ratio of planned episodes
 that conversion kept. ``--quick`` (2 tasks x 1 seed at 64x64) finishes in well under a minute.
 ``--compare-planning`` also times planning directly in a rendering ``pd_joint_pos`` env against the
-recorder's state-only planner + rendering replay (the choice documented in fvla_rl.data.demos).
+recorder's state-only planner + rendering replay (the choice documented in fvla_rl.envs.demos).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def _quiet() -> None:
 
 
 def bench_task(task: str, seeds: list[int], resolution: int, control_mode: str) -> dict:
-    from fvla_rl.data.demos import DemoRecorder
+    from fvla_rl.envs.demos import DemoRecorder
 
     rec = DemoRecorder(task, resolution=resolution, control_mode=control_mode)
     results = [rec.record(s) for s in seeds]
@@ -64,7 +64,7 @@ def bench_task(task: str, seeds: list[int], resolution: int, control_mode: str) 
 
 def compare_planning(task: str, seeds: list[int], resolution: int) -> str:
     """Direct: plan in a rendering pd_joint_pos env. Separate: state-only plan + rendering replay."""
-    from fvla_rl.data.demos import DemoRecorder, solution_for
+    from fvla_rl.envs.demos import DemoRecorder, solution_for
     from fvla_rl.envs.maniskill import make_gym_env
 
     rec = DemoRecorder(task, resolution=resolution, control_mode="pd_joint_pos")

@@ -56,7 +56,7 @@ class EpisodeWorker:
     def demo(self, task: str, seed: int, frames: bool = True) -> EpisodeResult:
         """A motion-planning demonstration converted to the policy control mode; ``frames=False``: re-executed without
         rendering and without the episode (the demonstrator row of an evaluation needs only success and length)."""
-        from fvla_rl.data.demos import DemoRecorder
+        from fvla_rl.envs.demos import DemoRecorder
 
         t0 = time.perf_counter()
         rec = self._recorders.get((task, frames))

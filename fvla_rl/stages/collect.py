@@ -67,7 +67,7 @@ class CollectConfig:
 
     def validate(self) -> None:
         """Every setting that would fail later (in a worker, or at the first commit), refused now."""
-        from fvla_rl.data.demos import SUPPORTED_DEMO_TASKS
+        from fvla_rl.envs.demos import SUPPORTED_DEMO_TASKS
         from fvla_rl.models.tokenizer import SPATIAL_FACTOR
 
         # Empty work is refused rather than done: it used to create an empty store and report success, which
@@ -182,7 +182,7 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
     from tqdm.auto import tqdm
 
     from fvla_rl.collectors.pool import WorkerPool
-    from fvla_rl.data.demos import demo_refusal
+    from fvla_rl.envs.demos import demo_refusal
     from fvla_rl.envs.maniskill import instruction_for
 
     jobs, need = plan_jobs(store, cfg)

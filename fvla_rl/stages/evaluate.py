@@ -87,7 +87,7 @@ def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
     if not tasks:
         raise ValueError("no tasks to evaluate: pass tasks=[...] or the training store=...")
     if demonstrator:
-        from fvla_rl.data.demos import SUPPORTED_DEMO_TASKS
+        from fvla_rl.envs.demos import SUPPORTED_DEMO_TASKS
 
         if unplanned := [t for t in tasks if t not in SUPPORTED_DEMO_TASKS]:
             raise ValueError(f"policy=demonstrator needs ManiSkill's motion-planning solution of each task; {unplanned} have none "

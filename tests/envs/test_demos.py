@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fvla_rl import keys
-from fvla_rl.data.demos import SUPPORTED_DEMO_TASKS, DemoRecorder, supported_task
+from fvla_rl.envs.demos import SUPPORTED_DEMO_TASKS, DemoRecorder, supported_task
 
 R = 64
 
@@ -24,7 +24,7 @@ def test_supported_tasks_cover_required():
 
 
 def test_a_demo_that_succeeds_within_min_demo_steps_frames_is_refused_and_a_longer_one_kept(make_episode):
-    from fvla_rl.data.demos import demo_refusal
+    from fvla_rl.envs.demos import demo_refusal
 
     solved_at_reset = make_episode(1)  # success on the first step, as a recorder ends a scene solved at reset
     assert bool(solved_at_reset[keys.NEXT, keys.SUCCESS][0])
