@@ -136,7 +136,7 @@ COMMANDS = {
     "analyze": _analyze,
     "store-summary": _store_summary,
     "sweep-summary": _sweep_summary,
-    "ablation-table": _main_of("fvla_rl.runs.ablation"),
+    "ablation-table": _main_of("fvla_rl.analysis.ablation"),
     "export-video": _export_video,
     "import-lerobot": _main_of("fvla_rl.data.lerobot"),
     "check": lambda argv: importlib.import_module("fvla_rl.envs.check").main(),

@@ -11,6 +11,9 @@ directories and a store, computes it on held-out windows and writes ``<name>.jso
     robustness_cli.py  ``fvla analyze robustness MODEL_DIR [MODEL_DIR ...]``
     loading.py     what the commands share: model directories, their run's held-out split, window grids, the
                    teacher's tokenizer and latent cache, labels
+    ablation.py    ``fvla ablation-table SWEEP_DIR [SWEEP_DIR ...]``: an ablation table (Tab. 5, 11, 13, Fig. 4/5) from
+                   pipeline sweeps over variants x training seeds (reads trial summaries, trains nothing)
 
-Imports point one way: this package uses ``data`` and ``models``; only ``fvla_rl.cli`` imports it.
+Imports point one way: this package sits above the stages (it reads their config defaults) and uses everything
+below them; only ``fvla_rl.cli`` imports it (docs/architecture.md).
 """

@@ -7,7 +7,7 @@ import statistics
 import pytest
 
 from fvla_rl.collectors.evaluation import wilson_interval
-from fvla_rl.runs.ablation import BASE, D, FULL, PAPER, WO_JVPM, build_table, format_markdown, load_trials, main, variant_of
+from fvla_rl.analysis.ablation import BASE, D, FULL, PAPER, WO_JVPM, build_table, format_markdown, load_trials, main, variant_of
 from fvla_rl.stages.pipeline import PipelineConfig, make_summary
 
 TASKS = ("PickCube-v1", "PushCube-v1")
