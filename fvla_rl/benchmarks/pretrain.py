@@ -7,7 +7,8 @@
    validation on 4 held-out batches every 50, a checkpoint every 100 and at the end; wandb offline), reading
    the latent cache. Its loop is timed from the first batch it samples to the end of its last checkpoint,
    split into sampling / forward / backward+step / grad clip / metrics / logging / validation / checkpoint
-   by wrapping those library functions (the stage code is not changed). The time outside forward and
+   by the timing spans the training loop emits (:func:`fvla_rl.runs.train.fit`, :mod:`fvla_rl.spans`; the stage
+   code is not changed). The time outside forward and
    backward+step is a second overhead figure, measured within the same steps and so immune to the load
    drifting between the stage and the bare step on a shared machine.
 3. The bare step (:func:`fvla_rl.benchmarks.common.bare_step`, as ``fvla bench model`` times it): forward,
@@ -35,36 +36,39 @@ import argparse
 import os
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 
 from fvla_rl.benchmarks.common import bare_step, count_flops, matmul_flops_per_s, time_call
+from fvla_rl.spans import Span, SpanRecorder
 
 STEP = "backward+step"  # backward, AdamW step, scheduler step and the finite-loss check (train_step less its forward and clipping)
 PHASES = ("sampling", "forward", STEP, "grad clip", "metrics", "logging", "validation", "checkpoint")
 
 
-class LoopTimer:
-    """Wall time of each phase of the stage's loop, from the wrapped library functions' calls."""
+# the phase each span of the training loop (fvla_rl.runs.train.fit and train_step) is counted as
+PHASE_OF_SPAN = {"sampling": "sampling", "forward": "forward", "train_step": STEP, "grad_clip": "grad clip",
+                 "step_metrics": "metrics", "log": "logging", "validation": "validation", "checkpoint": "checkpoint"}
+
+
+class LoopTimer(SpanRecorder):
+    """Wall time of each phase of the stage's loop, from the spans the loop emits while the timer is active."""
 
     def __init__(self):
-        self.calls: list[tuple[str, float, float]] = []  # (phase, start, end)
+        super().__init__()
+        self.calls: list[tuple[str, float, float]] = []  # (phase, start, end), in the order the spans end
         self.first_batch = self.last_batch = None
 
-    def wrap(self, phase: str, fn, keep_batch: bool = False):
-        def timed(*args, **kwargs):
-            if phase == STEP and self.first_batch is None:
-                self.first_batch = self.last_batch  # the batch of the loop's first step
-            t0 = time.perf_counter()
-            out = fn(*args, **kwargs)
-            self.calls.append((phase, t0, time.perf_counter()))
-            if keep_batch:
-                self.last_batch = out
-            return out
-
-        return timed
+    def add(self, span: Span) -> None:
+        phase = PHASE_OF_SPAN.get(span.name)
+        if phase is None:
+            return
+        if phase == "sampling":
+            self.last_batch = span.value
+        elif phase == STEP and self.first_batch is None:
+            self.first_batch = self.last_batch  # the batch of the loop's first step
+        self.calls.append((phase, span.start, span.end))
 
     def loop(self) -> tuple[float, dict[str, float]]:
         """(loop wall seconds, seconds per phase): from the sample before the first optimizer step to the end of
@@ -88,31 +92,6 @@ class LoopTimer:
             if p in ("grad clip", "forward") and inside(s, e, STEP):
                 per[STEP] -= e - s
         return t1 - t0, per
-
-
-@contextmanager
-def timed_stage(timer: LoopTimer):
-    """Wrap the library functions the pretrain loop calls (imported by the stage at call time)."""
-    import fvla_rl.runs as runs
-    import fvla_rl.runs.train as train
-    from fvla_rl.data.latents import CachedClipSampler
-    from fvla_rl.objectives.pretrain import PretrainLoss
-    from fvla_rl.runs.logging import RunLogger
-
-    targets = [(CachedClipSampler, "sample", "sampling", dict(keep_batch=True)),
-               (PretrainLoss, "forward", "forward", {}),
-               (train, "train_step", STEP, {}), (torch.nn.utils, "clip_grad_norm_", "grad clip", {}),
-               (train, "step_metrics", "metrics", {}),
-               (RunLogger, "log", "logging", {}), (train, "validation_losses", "validation", {}),
-               (runs, "save_checkpoint", "checkpoint", {})]
-    saved = [(owner, name, getattr(owner, name)) for owner, name, _, _ in targets]
-    for owner, name, phase, kw in targets:
-        setattr(owner, name, timer.wrap(phase, getattr(owner, name), **kw))
-    try:
-        yield timer
-    finally:
-        for owner, name, fn in saved:
-            setattr(owner, name, fn)
 
 
 def build_bench_store(path: Path, episodes: int, length: int, resolution: int, horizon: int) -> None:
@@ -210,7 +189,7 @@ def main(argv=None) -> None:
             cfg = PretrainConfig(store=str(store), run_root=tmp, name="bench", model=args.model, batch_size=batch, steps=steps,
                                  logger=args.logger, progress=False, threads=args.threads, device=args.device)
             t = time.perf_counter()
-            with timed_stage(LoopTimer()) as timer:
+            with LoopTimer() as timer:
                 res = pretrain(cfg)
             end_to_end = time.perf_counter() - t
         loop_s, per = timer.loop()

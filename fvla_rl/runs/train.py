@@ -12,6 +12,7 @@ import torch
 
 from fvla_rl.data.mixture import StoreSpec, store_specs
 from fvla_rl.rng import rng_state, set_rng_state
+from fvla_rl.spans import span
 from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, sharded, stream_seeds
 
 
@@ -248,7 +249,7 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
     outs, n = [], len(micro_batches)
     for j, batch in enumerate(micro_batches):
         with no_sync(loss, last=j == n - 1):
-            with autocast(precision, device or torch.device("cpu")):
+            with autocast(precision, device or torch.device("cpu")), span("forward"):
                 out = loss(batch)
             losses = {k: v for k, v in out.items() if k.startswith("loss_")}
             if any_rank(not all(bool(torch.isfinite(v).all()) for v in losses.values()), ranks):
@@ -257,10 +258,11 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
                                          f"last good checkpoint (step {last_checkpoint}) is kept")
             (sum(losses.values()) / n).backward()
         outs.append({k: v.detach() for k, v in out.items()})
-    if isinstance(params, dict):
-        grad_norm = {name: torch.nn.utils.clip_grad_norm_(group, grad_clip) for name, group in params.items()}
-    else:
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    with span("grad_clip"):
+        if isinstance(params, dict):
+            grad_norm = {name: torch.nn.utils.clip_grad_norm_(group, grad_clip) for name, group in params.items()}
+        else:
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
     optimizer.step()
     scheduler.step()
     out = {k: sum(o[k] for o in outs) / n for k in outs[0]}
@@ -288,6 +290,13 @@ def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda 
     if sharded(loss_fn):
         loss_fn.reshard()  # FSDP's root keeps its weights gathered after a forward that has no backward to free them
     return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
+
+
+def _draw(stream):
+    """``stream.sample()`` timed as the loop's ``sampling`` phase (the batch is the span's value)."""
+    with span("sampling") as s:
+        s.value = stream.sample()
+    return s.value
 
 
 @dataclass
@@ -333,7 +342,10 @@ def fit(loop: TrainLoop) -> dict:
     policy): sample, forward, backward, clip and step (:func:`train_step`), log every ``log_every`` steps with the
     held-out losses every ``val_every``, checkpoint every ``checkpoint_every`` and at the last step, then the model
     directory. The distributed rules live here once: under FSDP every rank takes part in validation, gathers and
-    saves; otherwise rank 0 alone validates and writes. Returns the last logged metrics."""
+    saves; otherwise rank 0 alone validates and writes. Returns the last logged metrics.
+
+    Each phase of a step is a :func:`fvla_rl.spans.span` (``sampling``, ``train_step`` with its ``forward`` and
+    ``grad_clip``, ``step_metrics``, ``validation``, ``log``, ``checkpoint``): what ``fvla bench pretrain`` times."""
     from pathlib import Path
 
     from tqdm.auto import tqdm
@@ -353,23 +365,29 @@ def fit(loop: TrainLoop) -> dict:
     try:
         for step in range(loop.start + 1, cfg.steps + 1):
             scheduled = loop.before_step(step) if loop.before_step else {}
-            batches = [prepare(s.sample()) for s in loop.streams]
-            out, total, grad_norm = train_step(loop.train_loss, batches, loop.optimizer, loop.scheduler, loop.model.parameters(),
-                                               cfg.grad_clip, step, last_ckpt, ranks, cfg.precision, device)
+            batches = [prepare(_draw(s)) for s in loop.streams]
+            with span("train_step"):
+                out, total, grad_norm = train_step(loop.train_loss, batches, loop.optimizer, loop.scheduler, loop.model.parameters(),
+                                                   cfg.grad_clip, step, last_ckpt, ranks, cfg.precision, device)
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {**distributed.mean_over_ranks(step_metrics(out, total, loop.optimizer, grad_norm, seen, t0), ranks),
+                with span("step_metrics"):
+                    metrics = step_metrics(out, total, loop.optimizer, grad_norm, seen, t0)
+                metrics = {**distributed.mean_over_ranks(metrics, ranks),
                            **scheduled, **mixture_metrics(loop.streams), **(loop.log_extra() if loop.log_extra else {})}
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
-                    metrics.update(validation_losses(loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches,
-                                                     lambda b: prepare(b, train=False)))
-                loop.logger.log(metrics, step)
+                    with span("validation"):
+                        metrics.update(validation_losses(loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches,
+                                                         lambda b: prepare(b, train=False)))
+                with span("log"):
+                    loop.logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
             if loop.after_log:
                 loop.after_log(step)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save_rank_checkpoint(loop.run, step, models, loop.optimizer, loop.scheduler, loop.generators, ranks)
+                with span("checkpoint"):
+                    save_rank_checkpoint(loop.run, step, models, loop.optimizer, loop.scheduler, loop.generators, ranks)
                 last_ckpt = step
             bar.update(1)
     finally:
