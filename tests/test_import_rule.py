@@ -167,3 +167,18 @@ def test_the_check_resolves_relative_imports_skips_type_checking_blocks_and_refu
 def test_the_layer_table_is_read_from_the_page():
     doc = f"{SECTION}\n\n| layer | parts | what |\n| --- | --- | --- |\n| 0 | `keys` `atomic` | leaves |\n| 1 | `data` | nouns |\n\n## Next"
     assert read_layers(doc) == [("keys", "atomic"), ("data",)]
+
+
+HEAVY = ("torch", "ray", "mani_skill", "sapien", "transformers", "diffusers", "wandb", "hydra", "omegaconf", "cv2")
+
+
+@pytest.mark.parametrize("module", ["fvla_rl", "fvla_rl.cli"])
+def test_importing_the_package_and_its_cli_loads_no_heavy_library(module):
+    """The page's "importing fvla_rl is cheap": `fvla --help` and `import fvla_rl` load none of these (a fresh process,
+    since this one has them all)."""
+    import subprocess
+    import sys
+
+    code = f"import sys, {module}; print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
+    assert out == [], f"import {module} loads {out}: import them inside the function that needs them"
