@@ -36,7 +36,7 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.atomic import atomic_write, atomic_write_json, fsync_dir
-from fvla_rl.data.clips import ClipSampler, window_starts
+from fvla_rl.data.clips import ClipSampler, frame_offsets, window_starts
 from fvla_rl.data.store import EpisodeStore
 
 log = logging.getLogger(__name__)
@@ -378,8 +378,6 @@ def store_latent_cache(store: EpisodeStore, tokenizer, horizon: int, frames: int
     """The store's latent cache of ``tokenizer`` for this frame strategy; refuses, with the command that builds it, when
     absent. ``tokenizer_dir``: where ``tokenizer`` was loaded from; when it is not the store's own fitted one (another
     store's, in a mixture), the command caches this store with it instead of fitting a new one."""
-    from fvla_rl.data.clips import frame_offsets
-
     root = Path(store.path) / "latents"
     cache = LatentCache(root, cache_fingerprint(tokenizer, frame_offsets(horizon, frames)))
     if not cache.exists:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 
 from fvla_rl import keys
+from fvla_rl.envs.maniskill import make_env
 
 REWARD_MODES = ("sparse", "normalized_dense", "dense")
 
@@ -60,8 +61,6 @@ def make_chunk_env(task: str, *, execute_steps: int, gamma: float, reward_mode: 
     (the collector's) are a fixed sequence per seed. ``num_envs > 1``: ManiSkill's batched GPU env (CUDA only).
     ``lite_wrist_camera`` / ``render_backend``: as make_env's (RL passes its store's render settings)."""
     from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
-
-    from fvla_rl.envs.maniskill import make_env
 
     if reward_mode not in REWARD_MODES:
         raise ValueError(f"reward_mode must be one of {REWARD_MODES} (sparse: 1 on success; normalized_dense: "

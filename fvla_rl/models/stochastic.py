@@ -61,7 +61,7 @@ from torch.distributions import Distribution, Independent, Normal, constraints
 from fvla_rl import keys
 from fvla_rl.models.heads import ActionHead, FlowMatchingHead, OFTHead
 from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
-from fvla_rl.models.policy import head_conditioning, read_observation
+from fvla_rl.models.policy import FutureVLAPolicy, head_conditioning, read_observation
 from fvla_rl.models.student import StudentVLA
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -365,8 +365,6 @@ class RLActor(nn.Module):
                         value_hidden: int = 256) -> "RLActor":
         """From a student model directory with normaliser statistics (as :meth:`FutureVLAPolicy.from_pretrained`;
         a mixture's student needs ``task`` to pick its store's statistics)."""
-        from fvla_rl.models.policy import FutureVLAPolicy
-
         policy = FutureVLAPolicy.from_pretrained(directory, task=task)
         if policy.normalizer is None:
             raise ValueError(f"{directory} was trained on a mixture of stores {policy.normalizers.names}: pass task=... "

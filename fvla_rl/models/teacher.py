@@ -20,7 +20,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from fvla_rl.models.checkpoint import read_config
 from fvla_rl.models.gating import JointVisuomotorEncoder
+from fvla_rl.models.jvpm import JVPModel
 
 
 def pool_tokens(x: torch.Tensor, num_tokens: int | None) -> torch.Tensor:
@@ -74,9 +76,6 @@ class Teacher(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str | Path, target_tokens: int | None = None, device: str = "cpu") -> "Teacher":
         """The encoder of a pretrain model directory (:class:`fvla_rl.models.jvpm.JVPModel`)."""
-        from fvla_rl.models.checkpoint import read_config
-        from fvla_rl.models.jvpm import JVPModel
-
         raw = read_config(directory, JVPModel.KIND)
         teacher = cls(JVPModel.from_pretrained(directory, device).encoder, target_tokens)
         teacher.source = {"weights": raw["weights"], "config": raw["config"]}

@@ -19,6 +19,7 @@ from torch import nn
 
 from fvla_rl import keys
 from fvla_rl.models.tokenizer import VideoTokenizer, _import_wan, check_clip_frames, wan_vae_config
+from fvla_rl.schedules import warmup_cosine
 
 if TYPE_CHECKING:  # annotations only: models import no data code at run time
     from fvla_rl.data.clips import ClipSampler
@@ -64,8 +65,6 @@ def reconstruction_psnr(vae: nn.Module, clips: list[torch.Tensor]) -> float:
 
 def lr_factor(schedule: str, steps: int, warmup_steps: int = 0) -> Callable[[int], float]:
     """Multiplier of the base learning rate at a step (``LambdaLR``): constant, or warm-up + cosine to 5%."""
-    from fvla_rl.schedules import warmup_cosine
-
     if schedule not in ("constant", "cosine"):
         raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {schedule!r}")
     if schedule == "cosine":

@@ -36,6 +36,9 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from fvla_rl import keys
+from fvla_rl.models.policy import read_observation
+from fvla_rl.models.stochastic import executed_mask
+from fvla_rl.objectives.macro import macro_gae_from_returns
 
 
 def _rows(batch: TensorDictBase) -> TensorDictBase:
@@ -59,8 +62,6 @@ def score_batch(actor, batch: TensorDictBase, chunk: int, reference=None, execut
 
     Returns ``{"logprob_gap": max |recomputed - recorded| log-prob}``: 0 up to float noise when the batch was
     collected with these weights (sync collection), the check that workers and learner compute one policy."""
-    from fvla_rl.models.stochastic import executed_mask
-
     b = _rows(batch)
     w, t = b.shape
     if executed is not None:
@@ -125,8 +126,6 @@ def _next_values(actor, b: TensorDictBase, values: torch.Tensor, chunk: int) -> 
 
 def _observation(actor, td: TensorDictBase):
     """``(pixels, instructions, proprio)`` of a flat batch, as the actor's own forward reads them."""
-    from fvla_rl.models.policy import read_observation
-
     pixels, instructions, proprio, _ = read_observation(td, actor.use_state)
     return pixels, instructions, proprio
 
@@ -147,8 +146,6 @@ def add_advantages(batch: TensorDictBase, executed: torch.Tensor, gamma: float, 
     value targets stay in return units). Returns the batch's diagnostics before any update: ``explained_variance``
     of the scored values for the targets (1 - Var(target - V) / Var(target); the critic has not seen this batch),
     and the raw advantages' ``advantage_mean`` and ``advantage_std``."""
-    from fvla_rl.objectives.macro import macro_gae_from_returns
-
     b = _rows(batch)
     nxt = b[keys.NEXT]
     adv, target = macro_gae_from_returns(nxt[keys.REWARD], executed.view(b.shape), b[keys.STATE_VALUE],

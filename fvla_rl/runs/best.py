@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 from fvla_rl.atomic import atomic_write_json
+from fvla_rl.models.checkpoint import CheckpointError, read_config
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +39,6 @@ class BestCheckpoint:
             self._check_weights()
 
     def _check_weights(self) -> None:
-        from fvla_rl.models.checkpoint import CheckpointError, read_config
-
         try:
             on_disk = read_config(self.dir)["weights"]
         except CheckpointError:
@@ -52,8 +51,6 @@ class BestCheckpoint:
     def offer(self, step: int, results: dict, save: Callable[[Path], None]) -> bool:
         """Record the evaluation of ``step`` (:class:`~fvla_rl.collectors.evaluation.PolicyEvaluator` results);
         if its overall success beats the best so far, ``save(model_best_dir)`` and rewrite best.json. True if it did."""
-        from fvla_rl.models.checkpoint import read_config
-
         overall = results["overall"]
         evals = [e for e in (self.best or {}).get("evals", []) if e["step"] != step] + [{"step": step, "success_rate": overall["success_rate"]}]
         better = self.best is None or overall["success_rate"] > self.best["success_rate"]

@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from fvla_rl.atomic import atomic_write_json, fsync_dir
+from fvla_rl.models.checkpoint import CONFIG
 from fvla_rl.rng import rng_state, set_rng_state
 from fvla_rl.runs.rundir import RunError
 
@@ -142,8 +143,6 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     import json
 
     from safetensors import safe_open
-
-    from fvla_rl.models.checkpoint import CONFIG
 
     path = Path(path)
     state_file = path / "state.pt"

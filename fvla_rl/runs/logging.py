@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from fvla_rl.atomic import atomic_write_text
 from fvla_rl.runs.rundir import RunDir
 
 
@@ -43,8 +44,6 @@ def _run_id(run: RunDir) -> str:
     path = run.path / "wandb_id.txt"
     if not path.exists():
         import uuid
-
-        from fvla_rl.atomic import atomic_write_text
 
         atomic_write_text(path, uuid.uuid4().hex[:12])
     return path.read_text().strip()

@@ -19,6 +19,8 @@ import math
 import traceback
 from pathlib import Path
 
+from fvla_rl.atomic import atomic_write, atomic_write_json
+
 TRIAL = "trial.json"
 
 
@@ -53,8 +55,6 @@ def sweep_tags() -> list[str]:
 def record_trial(result=None, value: float | None = None, error: BaseException | None = None) -> None:
     """Write this multirun job's ``trial.json`` (atomically) in its Hydra output directory."""
     from hydra.core.hydra_config import HydraConfig
-
-    from fvla_rl.atomic import atomic_write_json
 
     out = Path(HydraConfig.get().runtime.output_dir)
     if error is not None:
@@ -147,8 +147,6 @@ def plot_summary(rows: list[dict], path: str | Path) -> Path | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from fvla_rl.atomic import atomic_write
 
     def as_float(v):
         try:

@@ -6,14 +6,25 @@ validation losses."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from contextlib import ExitStack
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
 
 import torch
 
-from fvla_rl.data.mixture import StoreSpec, store_specs
+from fvla_rl.data.mixture import MixtureSource, StoreSpec, store_specs
+from fvla_rl.data.stats import store_statistics
+from fvla_rl.models.checkpoint import load_weights, read_config
+from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
 from fvla_rl.rng import rng_state, set_rng_state
+from fvla_rl.runs import distributed
+from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite, load_checkpoint, save_checkpoint
+from fvla_rl.runs.distributed import (PARALLEL, Ranks, any_rank, barrier, full_optimizer_state, full_weights, gather,
+                                      load_full_state, no_sync, sharded, stream_seeds)
+from fvla_rl.runs.logging import RunLogger
+from fvla_rl.runs.plots import plot_metrics
+from fvla_rl.runs.rundir import RunDir
 from fvla_rl.spans import span
-from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, sharded, stream_seeds
 
 
 @dataclass
@@ -56,8 +67,6 @@ class TrainLoopConfig:
     parallel: str = "ddp"
 
     def __post_init__(self):
-        from fvla_rl.runs.distributed import PARALLEL
-
         if self.parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {', '.join(PARALLEL)}, got {self.parallel!r}")
         if self.ray_workers < 0:
@@ -90,9 +99,6 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
 def make_normalizer(mix, mode: str):
     """The normaliser of a :class:`~fvla_rl.data.mixture.StoreMixture`: its store's statistics for one store
     (a :class:`~fvla_rl.models.normalizer.Normalizer`), each store's own for several (``StoreNormalizers``)."""
-    from fvla_rl.data.stats import store_statistics
-    from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
-
     norms = [Normalizer.from_stats(**store_statistics(s, mode)) for s in mix.stores]
     if not mix.is_mixture:
         return norms[0]
@@ -102,8 +108,6 @@ def make_normalizer(mix, mode: str):
 def mixture_metrics(sources: list) -> dict:
     """The realised store fractions of this rank's mixture sources (its micro-batch streams) since the last log
     (``train/mix_<store>``, averaged over the streams); {} for one store."""
-    from fvla_rl.data.mixture import MixtureSource
-
     parts = [s.take_fractions() for s in sources if isinstance(s, MixtureSource)]
     return {k: sum(p[k] for p in parts) / len(parts) for k in parts[0]} if parts else {}
 
@@ -140,14 +144,6 @@ def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optim
     Rank 0 owns it (lock, config check, ``files`` written as JSON, the logger); the other ranks get its path, read
     the checkpoint and log nothing. A fresh run reseeds ranks > 0 so that each draws its own noise from the same
     initial weights."""
-    from dataclasses import asdict
-    from pathlib import Path
-
-    from fvla_rl.runs.logging import RunLogger
-    from fvla_rl.runs.rundir import RunDir
-
-    from dataclasses import MISSING, fields
-
     path = Path(cfg.run_root) / stage / cfg.name
     defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(cfg)
                 if f.default is not MISSING or f.default_factory is not MISSING}
@@ -168,12 +164,6 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
     ``run``: the :class:`~fvla_rl.runs.RunDir` on rank 0, its path on the other ranks (which only read). Under
     DDP each rank restores its own RNG and sampler states (:func:`save_rank_checkpoint` stores all of them); under
     FSDP each takes its shards of the full weights and optimiser state."""
-    from pathlib import Path
-
-    from fvla_rl.models.checkpoint import load_weights, read_config
-    from fvla_rl.runs.checkpoint import load_checkpoint
-    from fvla_rl.runs.distributed import load_full_state
-
     ckpt = load_checkpoint(Path(getattr(run, "path", run)) / "checkpoints")
     if ckpt is None:
         return 0
@@ -214,11 +204,6 @@ def _restore_rank_state(state: dict, generators: dict) -> None:
 def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> None:
     """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states
     (and, under FSDP, the weights and optimiser state gathered from every rank's shards)."""
-    from contextlib import ExitStack
-
-    from fvla_rl.runs import save_checkpoint
-    from fvla_rl.runs.distributed import full_optimizer_state, full_weights
-
     states = gather(_rank_state(generators), ranks) if ranks.active else None
     shards = [m for m in models.values() if sharded(m)]
     opt_state = full_optimizer_state(shards[0], optimizer) if shards else None
@@ -243,8 +228,6 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
     ``params``: the parameters whose gradient norm is clipped to ``grad_clip`` together, or a dict ``{name: params}``
     of groups clipped separately, each to ``grad_clip`` (RL's actor and critic: one's large gradient does not shrink
     the other's step); ``grad_norm`` is then a dict of each group's norm before clipping."""
-    from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite
-
     optimizer.zero_grad(set_to_none=True)
     outs, n = [], len(micro_batches)
     for j, batch in enumerate(micro_batches):
@@ -346,12 +329,7 @@ def fit(loop: TrainLoop) -> dict:
 
     Each phase of a step is a :func:`fvla_rl.spans.span` (``sampling``, ``train_step`` with its ``forward`` and
     ``grad_clip``, ``step_metrics``, ``validation``, ``log``, ``checkpoint``): what ``fvla bench pretrain`` times."""
-    from pathlib import Path
-
     from tqdm.auto import tqdm
-
-    from fvla_rl.runs import distributed
-    from fvla_rl.runs.plots import plot_metrics
 
     cfg, ranks, device = loop.cfg, loop.ranks, loop.device
     prepare = loop.prepare or (lambda b, train=True: b.to(device))
