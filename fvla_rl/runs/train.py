@@ -6,12 +6,25 @@ validation losses."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from contextlib import ExitStack
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
 
 import torch
 
-from fvla_rl.data.mixture import StoreSpec, store_specs
-from fvla_rl.runs.distributed import Ranks, any_rank, barrier, gather, no_sync, sharded, stream_seeds
+from fvla_rl.data.mixture import MixtureSource, StoreSpec, store_specs
+from fvla_rl.data.stats import store_statistics
+from fvla_rl.models.checkpoint import load_weights, read_config
+from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
+from fvla_rl.rng import rng_state, set_rng_state
+from fvla_rl.runs import distributed
+from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite, load_checkpoint, save_checkpoint
+from fvla_rl.runs.distributed import (PARALLEL, Ranks, any_rank, barrier, full_optimizer_state, full_weights, gather,
+                                      load_full_state, no_sync, sharded, stream_seeds)
+from fvla_rl.runs.logging import RunLogger
+from fvla_rl.runs.plots import plot_metrics
+from fvla_rl.runs.rundir import RunDir
+from fvla_rl.spans import span
 
 
 @dataclass
@@ -54,8 +67,6 @@ class TrainLoopConfig:
     parallel: str = "ddp"
 
     def __post_init__(self):
-        from fvla_rl.runs.distributed import PARALLEL
-
         if self.parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {', '.join(PARALLEL)}, got {self.parallel!r}")
         if self.ray_workers < 0:
@@ -88,9 +99,6 @@ def setup_device(cfg: TrainLoopConfig) -> torch.device:
 def make_normalizer(mix, mode: str):
     """The normaliser of a :class:`~fvla_rl.data.mixture.StoreMixture`: its store's statistics for one store
     (a :class:`~fvla_rl.models.normalizer.Normalizer`), each store's own for several (``StoreNormalizers``)."""
-    from fvla_rl.data.stats import store_statistics
-    from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
-
     norms = [Normalizer.from_stats(**store_statistics(s, mode)) for s in mix.stores]
     if not mix.is_mixture:
         return norms[0]
@@ -100,8 +108,6 @@ def make_normalizer(mix, mode: str):
 def mixture_metrics(sources: list) -> dict:
     """The realised store fractions of this rank's mixture sources (its micro-batch streams) since the last log
     (``train/mix_<store>``, averaged over the streams); {} for one store."""
-    from fvla_rl.data.mixture import MixtureSource
-
     parts = [s.take_fractions() for s in sources if isinstance(s, MixtureSource)]
     return {k: sum(p[k] for p in parts) / len(parts) for k in parts[0]} if parts else {}
 
@@ -138,14 +144,6 @@ def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optim
     Rank 0 owns it (lock, config check, ``files`` written as JSON, the logger); the other ranks get its path, read
     the checkpoint and log nothing. A fresh run reseeds ranks > 0 so that each draws its own noise from the same
     initial weights."""
-    from dataclasses import asdict
-    from pathlib import Path
-
-    from fvla_rl.runs.logging import RunLogger
-    from fvla_rl.runs.rundir import RunDir
-
-    from dataclasses import MISSING, fields
-
     path = Path(cfg.run_root) / stage / cfg.name
     defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(cfg)
                 if f.default is not MISSING or f.default_factory is not MISSING}
@@ -166,12 +164,6 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
     ``run``: the :class:`~fvla_rl.runs.RunDir` on rank 0, its path on the other ranks (which only read). Under
     DDP each rank restores its own RNG and sampler states (:func:`save_rank_checkpoint` stores all of them); under
     FSDP each takes its shards of the full weights and optimiser state."""
-    from pathlib import Path
-
-    from fvla_rl.models.checkpoint import load_weights, read_config
-    from fvla_rl.runs.checkpoint import load_checkpoint
-    from fvla_rl.runs.distributed import load_full_state
-
     ckpt = load_checkpoint(Path(getattr(run, "path", run)) / "checkpoints")
     if ckpt is None:
         return 0
@@ -200,14 +192,10 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
 
 
 def _rank_state(generators: dict) -> dict:
-    from fvla_rl.runs.checkpoint import rng_state
-
     return {"rng": rng_state(), "generators": {k: g.get_state() for k, g in generators.items()}}
 
 
 def _restore_rank_state(state: dict, generators: dict) -> None:
-    from fvla_rl.runs.checkpoint import set_rng_state
-
     for k, g in generators.items():
         g.set_state(state["generators"][k])
     set_rng_state(state["rng"])
@@ -216,11 +204,6 @@ def _restore_rank_state(state: dict, generators: dict) -> None:
 def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> None:
     """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states
     (and, under FSDP, the weights and optimiser state gathered from every rank's shards)."""
-    from contextlib import ExitStack
-
-    from fvla_rl.runs import save_checkpoint
-    from fvla_rl.runs.distributed import full_optimizer_state, full_weights
-
     states = gather(_rank_state(generators), ranks) if ranks.active else None
     shards = [m for m in models.values() if sharded(m)]
     opt_state = full_optimizer_state(shards[0], optimizer) if shards else None
@@ -245,13 +228,11 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
     ``params``: the parameters whose gradient norm is clipped to ``grad_clip`` together, or a dict ``{name: params}``
     of groups clipped separately, each to ``grad_clip`` (RL's actor and critic: one's large gradient does not shrink
     the other's step); ``grad_norm`` is then a dict of each group's norm before clipping."""
-    from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite
-
     optimizer.zero_grad(set_to_none=True)
     outs, n = [], len(micro_batches)
     for j, batch in enumerate(micro_batches):
         with no_sync(loss, last=j == n - 1):
-            with autocast(precision, device or torch.device("cpu")):
+            with autocast(precision, device or torch.device("cpu")), span("forward"):
                 out = loss(batch)
             losses = {k: v for k, v in out.items() if k.startswith("loss_")}
             if any_rank(not all(bool(torch.isfinite(v).all()) for v in losses.values()), ranks):
@@ -260,10 +241,11 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
                                          f"last good checkpoint (step {last_checkpoint}) is kept")
             (sum(losses.values()) / n).backward()
         outs.append({k: v.detach() for k, v in out.items()})
-    if isinstance(params, dict):
-        grad_norm = {name: torch.nn.utils.clip_grad_norm_(group, grad_clip) for name, group in params.items()}
-    else:
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    with span("grad_clip"):
+        if isinstance(params, dict):
+            grad_norm = {name: torch.nn.utils.clip_grad_norm_(group, grad_clip) for name, group in params.items()}
+        else:
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
     optimizer.step()
     scheduler.step()
     out = {k: sum(o[k] for o in outs) / n for k in outs[0]}
@@ -291,6 +273,13 @@ def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda 
     if sharded(loss_fn):
         loss_fn.reshard()  # FSDP's root keeps its weights gathered after a forward that has no backward to free them
     return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
+
+
+def _draw(stream):
+    """``stream.sample()`` timed as the loop's ``sampling`` phase (the batch is the span's value)."""
+    with span("sampling") as s:
+        s.value = stream.sample()
+    return s.value
 
 
 @dataclass
@@ -336,13 +325,11 @@ def fit(loop: TrainLoop) -> dict:
     policy): sample, forward, backward, clip and step (:func:`train_step`), log every ``log_every`` steps with the
     held-out losses every ``val_every``, checkpoint every ``checkpoint_every`` and at the last step, then the model
     directory. The distributed rules live here once: under FSDP every rank takes part in validation, gathers and
-    saves; otherwise rank 0 alone validates and writes. Returns the last logged metrics."""
-    from pathlib import Path
+    saves; otherwise rank 0 alone validates and writes. Returns the last logged metrics.
 
+    Each phase of a step is a :func:`fvla_rl.spans.span` (``sampling``, ``train_step`` with its ``forward`` and
+    ``grad_clip``, ``step_metrics``, ``validation``, ``log``, ``checkpoint``): what ``fvla bench pretrain`` times."""
     from tqdm.auto import tqdm
-
-    from fvla_rl.runs import distributed
-    from fvla_rl.runs.plots import plot_metrics
 
     cfg, ranks, device = loop.cfg, loop.ranks, loop.device
     prepare = loop.prepare or (lambda b, train=True: b.to(device))
@@ -356,23 +343,29 @@ def fit(loop: TrainLoop) -> dict:
     try:
         for step in range(loop.start + 1, cfg.steps + 1):
             scheduled = loop.before_step(step) if loop.before_step else {}
-            batches = [prepare(s.sample()) for s in loop.streams]
-            out, total, grad_norm = train_step(loop.train_loss, batches, loop.optimizer, loop.scheduler, loop.model.parameters(),
-                                               cfg.grad_clip, step, last_ckpt, ranks, cfg.precision, device)
+            batches = [prepare(_draw(s)) for s in loop.streams]
+            with span("train_step"):
+                out, total, grad_norm = train_step(loop.train_loss, batches, loop.optimizer, loop.scheduler, loop.model.parameters(),
+                                                   cfg.grad_clip, step, last_ckpt, ranks, cfg.precision, device)
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = {**distributed.mean_over_ranks(step_metrics(out, total, loop.optimizer, grad_norm, seen, t0), ranks),
+                with span("step_metrics"):
+                    metrics = step_metrics(out, total, loop.optimizer, grad_norm, seen, t0)
+                metrics = {**distributed.mean_over_ranks(metrics, ranks),
                            **scheduled, **mixture_metrics(loop.streams), **(loop.log_extra() if loop.log_extra else {})}
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
-                    metrics.update(validation_losses(loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches,
-                                                     lambda b: prepare(b, train=False)))
-                loop.logger.log(metrics, step)
+                    with span("validation"):
+                        metrics.update(validation_losses(loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches,
+                                                         lambda b: prepare(b, train=False)))
+                with span("log"):
+                    loop.logger.log(metrics, step)
                 final = metrics
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
             if loop.after_log:
                 loop.after_log(step)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save_rank_checkpoint(loop.run, step, models, loop.optimizer, loop.scheduler, loop.generators, ranks)
+                with span("checkpoint"):
+                    save_rank_checkpoint(loop.run, step, models, loop.optimizer, loop.scheduler, loop.generators, ranks)
                 last_ckpt = step
             bar.update(1)
     finally:
