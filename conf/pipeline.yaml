@@ -4,7 +4,7 @@ defaults:
   - pipeline_schema
   - _self_
   - model: cpu   # cpu (this file's values) | paper (every stage at the paper preset: set vae_path and vlm_path)
-  - head: flow   # flow | oft, for pretrain and both students
+  - head: oft    # oft | flow, for pretrain and both students (oft: the cpu student reads its image tokens, docs/results.md "Levers")
 
 root: runs/pipeline
 store: null               # an existing store (with its tokenizer + latent cache): skip collect and tokenizer (sweeps share one)

@@ -63,7 +63,9 @@ class PipelineConfig:
     reference_steps: int = 1100  # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (measured)
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
     concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
-    head: str = "flow"
+    # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md
+    # "Levers": 9/20 PushCube validation scenes against 2/20 for the flow student, which ignores its views)
+    head: str = "oft"
     model: str = "cpu"  # cpu | paper (config group `model`)
     vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
     vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
