@@ -27,6 +27,7 @@ frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); nul
 baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 references: true          # the table's reference rows: the demonstrator (motion planner, same seeds) and the CNN reference policy
 reference_steps: 1100     # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)
+proprio_dropout: 0.3       # the students' (align): a third of training samples with their proprio at its mean, so the views must carry the rest
 window_stride: 4          # the latent cache's stride and the windows every policy trains on
 concurrent: 2             # training steps side by side, one process each (one core each); 1: one after the other
 vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretrained_path)

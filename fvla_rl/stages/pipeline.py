@@ -66,6 +66,9 @@ class PipelineConfig:
     # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md
     # "Levers": 9/20 PushCube validation scenes against 2/20 for the flow student, which ignores its views)
     head: str = "oft"
+    # the students' proprio_dropout (align): with the image readout 13/20 PushCube validation scenes against 9/20
+    # without (docs/results.md "Levers"); the reference keeps its proprio on every sample, as measured
+    proprio_dropout: float = 0.3
     model: str = "cpu"  # cpu | paper (config group `model`)
     vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
     vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
@@ -129,7 +132,8 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     clip = ([f"horizon={cfg.horizon}"] if differs(cfg, "horizon") else []) + ([f"frames={cfg.frames}"] if differs(cfg, "frames") else [])
     target = [f"recon_frame={cfg.recon_frame}"] if differs(cfg, "recon_frame") else []
     variant = [f"ablation={cfg.ablation}"] if differs(cfg, "ablation") else []  # the group choice, as `fvla pretrain ablation=c`
-    align = ([f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}"] + common + model + windows
+    align = ([f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}",
+              f"proprio_dropout={cfg.proprio_dropout}"] + common + model + windows
              + ([f"pretrained_path={cfg.vlm_path}"] if paper else []) + clip)
     limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
     evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
