@@ -234,7 +234,7 @@ def test_paac_command_errors_are_one_line_with_exit_2(models, tmp_path, capsys):
 def test_analyze_without_an_analysis_lists_them(capsys):
     from fvla_rl.cli import main
 
-    assert main(["analyze"]) == 2 and "fvla analyze {paac,robustness}" in capsys.readouterr().err
+    assert main(["analyze"]) == 2 and "fvla analyze {paac,robustness,views}" in capsys.readouterr().err
 
 
 def test_teacher_embeddings_are_m_f_of_the_cached_tokens_and_chunks_the_stores_actions(models):
