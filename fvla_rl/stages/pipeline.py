@@ -175,10 +175,9 @@ def pipeline(cfg: PipelineConfig) -> dict:
     root.mkdir(parents=True, exist_ok=True)
     marker = root / "stages.json"
     done = json.loads(marker.read_text()) if marker.exists() else {}
-    run_fn = {"collect": collect, "tokenizer": tokenizer_stage, "pretrain": pretrain, "align": align, "reference": reference,
-              "evaluate": evaluate}
     evaluators: dict = {}  # every row is evaluated by one pool of workers (same seeds, limit and rendering)
-    run_fn["evaluate"] = partial(evaluate, evaluators=evaluators)
+    run_fn = {"collect": collect, "tokenizer": tokenizer_stage, "pretrain": pretrain, "align": align, "reference": reference,
+              "evaluate": partial(evaluate, evaluators=evaluators)}
     try:
         results = run_steps(cfg, stage_overrides(cfg), run_fn, done, marker)
     finally:
