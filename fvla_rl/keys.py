@@ -9,7 +9,7 @@ Letters used project-wide in shapes:
 Per-step layout (TorchRL env output and one row of the episode store)::
 
     pixels        [V, 3, R, R] uint8     both camera views, channel-first
-    proprio       [P] float32            robot qpos then qvel
+    proprio       [P] float32            robot qpos, qvel, then the task goal no camera shows (ManiSkill: 9+9+3)
     action        [A] float32            in the store's control mode (pd_ee_delta_pose: A = 7)
     task_id       [] int64               index into the store's ``tasks`` list
     episode       [] int64               store-unique episode id (the SliceSampler trajectory key)

@@ -8,6 +8,7 @@ os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "0")
 
 from fvla_rl import keys  # noqa: E402
+from fvla_rl.envs.maniskill import PROPRIO_DIM  # noqa: E402
 
 
 def pytest_collection_modifyitems(config, items):
@@ -30,7 +31,7 @@ def synthetic_episode(length: int, resolution: int = 16, action_dim: int = 7, se
     return TensorDict(
         {
             keys.PIXELS: pixels,
-            keys.PROPRIO: torch.randn(length, 18, generator=g),
+            keys.PROPRIO: torch.randn(length, PROPRIO_DIM, generator=g),  # ManiSkill's width: qpos, qvel, goal
             keys.ACTION: action.clone(),
             keys.STEP: step,
             keys.NEXT: TensorDict(

@@ -137,6 +137,9 @@ class StoreMeta:
     # "sapien_cuda"} (fvla_rl.envs.maniskill.render_settings), so that evaluation sees the scene through the same
     # pixels. None: not recorded (imported data, or stores collected before it was); meta.json without it still opens.
     render: dict | None = None
+    # What each proprio entry is: {field: [start, stop)}, e.g. ManiSkill's {"qpos": [0, 9], "qvel": [9, 18], "goal_pos":
+    # [18, 21]} (fvla_rl.envs.maniskill.PROPRIO_FIELDS). None: not recorded (imported data, older stores).
+    proprio_fields: dict | None = None
     provenance: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 

@@ -2,7 +2,7 @@
 
 Each step yields the per-step layout of :mod:`fvla_rl.keys`: ``pixels`` ``[V=2, 3, R, R]`` uint8
 (third-person ``base_camera`` then wrist ``hand_camera``, robot ``panda_wristcam``), ``proprio``
-``[18]`` (qpos then qvel), ``privileged_state`` ``[28]`` (TCP, object and goal poses read from the
+``[21]`` (qpos, qvel, then the goal position ManiSkill hides from the cameras: :data:`PROPRIO_DIM`), ``privileged_state`` ``[28]`` (TCP, object and goal poses read from the
 scene, :mod:`fvla_rl.envs.privileged`), ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
 
 Paths:
@@ -43,7 +43,16 @@ import numpy as np
 from fvla_rl import keys
 from fvla_rl.envs import privileged
 
-PROPRIO_DIM = 18  # panda qpos (9) + qvel (9)
+# proprio: panda qpos (9), qvel (9), then the task's goal position (3) where ManiSkill hides the goal from the cameras
+# and hands it to visual policies in obs["extra"]["goal_pos"] (PickCube's green goal is hidden from every sensor
+# camera; ManiSkill's own RGB baselines read it this way), zeros where the task gives none in its visual obs modes
+# (PushCube's target is drawn in the scene). A store collected before the goal was appended holds the first 18 and its
+# policies read those (fvla_rl.models.policy.read_observation).
+ROBOT_PROPRIO_DIM = 18
+GOAL_DIM = 3
+PROPRIO_DIM = ROBOT_PROPRIO_DIM + GOAL_DIM
+PROPRIO_FIELDS = {"qpos": [0, 9], "qvel": [9, 18], "goal_pos": [18, 21]}  # recorded in the store (StoreMeta.proprio_fields)
+GOAL_FIELDS = ("goal_pos",)  # what the task asks for, not the robot's state: proprio_dropout keeps them
 
 # One instruction per task, phrased like the task's success condition (ManiSkill ships none).
 TASK_INSTRUCTIONS: dict[str, str] = {
@@ -317,15 +326,19 @@ def make_gym_env(
 
 
 def two_views(obs: dict, xp) -> tuple:
-    """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., 18] float32)."""
+    """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., PROPRIO_DIM] float32: qpos, qvel, goal)."""
     views = [obs["sensor_data"][cam]["rgb"] for cam in keys.VIEWS]
     stack = xp.stack(views, axis=-4) if xp is np else xp.stack(views, dim=-4)
     pixels = stack.swapaxes(-1, -3).swapaxes(-1, -2) if xp is np else stack.permute(
         *range(stack.ndim - 3), -1, -3, -2
     )
     qpos, qvel = obs["agent"]["qpos"], obs["agent"]["qvel"]
-    proprio = np.concatenate([qpos, qvel], -1).astype(np.float32) if xp is np else xp.cat([qpos, qvel], -1).float()
-    return pixels, proprio
+    goal = (obs.get("extra") or {}).get("goal_pos")
+    if xp is np:
+        goal = np.zeros(qpos.shape[:-1] + (GOAL_DIM,), np.float32) if goal is None else goal
+        return pixels, np.concatenate([qpos, qvel, goal], -1).astype(np.float32)
+    goal = xp.zeros(qpos.shape[:-1] + (GOAL_DIM,), device=qpos.device) if goal is None else goal
+    return pixels, xp.cat([qpos.float(), qvel.float(), goal.float()], -1)
 
 
 def _obs_wrapper_cls():

@@ -49,6 +49,7 @@ class FutureVLAPolicy(VLAWrapperBase):
         super().__init__(model=student, action_dim=head.action_dim, chunk_size=k, image_key=keys.PIXELS,
                          wrist_image_key=None, state_key=keys.PROPRIO, instruction_key=keys.INSTRUCTION,
                          use_state=head.proprio_dim > 0, return_vla_action_container=False)
+        self.proprio_dim = head.proprio_dim
         self.normalizers, self.generator = normalizer, generator  # what save() writes (every store's statistics)
         # the statistics it acts with; a mixture's policy needs the task to choose them (None: it cannot act)
         self.normalizer = normalizer if isinstance(normalizer, Normalizer) else (
@@ -76,7 +77,7 @@ class FutureVLAPolicy(VLAWrapperBase):
             raise ValueError(f"this policy was trained on a mixture of stores {self.normalizers.names}: build it with task=... "
                              "(FutureVLAPolicy.from_pretrained(dir, task=TASK)) so that it acts with that task's store statistics")
         student = self.model
-        pixels, instructions, proprio, unbatched = read_observation(tensordict, self.use_state)
+        pixels, instructions, proprio, unbatched = read_observation(tensordict, self.proprio_dim)
         if proprio is not None:
             proprio = self.normalizer.normalize_proprio(proprio)
         if not isinstance(student, StudentVLA):
@@ -92,9 +93,14 @@ class FutureVLAPolicy(VLAWrapperBase):
         return chunk[0] if unbatched else chunk
 
 
-def read_observation(td: TensorDictBase, use_state: bool) -> tuple[torch.Tensor, list[str], torch.Tensor | None, bool]:
+def read_observation(td: TensorDictBase, proprio_dim: int) -> tuple[torch.Tensor, list[str], torch.Tensor | None, bool]:
     """An env observation as a batch: ``(pixels [B, V, 3, R, R], instructions list[str], proprio [B, P] float | None,
-    unbatched)``. An unbatched observation (ManiSkill's CPU envs, batch size ``[]``) becomes a batch of one."""
+    unbatched)``. An unbatched observation (ManiSkill's CPU envs, batch size ``[]``) becomes a batch of one.
+
+    ``proprio_dim`` is what the policy's head reads (0: no proprio). A longer env proprio is cut to its first
+    ``proprio_dim`` entries: the env's layout only ever appends (qpos, qvel, then the task goal,
+    :data:`fvla_rl.envs.maniskill.PROPRIO_DIM`), so a policy trained on a store from before the goal was appended
+    reads the qpos and qvel it was trained on. A shorter one is an error."""
     pixels = td.get(keys.PIXELS)
     if pixels is None or pixels.ndim not in (4, 5):
         raise ValueError(f"expected {keys.PIXELS!r} [V, 3, R, R] or [B, V, 3, R, R] in the observation, got "
@@ -111,11 +117,14 @@ def read_observation(td: TensorDictBase, use_state: bool) -> tuple[torch.Tensor,
     else:
         instructions = [instruction] * pixels.shape[0] if isinstance(instruction, str) else list(instruction)
     proprio = None
-    if use_state:
+    if proprio_dim:
         proprio = td.get(keys.PROPRIO, None)
         if proprio is None:
             raise KeyError(f"this policy's head reads proprio: the observation needs {keys.PROPRIO!r}")
-        proprio = (proprio.unsqueeze(0) if unbatched else proprio).float()
+        if proprio.shape[-1] < proprio_dim:
+            raise ValueError(f"this policy reads {proprio_dim}-d proprio but the observation's {keys.PROPRIO!r} has "
+                             f"{proprio.shape[-1]}: evaluate it on the kind of env its store was collected from")
+        proprio = (proprio.unsqueeze(0) if unbatched else proprio)[..., :proprio_dim].float()
     return pixels, instructions, proprio, unbatched
 
 

@@ -353,7 +353,8 @@ class RLActor(nn.Module):
         with torch.device(p.device):
             self.value = ValueHead(student.backbone.hidden_size, value_hidden)
         self.execute_steps = self.stochastic.execute_steps
-        self.use_state = student.head.proprio_dim > 0
+        self.proprio_dim = student.head.proprio_dim
+        self.use_state = self.proprio_dim > 0
         self.generator: torch.Generator | None = None
         # what TorchRL's losses read from an actor (ClipPPOLoss picks its action / log-prob keys from these)
         self.in_keys = [keys.PIXELS, keys.INSTRUCTION] + ([keys.PROPRIO] if self.use_state else [])
@@ -383,7 +384,7 @@ class RLActor(nn.Module):
         if td.batch_dims != 1:
             raise ValueError(f"get_dist reads a flat batch [B], got batch size {tuple(td.batch_size)}: reshape(-1) the "
                              "TensorDict first (the distribution's batch shape is [B])")
-        pixels, instructions, proprio, _ = read_observation(td, self.use_state)
+        pixels, instructions, proprio, _ = read_observation(td, self.proprio_dim)
         return pixels, instructions, proprio
 
     def get_dist(self, td: TensorDictBase) -> Distribution:
@@ -403,7 +404,7 @@ class RLActor(nn.Module):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        pixels, instructions, proprio, unbatched = read_observation(td, self.use_state)
+        pixels, instructions, proprio, unbatched = read_observation(td, self.proprio_dim)
         cond, cond_valid, proprio, feats, mask = self.features(pixels, instructions, proprio)
         sample, log_prob, chunk, step_log_prob = self.stochastic.sample(cond, cond_valid, proprio, generator=self.generator)
         value = self.value(feats, mask)

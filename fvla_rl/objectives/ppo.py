@@ -126,7 +126,7 @@ def _next_values(actor, b: TensorDictBase, values: torch.Tensor, chunk: int) -> 
 
 def _observation(actor, td: TensorDictBase):
     """``(pixels, instructions, proprio)`` of a flat batch, as the actor's own forward reads them."""
-    pixels, instructions, proprio, _ = read_observation(td, actor.use_state)
+    pixels, instructions, proprio, _ = read_observation(td, actor.proprio_dim)
     return pixels, instructions, proprio
 
 

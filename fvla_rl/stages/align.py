@@ -120,7 +120,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import distributed
     from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
-    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, make_prepare, proprio_dim
+    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, dropped_proprio, make_prepare, proprio_dim
 
     # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
     ranks, device = distributed.init_ranks(setup_device(cfg))
@@ -184,7 +184,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     # --- 3. the loop (fvla_rl.runs.train.fit: the one training loop of every stage)
     # the student's views are shifted in training batches; clip_pixels are gathered only for a teacher reading pixels
     # (make_clip_source), so there is nothing to drop
-    prepare = make_prepare(cfg, device, generators["augment"], normalizer)
+    prepare = make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix))
 
     def set_beta(step):
         # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+from fvla_rl import keys
 from fvla_rl.data.store import EpisodeStore, StoreError, StoreFullError, StoreMeta, format_summary
 
 log = logging.getLogger(__name__)
@@ -159,6 +160,19 @@ def render_for(store: EpisodeStore, cfg: CollectConfig) -> dict:
     return render_settings(lite, backend)
 
 
+def check_proprio_layout(store: EpisodeStore) -> None:
+    """A store with episodes must hold the proprio this collector records (qpos, qvel, task goal), else every new
+    episode would be refused at its commit, minutes into the run."""
+    from fvla_rl.envs.maniskill import PROPRIO_DIM
+
+    shape = (store.meta.row_schema.get(keys.PROPRIO) or [[None]])[0]
+    if store.meta.episodes and shape[-1] != PROPRIO_DIM:
+        raise StoreError(f"{store.path} holds {shape[-1]}-d proprio and this collector records {PROPRIO_DIM}-d (qpos, qvel, "
+                         "then the task goal the cameras cannot see, fvla_rl.envs.maniskill.PROPRIO_FIELDS): it was "
+                         "collected by an earlier version. Collect into a new store=... (policies trained on this one "
+                         "still evaluate: they read the first entries of the proprio)")
+
+
 def collect(cfg: CollectConfig) -> EpisodeStore:
     """Collect demonstrations into ``cfg.store`` until every task has ``episodes_per_task``.
 
@@ -183,7 +197,7 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
 
     from fvla_rl.collectors.pool import WorkerPool
     from fvla_rl.envs.demos import demo_refusal
-    from fvla_rl.envs.maniskill import instruction_for
+    from fvla_rl.envs.maniskill import PROPRIO_FIELDS, instruction_for
 
     jobs, need = plan_jobs(store, cfg)
     remaining = dict(need)
@@ -204,8 +218,9 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
         return False
 
     render = render_for(store, cfg)
+    check_proprio_layout(store)
     if not store.meta.episodes:
-        store.meta.render = render
+        store.meta.render, store.meta.proprio_fields = render, PROPRIO_FIELDS
         store.commit()
     elif store.meta.render is None:  # its episodes' settings are unknown: recording ours would claim them for all
         log.warning("the store at %s was collected before render settings were recorded: they stay unrecorded "

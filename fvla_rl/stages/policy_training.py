@@ -8,8 +8,9 @@ student, the wo/ JVPM student and the reference see the same windows, pixels and
 - Augmentation: a random shift of the current views by up to ``shift`` pixels (:mod:`fvla_rl.models.augment`), on
   training batches only, from its own generator (saved in checkpoints: a resumed run shifts as the uninterrupted one).
 - Proprioception: the policy's head reads the normalised proprio of the window's first frame when ``proprio``;
-  ``proprio_dropout`` replaces it by its mean on that fraction of the training samples, so the views must carry
-  what proprio alone cannot (a student fed proprio on every sample learned to ignore its views).
+  ``proprio_dropout`` replaces the robot's part of it by its mean on that fraction of the training samples, so the
+  views must carry what proprio alone cannot (a student fed proprio on every sample learned to ignore its views);
+  the task goal in it (PickCube's, which no camera sees) is kept.
 - ``eval_every``: closed-loop episodes on the validation seeds (200000..) every N steps and at the last, logged as
   ``eval/*``, the best policy by success kept in ``model_best/`` (:mod:`fvla_rl.runs.best`).
 """
@@ -78,14 +79,34 @@ def proprio_dim(cfg: PolicyTrainConfig, mix) -> int:
     return int(schema[keys.PROPRIO][0][-1])
 
 
+def dropped_proprio(cfg: PolicyTrainConfig, mix) -> torch.Tensor | None:
+    """``[P]`` bool: the proprio entries ``proprio_dropout`` replaces by their mean: the robot's state. The task goal
+    (``GOAL_FIELDS``, e.g. PickCube's hidden goal position) stays, since no view shows it. Every entry where the
+    stores do not record one layout of their proprio (``StoreMeta.proprio_fields``). None: no dropout."""
+    from fvla_rl.envs.maniskill import GOAL_FIELDS
+
+    width = proprio_dim(cfg, mix)
+    if not cfg.proprio_dropout or not width:
+        return None
+    drop = torch.ones(width, dtype=torch.bool)
+    layouts = [s.meta.proprio_fields for s in mix.stores]
+    if layouts[0] is not None and all(layout == layouts[0] for layout in layouts):
+        for name in GOAL_FIELDS:
+            if name in layouts[0]:
+                start, stop = layouts[0][name]
+                drop[start:stop] = False
+    return drop
+
+
 def augment_generator(cfg: PolicyTrainConfig, ranks) -> dict[str, torch.Generator]:
     """The random-shift generator by its checkpoint name (one per rank, seeded apart)."""
     return {"augment": torch.Generator().manual_seed(cfg.seed * 1009 + 17 + ranks.rank)}
 
 
-def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator, normalizer=None):
+def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator, normalizer=None, dropped: torch.Tensor | None = None):
     """The loop's ``prepare`` hook: a batch on ``device``; a training batch gets its current views shifted and, with
-    ``proprio_dropout``, that fraction of its samples' proprio set to the ``normalizer``'s mean (normalised 0)."""
+    ``proprio_dropout``, that fraction of its samples' proprio entries ``dropped`` (:func:`dropped_proprio`; None:
+    all) set to the ``normalizer``'s mean (normalised 0)."""
     from fvla_rl import keys
     from fvla_rl.models.augment import random_shift
 
@@ -97,7 +118,8 @@ def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator, nor
             td.set(keys.PIXELS, random_shift(td.get(keys.PIXELS), cfg.shift, generator))
         if train and cfg.proprio_dropout and keys.PROPRIO in td.keys():
             drop = torch.rand(td.batch_size[0], generator=generator) < cfg.proprio_dropout
-            td.set(keys.PROPRIO, torch.where(drop.unsqueeze(-1), normalizer.proprio_mean(td), td.get(keys.PROPRIO)))
+            drop = drop.unsqueeze(-1) if dropped is None else drop.unsqueeze(-1) & dropped
+            td.set(keys.PROPRIO, torch.where(drop, normalizer.proprio_mean(td), td.get(keys.PROPRIO)))
         return td.to(device)
 
     return prepare

@@ -65,7 +65,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     from fvla_rl.runs import distributed
     from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
     from fvla_rl.schedules import make_lr_scheduler
-    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, make_prepare, proprio_dim
+    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, dropped_proprio, make_prepare, proprio_dim
 
     # --- 1. data: the students' split, windows and normaliser
     ranks, device = distributed.init_ranks(setup_device(cfg))
@@ -97,7 +97,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     # --- 3. the loop
     try:
         final = fit(TrainLoop("reference", cfg, net, "policy", loss_fn, train_loss, streams, val_batches, opt, sched, generators, run,
-                              start, logger, ranks, device, prepare=make_prepare(cfg, device, generators["augment"], normalizer),
+                              start, logger, ranks, device, prepare=make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix)),
                               after_log=evaluation.hook(run, net, normalizer, logger), save=FutureVLAPolicy(net, normalizer).save))
     finally:
         evaluation.close()

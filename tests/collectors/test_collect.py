@@ -204,6 +204,27 @@ def test_continuing_a_store_renders_as_it_was_rendered_or_is_refused_naming_both
     assert len(s) == 3 and s.meta.render is None  # its older episodes' settings stay unknown, not claimed
 
 
+def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_new_one_records_its_fields(tmp_path, monkeypatch, make_episode):
+    """Stores collected before the task goal was appended hold 18-d proprio: continuing one would fail at the first
+    commit, so collect refuses it upfront naming both widths; a new store records what each entry is."""
+    import fvla_rl.collectors.pool as pool
+    from fvla_rl.data.store import StoreError, StoreMeta
+    from fvla_rl.envs.maniskill import PROPRIO_FIELDS
+
+    old = EpisodeStore.create(tmp_path / "old", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
+    ep = make_episode(5)
+    ep.set(keys.PROPRIO, ep[keys.PROPRIO][:, :18].clone())
+    old.append_episode(ep, task="PushCube-v1", seed=0)
+    old.close()
+    monkeypatch.setattr(pool, "WorkerPool", _OutOfOrderPool)
+    kw = dict(tasks=["PushCube"], episodes_per_task=2, workers=0, resolution=16, progress=False)
+    with pytest.raises(StoreError, match="holds 18-d proprio and this collector records 21-d"):
+        collect(CollectConfig(store=str(tmp_path / "old"), **kw))
+    assert len(EpisodeStore.open(tmp_path / "old")) == 1
+    collect(CollectConfig(store=str(tmp_path / "new"), **kw))
+    assert EpisodeStore.open(tmp_path / "new").meta.proprio_fields == PROPRIO_FIELDS
+
+
 def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_episode):
     from fvla_rl.data.store import StoreMeta
 

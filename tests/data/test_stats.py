@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from fvla_rl import keys
+from fvla_rl.envs.maniskill import PROPRIO_DIM
 from fvla_rl.data.stats import store_statistics
 from fvla_rl.data.store import EpisodeStore, StoreMeta
 from fvla_rl.models.normalizer import Normalizer
@@ -22,7 +23,7 @@ def test_quantile_statistics_are_the_action_columns_q01_q99(store):
     actions = torch.cat([store.episode(i)[keys.ACTION] for i in range(len(store))]).numpy()
     np.testing.assert_allclose(stats["action"]["low"], np.quantile(actions, 0.01, axis=0), rtol=1e-6)
     np.testing.assert_allclose(stats["action"]["high"], np.quantile(actions, 0.99, axis=0), rtol=1e-6)
-    assert stats["control_frequency_hz"] == 20.0 and stats["action_space"] == "eef_delta" and len(stats["proprio"]["mean"]) == 18
+    assert stats["control_frequency_hz"] == 20.0 and stats["action_space"] == "eef_delta" and len(stats["proprio"]["mean"]) == PROPRIO_DIM
 
 
 def test_a_normaliser_from_the_store_maps_its_actions_into_minus_one_one(store):

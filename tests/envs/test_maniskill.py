@@ -56,13 +56,29 @@ def test_two_views_and_proprio_shapes(env):
     td = env.rollout(3)
     assert td[keys.PIXELS].shape == (3, 2, 3, 32, 32)
     assert td[keys.PIXELS].dtype == torch.uint8
-    assert td[keys.PROPRIO].shape == (3, 18)
+    assert td[keys.PROPRIO].shape == (3, 21)
+    # qpos, qvel, then PickCube's goal, which no sensor camera sees: the goal site's position, fixed over an episode
+    goal = env.base_env._env.unwrapped.goal_site.pose.p.reshape(-1).float()
+    assert torch.allclose(td[keys.PROPRIO][:, -3:], goal.expand(3, 3), atol=1e-6) and goal.abs().sum() > 0
     assert td[keys.ACTION].shape == (3, 7)  # pd_ee_delta_pose
     assert td[keys.NEXT, keys.SUCCESS].dtype == torch.bool
     # both views are real renders, and they differ (third-person vs wrist)
     first = td[keys.PIXELS][0].float()
     assert first[0].std() > 5 and first[1].std() > 5
     assert (first[0] - first[1]).abs().mean() > 5
+
+
+@pytest.mark.slow  # builds a ManiSkill env
+def test_a_task_whose_goal_the_cameras_see_gets_zeros_in_the_goal_slot():
+    from fvla_rl.envs.maniskill import GOAL_DIM, two_views
+
+    e = make_gym_env("PushCube", obs_mode="rgb", resolution=16)
+    try:
+        obs, _ = e.reset(seed=0)
+        _, proprio = two_views(obs, torch)
+        assert proprio.shape[-1] == 21 and proprio[..., -GOAL_DIM:].abs().sum() == 0 and proprio[..., :18].abs().sum() > 0
+    finally:
+        e.close()
 
 
 @pytest.mark.slow  # builds and renders a ManiSkill env

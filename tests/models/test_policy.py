@@ -122,3 +122,20 @@ def test_an_unbatched_observation_prompts_the_backbone_with_the_instruction_text
     chunk = policy(single)["vla_action", "chunk"]
     torch.testing.assert_close(chunk, policy(batched)["vla_action", "chunk"][0], atol=1e-5, rtol=0)
     assert not torch.allclose(chunk, policy(other)["vla_action", "chunk"][0], atol=1e-3)  # the text matters
+
+
+def test_a_policy_reads_the_proprio_prefix_it_was_trained_on_and_refuses_a_shorter_one():
+    """The env's proprio only appends (qpos, qvel, then the task goal): a policy from an 18-d store reads the first 18 of
+    today's 21-d observation; fewer than it reads is an error naming both widths."""
+    from tensordict import TensorDict
+
+    from fvla_rl.models.policy import read_observation
+
+    proprio = torch.arange(2 * 21, dtype=torch.float32).reshape(2, 21)
+    td = TensorDict({keys.PIXELS: current_pixels(2), keys.PROPRIO: proprio}, batch_size=[2])
+    td.set_non_tensor(keys.INSTRUCTION, "pick up the cube")
+    _, _, read, _ = read_observation(td, 18)
+    assert torch.equal(read, proprio[:, :18])
+    assert read_observation(td, 0)[2] is None
+    with pytest.raises(ValueError, match="reads 24-d proprio but the observation's 'proprio' has 21"):
+        read_observation(td, 24)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fvla_rl import keys
+from fvla_rl.envs.maniskill import PROPRIO_DIM
 from fvla_rl.models.policy import FutureVLAPolicy
 from fvla_rl.stages.align import AlignConfig, align
 from fvla_rl.stages.pretrain import pretrain
@@ -31,9 +32,9 @@ def rows(run_dir):
 
 
 def observation(b=2):
-    """An env-like observation of the stores' layout: current views, instruction, 18-d proprio."""
+    """An env-like observation of the stores' layout: current views, instruction, ManiSkill-wide proprio."""
     td = __import__("tests.models.conftest", fromlist=["student_batch"]).student_batch(b).select(keys.PIXELS, keys.INSTRUCTION)
-    td.set(keys.PROPRIO, torch.randn(b, 18, generator=torch.Generator().manual_seed(2)))
+    td.set(keys.PROPRIO, torch.randn(b, PROPRIO_DIM, generator=torch.Generator().manual_seed(2)))
     return td
 
 
@@ -214,7 +215,7 @@ def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_
 
     stores = [{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}]
     teacher_dir = pretrain(mixed(store, lerobot_store, tmp_path / "pre", steps=4)).model_dir
-    with pytest.raises(ValueError, match="proprio of different widths.*proprio=false"):  # 18-d ManiSkill vs 8-d LeRobot proprio
+    with pytest.raises(ValueError, match="proprio of different widths.*proprio=false"):  # 21-d ManiSkill vs 8-d LeRobot proprio
         align(cfg(store, teacher_dir, tmp_path / "refused", stores=stores))
     res = align(cfg(store, teacher_dir, tmp_path, stores=stores, proprio=False))
     r = rows(res.run_dir)

@@ -6,7 +6,7 @@ from tensordict import TensorDict
 
 from fvla_rl import keys
 from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
-from fvla_rl.stages.policy_training import PolicyTrainConfig, make_prepare
+from fvla_rl.stages.policy_training import PolicyTrainConfig, dropped_proprio, make_prepare
 
 
 def _normalizer(mean: float) -> Normalizer:
@@ -40,6 +40,28 @@ def test_proprio_dropout_of_a_mixture_uses_each_samples_store_mean():
     norms = StoreNormalizers([_normalizer(1.0), _normalizer(-3.0)], ["a", "b"], [1.0, 1.0], [["T1"], ["T2"]])
     td = _batch(4, store_index=[0, 1, 0, 1])
     assert norms.proprio_mean(td)[:, 0].tolist() == [1.0, -3.0, 1.0, -3.0]
+
+
+def test_proprio_dropout_keeps_the_task_goal_that_no_view_shows():
+    """ManiSkill stores record their proprio's fields: dropout replaces the robot's qpos / qvel, never the goal
+    (PickCube's goal is hidden from the cameras); a store without recorded fields has every entry dropped."""
+    from types import SimpleNamespace
+
+    def mix(fields):
+        meta = SimpleNamespace(proprio_fields=fields, row_schema={keys.PROPRIO: [[3], "torch.float32"]})
+        return SimpleNamespace(stores=[SimpleNamespace(meta=meta, path="s")], unshared=set())
+
+    cfg = PolicyTrainConfig(store="unused", shift=0, proprio_dropout=0.5)
+    layout = {"qpos": [0, 1], "qvel": [1, 2], "goal_pos": [2, 3]}
+    assert dropped_proprio(cfg, mix(layout)).tolist() == [True, True, False]
+    assert dropped_proprio(cfg, mix(None)).tolist() == [True, True, True]
+    assert dropped_proprio(PolicyTrainConfig(store="unused"), mix(layout)) is None
+    norm = _normalizer(mean=1.5)
+    before = _batch(400)
+    out = make_prepare(cfg, "cpu", torch.Generator().manual_seed(0), norm, dropped_proprio(cfg, mix(layout)))(before.clone())
+    assert torch.equal(out[keys.PROPRIO][:, 2], before[keys.PROPRIO][:, 2])
+    dropped = (out[keys.PROPRIO][:, :2] == 1.5).all(-1)
+    assert 150 < int(dropped.sum()) < 250
 
 
 def test_proprio_dropout_outside_its_range_is_refused():

@@ -104,7 +104,7 @@ def test_a_store_without_a_latent_cache_says_how_to_build_it(tmp_path):
 @pytest.fixture(scope="module")
 def lerobot_store(store, tmp_path_factory):
     """The LeRobot v2.1 fixture imported at the store's 32x32 (two views, 7-D actions, 8-D state where the
-    ManiSkill-like store has 18-D proprio), cached with the first store's tokenizer (no fit of its own:
+    ManiSkill-like store has 21-D proprio), cached with the first store's tokenizer (no fit of its own:
     one model reads one token space)."""
     from fvla_rl.data.lerobot import import_lerobot
     from tests.data.lerobot_fixtures import write_v21

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fvla_rl import keys
+from fvla_rl.envs.maniskill import PROPRIO_DIM
 from fvla_rl.models.policy import FutureVLAPolicy
 from fvla_rl.stages.reference import ReferenceStageConfig, reference
 from tests.stages.test_pretrain_stage import store  # noqa: F401  (the fixture)
@@ -77,7 +78,7 @@ def _observation(b=2):
 
     from tensordict import TensorDict
 
-    td = TensorDict({keys.PIXELS: current_pixels(b)[..., :32, :32].contiguous(), keys.PROPRIO: torch.randn(b, 18)}, batch_size=[b])
+    td = TensorDict({keys.PIXELS: current_pixels(b)[..., :32, :32].contiguous(), keys.PROPRIO: torch.randn(b, PROPRIO_DIM)}, batch_size=[b])
     td[keys.INSTRUCTION] = ["push the cube"] * b
     return td
 
