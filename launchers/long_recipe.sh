@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The long CPU recipe: the main job's method at a scale that fits a 2-core machine in an afternoon, w/ vs wo/ JVPM
+# over 3 training seeds on one store, read against the demonstrator and the reference CNN trained on the same data.
+#
+#   launchers/long_recipe.sh [pipeline overrides...]
+#   launchers/long_recipe.sh                                  # the defaults below
+#   EPISODES=50 SEEDS=0 launchers/long_recipe.sh align_steps=1500 eval_episodes=20   # a shorter run
+#
+# 1. collect EPISODES motion-planning demos per task (PickCube, PushCube) into $LONG_ROOT/store (Ray workers);
+# 2. fit the compact tokenizer and its latent cache on it (the pipeline's tokenizer settings);
+# 3. one `fvla pipeline` trial per training seed on that store (launchers/sweep.sh: sweeps/$SWEEP_NAME/trial_<n>):
+#    pretrain -> the w/ JVPM student, the wo/ JVPM student, the reference CNN, each evaluated on the same test seeds
+#    (100000.., eval_episodes per task, the imitation limit 100), the demonstrator on those seeds;
+# 4. `fvla ablation-table` over the trials: per policy, success pooled over the seeds with 95% intervals, each
+#    seed's success and their spread -> sweeps/$SWEEP_NAME/ablation.md (the rows (a) = wo/ JVPM, (d) = w/ JVPM).
+#
+# Environment: EPISODES (demos per task, default 100), SEEDS (default 0,1,2), LONG_ROOT (default runs/long),
+# SWEEP_NAME (default long), FVLA_PYTHON (default .venv/bin/python). Further arguments are pipeline overrides for
+# every trial (defaults here: align_steps=3000 reference_steps=3300 pretrain_steps=600 eval_episodes=50).
+# A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
+#
+# Expected wall time on the 2-core machine (docs/results.md "The long recipe"): collect ~17 min per 50 demos per
+# task, tokenizer ~5 min, per trial ~50-60 min (trainings ~30 min, 4 evaluations of 2 x 50 episodes ~25 min).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+py=${FVLA_PYTHON:-.venv/bin/python}
+root=${LONG_ROOT:-runs/long}
+store=$root/store
+episodes=${EPISODES:-100}
+name=${SWEEP_NAME:-long}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+
+echo "[long] collect: $episodes demos per task into $store"
+"$py" -m fvla_rl.stages.collect "store=$store" "tasks=[PickCube,PushCube]" "episodes_per_task=$episodes" workers=2 \
+  resolution=64 "hydra.run.dir=$root/hydra/collect"
+echo "[long] tokenizer + latent cache on $store"
+"$py" -m fvla_rl.stages.tokenizer "store=$store" steps=150 probe=false cache_stride=4 "hydra.run.dir=$root/hydra/tokenizer"
+status=0
+SWEEP_ROOT=${SWEEP_ROOT:-sweeps} launchers/sweep.sh "$name" pipeline "store=$store" "seed=${SEEDS:-0,1,2}" \
+  baseline=true references=true align_steps=3000 reference_steps=3300 pretrain_steps=600 eval_episodes=50 "$@" || status=1
+"$py" -m fvla_rl.cli ablation-table "${SWEEP_ROOT:-sweeps}/$name" --table gating --out "${SWEEP_ROOT:-sweeps}/$name" || status=1
+echo "[long] table: ${SWEEP_ROOT:-sweeps}/$name/ablation.md"
+exit "$status"
