@@ -60,5 +60,6 @@ wandb_mode: offline
 progress: true
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.pretrain_align]   # the options of `model` (conf/pretrain_align/model/)
   run:
     dir: outputs/align/${now:%Y-%m-%d_%H-%M-%S}

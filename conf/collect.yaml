@@ -19,5 +19,6 @@ ray_address: null
 progress: true
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.collect]   # the options of `model` (conf/collect/model/)
   run:
     dir: outputs/collect/${now:%Y-%m-%d_%H-%M-%S}

@@ -40,5 +40,6 @@ logger: wandb             # offline: files under each run directory
 progress: true
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.pipeline]   # the options of `model` (conf/pipeline/model/)
   run:
     dir: outputs/pipeline/${now:%Y-%m-%d_%H-%M-%S}

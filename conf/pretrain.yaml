@@ -1,7 +1,8 @@
 # Stage `pretrain` (fvla_rl/stages/pretrain.py): Joint Visuomotor Pretraining, L_1 = recon_weight * L_I + L_A.
 # The embedded default is the CPU one: the cpu model preset on the store's latent cache, a few hundred steps.
-# Config groups (fvla_rl/config.py GROUPS), chosen like fields: model=cpu|paper head=flow|oft ablation=a|b|c|d
-# recon_frame=first|last. model=paper sets the paper's batch 256, lr 1e-5, 5,000 warm-up steps on top of this file.
+# Config groups (YAML files: conf/pretrain_align/model/, conf/head/, conf/ablation/, conf/recon_frame/), chosen like
+# fields: model=cpu|paper head=flow|oft ablation=a|b|c|d recon_frame=first|last. model=paper sets the paper's batch 256,
+# lr 1e-5, 5,000 warm-up steps on top of this file.
 defaults:
   - pretrain_schema
   - _self_
@@ -46,5 +47,6 @@ wandb_mode: offline
 progress: true
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.pretrain_align]   # the options of `model` (conf/pretrain_align/model/)
   run:
     dir: outputs/pretrain/${now:%Y-%m-%d_%H-%M-%S}

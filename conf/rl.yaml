@@ -52,5 +52,6 @@ tags: []
 ray_address: null         # join an existing Ray cluster ("auto"); null: a local Ray
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.rl]   # the options of `model` (conf/rl/model/)
   run:
     dir: outputs/rl/${now:%Y-%m-%d_%H-%M-%S}

@@ -47,5 +47,6 @@ threads: 1                # torch intra-op threads (0: torch default); 2 under c
 progress: true
 
 hydra:
+  searchpath: [pkg://fvla_rl.conf.tokenizer]   # the options of `model` (conf/tokenizer/model/)
   run:
     dir: outputs/tokenizer/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,25 +1,30 @@
 """Hydra wiring shared by every stage: where the configs live and how a stage's Hydra app runs.
 
-Schema in Python (each stage's config dataclass, registered by that stage as ``<stage>_schema``),
-values in YAML under ``conf/`` at the top of the repository, which installs as the package
+Schema in Python (each stage's config dataclass, registered by :func:`register_stage` in Hydra's ConfigStore as
+``<stage>_schema``), values in YAML under ``conf/`` at the top of the repository, which installs as the package
 ``fvla_rl.conf`` and is loaded as ``pkg://fvla_rl.conf`` (so a non-editable install finds it too).
 
 Every stage module ends with ``def main(argv=None): run_stage("<stage>", fn, argv)``;
 ``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there.
 
-Config groups (:data:`GROUPS`): typed option nodes registered in Hydra's ConfigStore and chosen on the command
-line like any field, e.g. ``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option is a
-dataclass whose fields are a subset of the stage's schema, merged at the top level (package ``_global_``) after
-the stage's YAML and before the command line: ``model=cpu`` is the YAML's values, ``model=paper`` replaces the
-ones the paper gives, and ``model=paper lr=2e-5`` still wins over both. ``fvla <stage> --info defaults`` lists
-the choices a run used; the run directory's ``.hydra/hydra.yaml`` records them (``runtime.choices``).
+Config groups are YAML files, chosen on the command line like any field, e.g.
+``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option file (``# @package _global_``)
+sets a few of the stage's schema fields, merged after the stage's YAML and before the command line (a stage's
+defaults list names its groups after ``_self_``): ``model=cpu`` is the YAML's values, ``model=paper`` replaces the
+ones the paper gives, and ``model=paper lr=2e-5`` still wins over both. The groups every stage reads alike are at the
+root of ``conf/`` (``head/``, ``ablation/``, ``recon_frame/``); ``model`` means another preset per stage, so its
+options live in a directory that the stage's YAML puts on its search path (``hydra.searchpath``):
+``conf/pretrain_align/model/`` (pretrain and align: one paper training protocol), ``conf/<stage>/model/`` for
+collect, tokenizer, rl and the pipeline. Each such directory is a package (``fvla_rl.conf.<dir>``, listed in
+``pyproject.toml``). ``fvla <stage> --info defaults`` lists the choices; the run's ``hydra.yaml`` records them
+(``runtime.choices``).
 """
 
 from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -34,121 +39,15 @@ def conf_dir() -> Path:
     return Path(str(importlib.resources.files(CONF_PACKAGE)))
 
 
-# --- config groups ---------------------------------------------------------------------------------------
-@dataclass
-class YamlValues:
-    """``model=cpu``: the values of ``conf/<stage>.yaml`` as they are (the CPU scale is the embedded default)."""
-
-
-@dataclass
-class PaperTraining:
-    """``model=paper`` for pretrain / align: the paper preset (224x224 views, Wan2.2 tokens, Qwen3-VL-4B student,
-    chunk 16, see :func:`fvla_rl.models.presets.get_preset`) and the paper's training protocol (appendix
-    "Training Protocol": batch 256, base lr 1e-5, 5,000 linear warm-up steps; 17-frame clips)."""
-
-    model: str = "paper"
-    batch_size: int = 256
-    lr: float = 1e-5
-    warmup_steps: int = 5000
-    horizon: int = 17
-
-
-@dataclass
-class PaperCollect:
-    """``model=paper`` for collect: the paper's 224x224 views (two cameras, as at the CPU scale)."""
-
-    resolution: int = 224
-
-
-@dataclass
-class PaperTokenizer:
-    """``model=paper`` for the tokenizer: load the frozen Wan2.2 VAE from ``pretrained_path`` (no fitting)."""
-
-    preset: str = "wan2.2"
-    horizon: int = 17
-
-
-@dataclass
-class PaperPipeline:
-    """``model=paper`` for the pipeline: every stage at the paper preset (needs ``vae_path`` and ``vlm_path``)."""
-
-    model: str = "paper"
-    resolution: int = 224
-
-
-@dataclass
-class PaperRL:
-    """``model=paper`` for rl: the paper preset's student (224x224 views) fine-tuned on ManiSkill's batched GPU env
-    (64 envs in one process, CUDA), 512 chunks per iteration; our choice, the paper does no RL."""
-
-    resolution: int = 224
-    num_envs: int = 64
-    frames_per_batch: int = 512
-    minibatch_size: int = 32
-    iterations: int = 200
-    critic_warmup: int = 5
-    eval_episodes: int = 50
-
-
-@dataclass
-class HeadChoice:
-    """``head=flow`` (GR00T-style flow-matching head) | ``head=oft`` (OFT-style regression head)."""
-
-    head: str = "flow"
-
-
-@dataclass
-class AblationChoice:
-    """``ablation=a|b|c|d``: the variants of the paper's Table 5 (``fvla_rl.models.gating``): (a) no future
-    guidance (no pretraining; the student with align_weight=0), (b) motor tokens only, (c) split + reconstruction
-    without the gate, (d) the full JVPM."""
-
-    ablation: str = "full"
-
-
-@dataclass
-class ReconFrameChoice:
-    """``recon_frame=first|last``: the frame the visual stream reconstructs (the paper's Table 13)."""
-
-    recon_frame: str = "first"
-
-
-_HEAD = {"flow": HeadChoice("flow"), "oft": HeadChoice("oft")}
-_RECON = {"first": ReconFrameChoice("first"), "last": ReconFrameChoice("last")}
-_ABLATION = {"a": AblationChoice("no_future"), "b": AblationChoice("motor_only"), "c": AblationChoice("split_no_gate"),
-             "d": AblationChoice("full")}
-
-#: stage -> group -> option -> node. A stage's YAML lists its groups (with their default option) in its
-#: defaults list, after ``_self_``.
-GROUPS: dict[str, dict[str, dict[str, Any]]] = {
-    "collect": {"model": {"cpu": YamlValues(), "paper": PaperCollect()}},
-    "tokenizer": {"model": {"cpu": YamlValues(), "paper": PaperTokenizer()}, "recon_frame": _RECON},
-    "pretrain": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD, "ablation": _ABLATION,
-                 "recon_frame": _RECON},
-    "align": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD},
-    "pipeline": {"model": {"cpu": YamlValues(), "paper": PaperPipeline()}, "head": _HEAD},
-    "rl": {"model": {"cpu": YamlValues(), "paper": PaperRL()}},
-}
-
-
 def register_stage(stage: str) -> type:
-    """Register ``<stage>_schema`` and the stage's config groups in Hydra's ConfigStore: the schema class.
-
-    Groups of the same name (``model``) hold different options per stage, so each compose registers its own
-    stage's right before it composes (the ConfigStore is per process and replaced entries are overwritten)."""
+    """Register ``<stage>_schema`` (the stage's ``SCHEMA`` dataclass, the first entry of its defaults list) in Hydra's
+    ConfigStore: the schema class."""
     import importlib
-    from dataclasses import asdict
 
     from hydra.core.config_store import ConfigStore
 
     schema = importlib.import_module(f"fvla_rl.stages.{stage}").SCHEMA
-    cs = ConfigStore.instance()
-    cs.store(name=f"{stage}_schema", node=schema)
-    for group, options in GROUPS.get(stage, {}).items():
-        for option, node in options.items():
-            # as a plain mapping: OmegaConf merges a structured node only into its own (sub)class, and the
-            # stage's schema type-checks every merged value anyway
-            cs.store(group=group, name=option, node=asdict(node), package="_global_")
+    ConfigStore.instance().store(name=f"{stage}_schema", node=schema)
     return schema
 
 

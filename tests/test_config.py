@@ -1,4 +1,5 @@
-"""Every stage config composes with Hydra from the installed package and builds its stage's schema."""
+"""Every stage config composes with Hydra from the installed package and builds its stage's schema; every option of
+every config group (a YAML file, found where the stage's YAML looks for it) composes and sets what its file writes."""
 
 import os
 import subprocess
@@ -8,12 +9,36 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from fvla_rl.config import CONF_PACKAGE, GROUPS, compose_stage, conf_dir
+from fvla_rl.config import CONF_PACKAGE, compose_stage, conf_dir
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = sorted(p.stem for p in (REPO / "conf").glob("*.yaml"))
+CONF = REPO / "conf"
+STAGES = sorted(p.stem for p in CONF.glob("*.yaml"))
 
 
+def stage_yaml(stage: str) -> dict:
+    return OmegaConf.to_container(OmegaConf.load(CONF / f"{stage}.yaml"))
+
+
+def group_roots(stage: str) -> list[Path]:
+    """Where the stage's groups are looked up: conf/ and the directories its YAML adds to the search path."""
+    extra = stage_yaml(stage).get("hydra", {}).get("searchpath", [])
+    assert all(s.startswith(f"pkg://{CONF_PACKAGE}.") for s in extra), extra
+    return [CONF] + [CONF / s.removeprefix(f"pkg://{CONF_PACKAGE}.").replace(".", "/") for s in extra]
+
+
+def stage_groups(stage: str) -> dict[str, str]:
+    """group -> default option, as the stage's defaults list names them."""
+    return {next(iter(d)): next(iter(d.values())) for d in stage_yaml(stage)["defaults"] if isinstance(d, dict)}
+
+
+def group_options(stage: str, group: str) -> dict[str, Path]:
+    """option -> its YAML file, over the stage's search path."""
+    return {f.stem: f for root in group_roots(stage) for f in sorted((root / group).glob("*.yaml"))}
+
+
+# every option of every group of every stage
+OPTIONS = [(stage, group, option) for stage in STAGES for group in stage_groups(stage) for option in group_options(stage, group)]
 
 
 def test_the_installed_configs_are_the_repositorys():
@@ -49,34 +74,44 @@ def test_every_value_a_stage_yaml_writes_is_its_schemas_default(name):
     assert not differ, f"conf/{name}.yaml differs from {schema.__name__}'s defaults (yaml, schema): {differ}"
 
 
-# every option of every group, except the ones that are meant to be refused (with the message they give)
-OPTIONS = [(stage, group, option) for stage, groups in GROUPS.items() for group, opts in groups.items() for option in opts]
+# the options that are meant to be refused, with the message they give
 REFUSED = {("pretrain", "ablation", "a"): "skip pretraining", ("pipeline", "model", "paper"): "vae_path"}
 
 
 @pytest.mark.parametrize("stage,group,option", OPTIONS, ids=["-".join(o) for o in OPTIONS])
-def test_every_group_option_composes_and_sets_its_fields(stage, group, option):
-    from dataclasses import asdict
-
+def test_every_group_option_composes_and_sets_the_fields_its_file_writes(stage, group, option):
+    path = group_options(stage, group)[option]
+    assert path.read_text().startswith("# @package _global_\n"), path  # its fields are the schema's, at the top level
+    written = OmegaConf.to_container(OmegaConf.load(path)) or {}  # model=cpu writes nothing: the stage's YAML as it is
     if (stage, group, option) in REFUSED:
         with pytest.raises(ValueError, match=REFUSED[stage, group, option]):
             compose_stage(stage, [f"{group}={option}"])
         return
     cfg = compose_stage(stage, [f"{group}={option}"])
-    node = GROUPS[stage][group][option]
-    for key, value in asdict(node).items():
+    for key, value in written.items():
         assert getattr(cfg, key) == value, (key, getattr(cfg, key), value)
 
 
-def test_every_stage_yaml_lists_exactly_its_groups_after_its_own_values():
+def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
+    expected = {"collect": {"model"}, "tokenizer": {"model", "recon_frame"}, "pretrain": {"model", "head", "ablation", "recon_frame"},
+                "align": {"model", "head"}, "pipeline": {"model", "head"}, "rl": {"model"}, "evaluate": set(), "reference": set()}
+    assert {s: set(stage_groups(s)) for s in STAGES} == expected
+    used = set()
     for stage in STAGES:
-        defaults = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / f"{stage}.yaml"))["defaults"]
-        listed = [next(iter(d)) for d in defaults if isinstance(d, dict)]
+        defaults = stage_yaml(stage)["defaults"]
+        # the schema, this file's values, then the groups (which override the file's values)
         assert defaults[:2] == [f"{stage}_schema", "_self_"], stage
-        assert listed == list(GROUPS.get(stage, {})), stage
-        for d in defaults[2:]:  # each default option exists
-            (group, option), = d.items()
-            assert option in GROUPS[stage][group]
+        assert all(isinstance(d, dict) for d in defaults[2:]), stage
+        for group, default in stage_groups(stage).items():
+            options = group_options(stage, group)
+            assert default in options, (stage, group, default)
+            used |= {f.parent for f in options.values()}
+            if group == "model":  # the CPU scale (the YAML's values) and the paper's
+                assert set(options) == {"cpu", "paper"}, stage
+    option_dirs = {f.parent for f in CONF.rglob("*.yaml") if f.parent != CONF}
+    assert option_dirs == used  # no option directory that no stage reads
+    # the model options of pretrain and align are one directory, not two copies
+    assert group_roots("pretrain") == group_roots("align") == [CONF, CONF / "pretrain_align"]
 
 
 def test_the_paper_preset_carries_the_papers_training_values_and_the_command_line_wins():
@@ -119,7 +154,11 @@ def test_every_package_directory_is_listed_for_installation():
 
     listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "fvla_rl").rglob("__init__.py")}
-    assert found | {CONF_PACKAGE} == listed
+    # conf/ installs as fvla_rl.conf; its option directories on a stage's search path (pkg://) are packages too
+    confs = {".".join((CONF_PACKAGE, *p.parent.relative_to(CONF).parts)) for p in CONF.rglob("__init__.py")}
+    assert found | confs == listed
+    searched = {s.removeprefix("pkg://") for stage in STAGES for s in stage_yaml(stage).get("hydra", {}).get("searchpath", [])}
+    assert searched <= confs
 
 
 @pytest.mark.slow
@@ -133,16 +172,19 @@ def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
                                                         or n == "__pycache__" or n.endswith(".egg-info")])
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(src)],
                    check=True, capture_output=True)
+    # every stage at its defaults, and with each option of its groups that is not refused (found on its search path)
+    choices = [(name, []) for name in STAGES] + [(stage, [f"{group}={option}"]) for stage, group, option in OPTIONS
+                                                 if (stage, group, option) not in REFUSED]
     code = f"""
 import importlib, fvla_rl
 from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
-from fvla_rl.config import CONF_PACKAGE, GROUPS, register_stage
+from fvla_rl.config import CONF_PACKAGE, register_stage
 assert fvla_rl.__file__.startswith({str(site)!r}), fvla_rl.__file__
-for name in {STAGES!r}:
+for name, overrides in {choices!r}:
     schema = register_stage(name)
     with initialize_config_module(CONF_PACKAGE, version_base="1.3"):
-        schema(**OmegaConf.to_container(compose(name, overrides=["head=oft"] if "head" in GROUPS.get(name, {{}}) else []), resolve=True))
+        schema(**OmegaConf.to_container(compose(name, overrides=overrides), resolve=True))
 print("composed")
 """
     # from an empty directory, with only the installed copy on the path

@@ -96,7 +96,7 @@ class PipelineConfig:
         frame_offsets(self.horizon, self.frames)  # a horizon that is not 4N+1, or a strategy it cannot hold: the clear error now
 
 
-ABLATION_LETTERS = ("a", "b", "c", "d")  # pretrain's `ablation` group (fvla_rl.config._ABLATION); a: nothing to pretrain
+ABLATION_LETTERS = ("a", "b", "c", "d")  # pretrain's `ablation` group (conf/ablation/<letter>.yaml); a: nothing to pretrain
 
 
 def differs(cfg: PipelineConfig, name: str) -> bool:

@@ -1,0 +1,4 @@
+# @package _global_
+# ablation=a|b|c|d: the variants of the paper's Table 5 (fvla_rl.models.gating).
+# (d) the full JVPM (the default).
+ablation: full

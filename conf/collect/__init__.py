@@ -1,0 +1,1 @@
+"""The ``model`` options of stage `collect` (``pkg://fvla_rl.conf.collect``, on the search path of ``conf/collect.yaml``)."""

@@ -1,0 +1,3 @@
+# @package _global_
+# head=flow: the GR00T-style flow-matching action head.
+head: flow

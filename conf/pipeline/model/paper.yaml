@@ -1,0 +1,4 @@
+# @package _global_
+# model=paper for the pipeline: every stage at the paper preset (needs vae_path and vlm_path).
+model: paper
+resolution: 224
