@@ -2,6 +2,7 @@
 # align_weight=0 trains the wo/ JVPM baseline. beta decays along a cosine from align_weight to align_weight_end.
 defaults:
   - align_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu   # student preset: cpu (tiny Qwen3-VL, this file's values) | paper (Qwen3-VL-4B from pretrained_path; batch 256, lr 1e-5, 5,000 warm-up)
   - head: flow   # the student's head: flow | oft

@@ -2,6 +2,7 @@
 # The embedded default: two tasks, two Ray workers, 64x64 views, a small store.
 defaults:
   - collect_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu   # cpu (this file's values) | paper (224x224 views)
 

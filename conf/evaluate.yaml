@@ -1,6 +1,7 @@
 # Stage `evaluate` (fvla_rl/stages/evaluate.py): closed-loop ManiSkill episodes of a trained policy on Ray workers.
 defaults:
   - evaluate_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
 
 policy: runs/align/default/model   # a model directory written by `fvla align`

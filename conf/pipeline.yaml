@@ -2,6 +2,7 @@
 # evaluate both. The embedded default: PickCube + PushCube, two Ray workers, 64x64, CPU scale.
 defaults:
   - pipeline_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu   # cpu (this file's values) | paper (every stage at the paper preset: set vae_path and vlm_path)
   - head: oft    # oft | flow, for pretrain and both students (oft: the cpu student reads its image tokens, docs/results.md "Levers")

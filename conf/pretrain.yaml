@@ -5,6 +5,7 @@
 # lr 1e-5, 5,000 warm-up steps on top of this file.
 defaults:
   - pretrain_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu            # cpu (this file's values) | paper
   - head: flow            # flow (GR00T-style) | oft (OFT-style)

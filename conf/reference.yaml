@@ -4,6 +4,7 @@
 # here equal the schema's (tests/test_config.py checks it).
 defaults:
   - reference_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
 
 store: data/store

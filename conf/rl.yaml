@@ -2,6 +2,7 @@
 # One env step of the workers is one executed chunk (execute_steps actions); its reward is the chunk's discounted return.
 defaults:
   - rl_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu   # cpu (this file's values: Ray workers, one CPU env each) | paper (224x224, 64 batched GPU envs, CUDA)
 

@@ -4,6 +4,7 @@
 # loss (measured in docs/stages/tokenizer.md).
 defaults:
   - tokenizer_schema
+  - common/output   # Hydra's settings every stage shares
   - _self_
   - model: cpu            # cpu (fit the compact VAE, this file's values) | paper (load Wan2.2 from pretrained_path)
   - recon_frame: first    # first | last (Table 13)

@@ -5,7 +5,8 @@ Schema in Python (each stage's config dataclass, registered by :func:`register_s
 ``fvla_rl.conf`` and is loaded as ``pkg://fvla_rl.conf`` (so a non-editable install finds it too).
 
 Every stage module ends with ``def main(argv=None): run_stage("<stage>", fn, argv)``;
-``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there.
+``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there, in a
+``hydra.main`` app of ``conf/<stage>.yaml``.
 
 Config groups are YAML files, chosen on the command line like any field, e.g.
 ``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option file (``# @package _global_``)
@@ -18,6 +19,10 @@ options live in a directory that the stage's YAML puts on its search path (``hyd
 collect, tokenizer, rl and the pipeline. Each such directory is a package (``fvla_rl.conf.<dir>``, listed in
 ``pyproject.toml``). ``fvla <stage> --info defaults`` lists the choices; the run's ``hydra.yaml`` records them
 (``runtime.choices``).
+
+``conf/common/output.yaml``, in every stage's defaults, holds the Hydra settings every stage shares: under torchrun
+only rank 0 writes Hydra's ``.hydra/`` record (``${fvla.rank0:v}``: ``v``, or null on a torchrun rank other than 0; the
+resolvers of the YAML are registered when this module is imported).
 """
 
 from __future__ import annotations
@@ -37,6 +42,21 @@ def conf_dir() -> Path:
     import importlib.resources
 
     return Path(str(importlib.resources.files(CONF_PACKAGE)))
+
+
+def _register_resolvers() -> None:
+    """The resolvers of ``conf/``'s YAML (module docstring). Registered when this module is imported, as Hydra registers
+    its ``now``: a Ray launcher's worker resolves a trial's ``hydra.output_subdir`` after unpickling the task, which
+    imports this module."""
+    from omegaconf import OmegaConf
+
+    resolvers = {"fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None}
+    for name, fn in resolvers.items():
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
+
+
+_register_resolvers()
 
 
 def register_stage(stage: str) -> type:
@@ -119,22 +139,28 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
 
 def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = None,
               interrupted: str = "interrupted: rerun the same command to continue.") -> None:
-    """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` with ``argv`` as its overrides.
+    """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` (``hydra.main``) with ``argv`` as its
+    command line (default: ``sys.argv[1:]``).
 
-    Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C.
+    Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C. A multirun's trials record
+    their outcome (:mod:`fvla_rl.runs.sweeps`) and re-raise, so Hydra goes on with the others.
     """
-    from hydra import version
-    from hydra._internal.utils import _run_hydra, get_args_parser
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    version.setbase("1.3")  # what @hydra.main(version_base="1.3") sets: no chdir into the run directory
-
     schema = register_stage(stage)
+    argv = list(sys.argv[1:] if argv is None else argv)
 
     def task(dcfg):
         from fvla_rl.runs import sweeps
 
         trial = sweeps.in_multirun()
+        hc = HydraConfig.get()
+        # what the user typed, as typed (interpolations unresolved): the task's overrides, then the hydra.* ones but
+        # the one Hydra adds (hydra.mode)
+        typed = [*OmegaConf.to_container(hc.overrides.task),
+                 *(o for o in OmegaConf.to_container(hc.overrides.hydra) if not o.startswith("hydra.mode="))]
         cfg = None
         try:
             values = OmegaConf.to_container(dcfg, resolve=True)
@@ -157,11 +183,10 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
             sweeps.record_trial(result=result, value=objective(result))
         return objective(result)
 
-    # hydra.main() reads sys.argv; this is the call it makes with the parsed arguments (hydra-core 1.3.8 is
-    # pinned), so the CLI passes its own argv instead of rewriting sys.argv.
-    parser = get_args_parser()
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    typed = list(args.overrides)  # what the user typed (Hydra appends its own, e.g. hydra.mode=RUN)
-    if int(os.environ.get("RANK", "0")) > 0:  # under torchrun only rank 0 writes Hydra's .hydra/ record
-        args.overrides.append("hydra.output_subdir=null")
-    _run_hydra(args=args, args_parser=parser, task_function=task, config_path=CONF_PATH, config_name=stage)
+    # hydra.main() reads its command line from sys.argv: the CLI's argv goes there for the call
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else f"fvla {stage}", *argv]
+    try:
+        hydra.main(config_path=CONF_PATH, config_name=stage, version_base="1.3")(task)()
+    finally:
+        sys.argv = saved

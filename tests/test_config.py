@@ -99,16 +99,16 @@ def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
     used = set()
     for stage in STAGES:
         defaults = stage_yaml(stage)["defaults"]
-        # the schema, this file's values, then the groups (which override the file's values)
-        assert defaults[:2] == [f"{stage}_schema", "_self_"], stage
-        assert all(isinstance(d, dict) for d in defaults[2:]), stage
+        # the schema, Hydra's output settings, this file's values, then the groups (which override the file's values)
+        assert defaults[:3] == [f"{stage}_schema", "common/output", "_self_"], stage
+        assert all(isinstance(d, dict) for d in defaults[3:]), stage
         for group, default in stage_groups(stage).items():
             options = group_options(stage, group)
             assert default in options, (stage, group, default)
             used |= {f.parent for f in options.values()}
             if group == "model":  # the CPU scale (the YAML's values) and the paper's
                 assert set(options) == {"cpu", "paper"}, stage
-    option_dirs = {f.parent for f in CONF.rglob("*.yaml") if f.parent != CONF}
+    option_dirs = {f.parent for f in CONF.rglob("*.yaml") if f.parent != CONF and f.parent.name != "common"}
     assert option_dirs == used  # no option directory that no stage reads
     # the model options of pretrain and align are one directory, not two copies
     assert group_roots("pretrain") == group_roots("align") == [CONF, CONF / "pretrain_align"]
@@ -199,9 +199,10 @@ def test_run_stage_passes_its_argv_as_overrides_and_keeps_the_working_directory(
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", ["pytest", "workers=7"])  # must be ignored: argv is passed explicitly
     seen = []
-    run_stage("collect", lambda cfg: seen.append((cfg, os.getcwd())), ["workers=0", "seed=5", "hydra.run.dir=run"])
-    cfg, cwd = seen[0]
+    run_stage("collect", lambda cfg: seen.append((cfg, os.getcwd(), list(sys.argv))), ["workers=0", "seed=5", "hydra.run.dir=run"])
+    cfg, cwd, argv = seen[0]
     assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and (tmp_path / "run" / ".hydra" / "config.yaml").exists()
+    assert argv == ["pytest", "workers=0", "seed=5", "hydra.run.dir=run"] and sys.argv == ["pytest", "workers=7"]  # restored
 
 
 def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
@@ -215,3 +216,33 @@ def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeyp
     with pytest.raises(SystemExit) as e:
         run_stage("collect", fail, ["hydra.run.dir=run"])
     assert e.value.code == 2 and capsys.readouterr().err.strip().endswith("error: no such store: collect one first")
+
+
+def test_run_stage_exits_130_on_ctrl_c(tmp_path, monkeypatch, capsys):
+    from fvla_rl.config import run_stage
+
+    monkeypatch.chdir(tmp_path)
+
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as e:
+        run_stage("pretrain", interrupted, ["hydra.run.dir=run"])
+    assert e.value.code == 130 and "rerun the same command to continue" in capsys.readouterr().err
+
+
+def test_under_torchrun_only_rank_0_writes_the_record(tmp_path, monkeypatch):
+    from fvla_rl.config import run_stage
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("RANK", "1")
+    run_stage("pretrain", lambda cfg: None, ["hydra.run.dir=run"])
+    assert (tmp_path / "run").is_dir() and not (tmp_path / "run" / ".hydra").exists()
+
+
+def test_info_defaults_lists_the_group_choices(capsys):
+    from fvla_rl.config import run_stage
+
+    run_stage("pretrain", lambda cfg: None, ["--info", "defaults", "model=paper"])
+    out = capsys.readouterr().out
+    assert all(c in out for c in ("model/paper", "head/flow", "ablation/d", "recon_frame/first")), out
