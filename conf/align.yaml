@@ -2,7 +2,7 @@
 # align_weight=0 trains the wo/ JVPM baseline. beta decays along a cosine from align_weight to align_weight_end.
 defaults:
   - align_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu   # student preset: cpu (tiny Qwen3-VL, this file's values) | paper (Qwen3-VL-4B from pretrained_path; batch 256, lr 1e-5, 5,000 warm-up)
   - head: flow   # the student's head: flow | oft
@@ -63,4 +63,4 @@ progress: true
 hydra:
   searchpath: [pkg://fvla_rl.conf.pretrain_align]   # the options of `model` (conf/pretrain_align/model/)
   run:
-    dir: outputs/align/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${run_root}/align/${name}   # the run directory

@@ -2,7 +2,7 @@
 # The embedded default: two tasks, two Ray workers, 64x64 views, a small store.
 defaults:
   - collect_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu   # cpu (this file's values) | paper (224x224 views)
 
@@ -22,4 +22,4 @@ progress: true
 hydra:
   searchpath: [pkg://fvla_rl.conf.collect]   # the options of `model` (conf/collect/model/)
   run:
-    dir: outputs/collect/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${fvla.path:${store}}.collect   # beside the store: a store is created only in an empty directory

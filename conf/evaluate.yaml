@@ -1,7 +1,7 @@
 # Stage `evaluate` (fvla_rl/stages/evaluate.py): closed-loop ManiSkill episodes of a trained policy on Ray workers.
 defaults:
   - evaluate_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
 
 policy: runs/align/default/model   # a model directory written by `fvla align`
@@ -24,4 +24,4 @@ progress: true
 
 hydra:
   run:
-    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${run_root}/evaluate/${name}   # the run directory

@@ -2,7 +2,7 @@
 # evaluate both. The embedded default: PickCube + PushCube, two Ray workers, 64x64, CPU scale.
 defaults:
   - pipeline_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu   # cpu (this file's values) | paper (every stage at the paper preset: set vae_path and vlm_path)
   - head: oft    # oft | flow, for pretrain and both students (oft: the cpu student reads its image tokens, docs/results.md "Levers")
@@ -43,4 +43,4 @@ progress: true
 hydra:
   searchpath: [pkg://fvla_rl.conf.pipeline]   # the options of `model` (conf/pipeline/model/)
   run:
-    dir: outputs/pipeline/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${root}   # the pipeline's root

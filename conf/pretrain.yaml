@@ -5,7 +5,7 @@
 # lr 1e-5, 5,000 warm-up steps on top of this file.
 defaults:
   - pretrain_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu            # cpu (this file's values) | paper
   - head: flow            # flow (GR00T-style) | oft (OFT-style)
@@ -50,4 +50,4 @@ progress: true
 hydra:
   searchpath: [pkg://fvla_rl.conf.pretrain_align]   # the options of `model` (conf/pretrain_align/model/)
   run:
-    dir: outputs/pretrain/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${run_root}/pretrain/${name}   # the run directory

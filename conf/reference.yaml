@@ -4,7 +4,7 @@
 # here equal the schema's (tests/test_config.py checks it).
 defaults:
   - reference_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
 
 store: data/store
@@ -17,4 +17,4 @@ val_every: 250
 
 hydra:
   run:
-    dir: outputs/reference/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${run_root}/reference/${name}   # the run directory

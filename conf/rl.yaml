@@ -2,7 +2,7 @@
 # One env step of the workers is one executed chunk (execute_steps actions); its reward is the chunk's discounted return.
 defaults:
   - rl_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu   # cpu (this file's values: Ray workers, one CPU env each) | paper (224x224, 64 batched GPU envs, CUDA)
 
@@ -55,4 +55,4 @@ ray_address: null         # join an existing Ray cluster ("auto"); null: a local
 hydra:
   searchpath: [pkg://fvla_rl.conf.rl]   # the options of `model` (conf/rl/model/)
   run:
-    dir: outputs/rl/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${run_root}/rl/${name}   # the run directory

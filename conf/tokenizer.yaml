@@ -4,7 +4,7 @@
 # loss (measured in docs/stages/tokenizer.md).
 defaults:
   - tokenizer_schema
-  - common/output   # Hydra's settings every stage shares
+  - common/output   # Hydra's record, in the directory the run writes (hydra.run.dir below)
   - _self_
   - model: cpu            # cpu (fit the compact VAE, this file's values) | paper (load Wan2.2 from pretrained_path)
   - recon_frame: first    # first | last (Table 13)
@@ -12,7 +12,7 @@ defaults:
 store: data/store
 preset: compact           # compact: fit on the store | wan2.2: load pretrained_path, no fitting
 pretrained_path: null     # wan2.2: dir with config.json (+ weights) or a pipeline dir with vae/
-out: null                 # null: <store>/tokenizer/<preset>; ${hydra:runtime.output_dir} for a run dir
+out: null                 # null: <store>/tokenizer/<preset>; Hydra's record goes there too (hydra.run.dir)
 horizon: 17
 frames: null              # frame-index strategy 2/5/9/17 (paper Tab. 16); null = every frame
 
@@ -50,4 +50,4 @@ progress: true
 hydra:
   searchpath: [pkg://fvla_rl.conf.tokenizer]   # the options of `model` (conf/tokenizer/model/)
   run:
-    dir: outputs/tokenizer/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${fvla.or:${out},${store}/tokenizer/${preset}}   # the tokenizer's out (null: <store>/tokenizer/<preset>)

@@ -1,4 +1,4 @@
-"""Hydra wiring shared by every stage: where the configs live and how a stage's Hydra app runs.
+"""Hydra wiring shared by every stage: where the configs live, how a stage's Hydra app runs and where it writes.
 
 Schema in Python (each stage's config dataclass, registered by :func:`register_stage` in Hydra's ConfigStore as
 ``<stage>_schema``), values in YAML under ``conf/`` at the top of the repository, which installs as the package
@@ -20,9 +20,27 @@ collect, tokenizer, rl and the pipeline. Each such directory is a package (``fvl
 ``pyproject.toml``). ``fvla <stage> --info defaults`` lists the choices; the run's ``hydra.yaml`` records them
 (``runtime.choices``).
 
-``conf/common/output.yaml``, in every stage's defaults, holds the Hydra settings every stage shares: under torchrun
-only rank 0 writes Hydra's ``.hydra/`` record (``${fvla.rank0:v}``: ``v``, or null on a torchrun rank other than 0; the
-resolvers of the YAML are registered when this module is imported).
+One output tree: a run's Hydra record goes inside the directory the run writes. Each ``conf/<stage>.yaml`` sets
+``hydra.run.dir`` to it and lists ``conf/common/output.yaml`` (what every stage shares) in its defaults:
+
+    pretrain, align, reference, evaluate, rl   the run directory ``<run_root>/<stage>/<name>/``
+    pipeline                                   its ``root/``
+    tokenizer                                  its output directory ``out`` (default ``<store>/tokenizer/<preset>/``)
+    collect                                    ``<store>.collect/``, beside the store: a store is created only in an
+                                               empty directory, so nothing foreign goes into it
+
+There, one record per invocation in ``.hydra/<date>_<time>/`` (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``;
+``hydra.output_subdir``): a resumed run keeps the record of the invocation that started it (the run directory's own
+``config.json`` is what a resume is checked against), beside the job's log ``<stage>.log`` (appended by every
+invocation). A multirun's trials write theirs where ``hydra.sweep.dir`` says, in
+``<sweep dir>/<job.num>/.hydra/<date>_<time>/`` (:mod:`fvla_rl.runs.sweeps`). Under torchrun only rank 0 writes a
+record. A run refused with a user error (exit 2) removes the directories Hydra created for it (:class:`MadeDirs`), so
+a mistyped path leaves nothing behind: a tokenizer pointed at a store that is not collected yet would otherwise leave
+``<store>/tokenizer/<preset>/`` behind, and ``fvla collect`` creates a store only in an empty directory.
+
+Resolvers of the YAML, registered when this module is imported: ``${fvla.or:a,b}`` (``a``, or ``b`` when ``a`` is
+null or empty), ``${fvla.path:p}`` (``p`` normalised: ``data/store/`` is ``data/store``) and ``${fvla.rank0:v}``
+(``v``, or null on a torchrun rank other than 0).
 """
 
 from __future__ import annotations
@@ -50,7 +68,9 @@ def _register_resolvers() -> None:
     imports this module."""
     from omegaconf import OmegaConf
 
-    resolvers = {"fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None}
+    resolvers = {"fvla.or": lambda a, b: a or b,
+                 "fvla.path": lambda p: os.path.normpath(str(p)),
+                 "fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None}
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)
@@ -137,6 +157,45 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
     return str(exc)
 
 
+class MadeDirs:
+    """A Hydra callback (``hydra.callbacks`` of ``conf/common/output.yaml``): before Hydra creates a run's output
+    directory (``on_run_start``, RUN mode), note which of its directories do not exist yet, deepest first, so that
+    :func:`run_stage` can remove them again if the run is refused with a user error."""
+
+    def on_run_start(self, config, **kwargs) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        HydraConfig.instance().set_config(config)  # what run_job does first: hydra.run.dir may read ${hydra:...}
+        path = Path(os.path.abspath(str(config.hydra.run.dir)))
+        while not path.exists():
+            _MADE.append(path)
+            path = path.parent
+
+    def __getattr__(self, name: str):  # Hydra's other hooks (on_job_start, on_multirun_start, ...): nothing to do
+        if name.startswith("on_"):
+            return lambda *args, **kwargs: None
+        raise AttributeError(name)
+
+
+_MADE: list[Path] = []  # the directories Hydra created for the run in progress (MadeDirs)
+
+
+def _discard_made_dirs(output_dir: str | os.PathLike, job_name: str) -> None:
+    """A run refused with a user error: if Hydra created ``output_dir`` for it and it holds nothing but Hydra's own
+    files (``.hydra/`` and the job's log), remove it and the directories Hydra created above it."""
+    import shutil
+
+    out = Path(output_dir)
+    if out not in _MADE or not out.is_dir() or not set(os.listdir(out)) <= {".hydra", f"{job_name}.log"}:
+        return
+    shutil.rmtree(out)
+    for parent in _MADE[_MADE.index(out) + 1:]:
+        try:
+            parent.rmdir()
+        except OSError:  # not empty (another process wrote into it meanwhile): kept
+            break
+
+
 def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = None,
               interrupted: str = "interrupted: rerun the same command to continue.") -> None:
     """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` (``hydra.main``) with ``argv`` as its
@@ -157,6 +216,7 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
 
         trial = sweeps.in_multirun()
         hc = HydraConfig.get()
+        out_dir, job_name = hc.runtime.output_dir, hc.job.name
         # what the user typed, as typed (interpolations unresolved): the task's overrides, then the hydra.* ones but
         # the one Hydra adds (hydra.mode)
         typed = [*OmegaConf.to_container(hc.overrides.task),
@@ -177,6 +237,8 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
                 raise
             if isinstance(exc, user_errors()):
                 print(f"error: {error_line(exc, stage, cfg, typed)}", file=sys.stderr)
+                if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 owns the run directory
+                    _discard_made_dirs(out_dir, job_name)
                 raise SystemExit(2) from None
             raise
         if trial:
@@ -186,7 +248,9 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
     # hydra.main() reads its command line from sys.argv: the CLI's argv goes there for the call
     saved = sys.argv
     sys.argv = [saved[0] if saved else f"fvla {stage}", *argv]
+    _MADE.clear()
     try:
         hydra.main(config_path=CONF_PATH, config_name=stage, version_base="1.3")(task)()
     finally:
         sys.argv = saved
+        _MADE.clear()

@@ -59,7 +59,7 @@ ablate_cache() {  # ablate_cache HORIZON FRAMES|"" RECON_FRAME: the store's late
   stride=$(override_value window_stride)
   echo "[ablate] latent cache of horizon=$h frames=${f:-all} recon_frame=$r on $store"
   "$py" -m fvla_rl.stages.tokenizer "store=$store" "${tok[@]}" "horizon=$h" ${f:+"frames=$f"} "recon_frame=$r" \
-    "cache_stride=${stride:-4}" probe=false "out=$store/tokenizer/ablate_$tag" "hydra.run.dir=$home/cache/$tag"
+    "cache_stride=${stride:-4}" probe=false "out=$store/tokenizer/ablate_$tag"
 }
 
 ablate_sweep() {  # ablate_sweep NAME [pipeline overrides...]: one multirun of pipeline trials x the seeds

@@ -1,5 +1,6 @@
 """Every stage config composes with Hydra from the installed package and builds its stage's schema; every option of
-every config group (a YAML file, found where the stage's YAML looks for it) composes and sets what its file writes."""
+every config group (a YAML file, found where the stage's YAML looks for it) composes and sets what its file writes;
+a stage's Hydra app writes its record inside the directory the run writes, and nothing under ./outputs."""
 
 import os
 import subprocess
@@ -201,7 +202,7 @@ def test_run_stage_passes_its_argv_as_overrides_and_keeps_the_working_directory(
     seen = []
     run_stage("collect", lambda cfg: seen.append((cfg, os.getcwd(), list(sys.argv))), ["workers=0", "seed=5", "hydra.run.dir=run"])
     cfg, cwd, argv = seen[0]
-    assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and (tmp_path / "run" / ".hydra" / "config.yaml").exists()
+    assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and len(list((tmp_path / "run" / ".hydra").glob("*/config.yaml"))) == 1
     assert argv == ["pytest", "workers=0", "seed=5", "hydra.run.dir=run"] and sys.argv == ["pytest", "workers=7"]  # restored
 
 
@@ -216,9 +217,10 @@ def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeyp
     with pytest.raises(SystemExit) as e:
         run_stage("collect", fail, ["hydra.run.dir=run"])
     assert e.value.code == 2 and capsys.readouterr().err.strip().endswith("error: no such store: collect one first")
+    assert os.listdir(tmp_path) == []  # the run directory Hydra created for the refused run is removed again
 
 
-def test_run_stage_exits_130_on_ctrl_c(tmp_path, monkeypatch, capsys):
+def test_run_stage_exits_130_on_ctrl_c_and_keeps_the_record(tmp_path, monkeypatch, capsys):
     from fvla_rl.config import run_stage
 
     monkeypatch.chdir(tmp_path)
@@ -227,8 +229,86 @@ def test_run_stage_exits_130_on_ctrl_c(tmp_path, monkeypatch, capsys):
         raise KeyboardInterrupt
 
     with pytest.raises(SystemExit) as e:
-        run_stage("pretrain", interrupted, ["hydra.run.dir=run"])
+        run_stage("pretrain", interrupted, [])
     assert e.value.code == 130 and "rerun the same command to continue" in capsys.readouterr().err
+    assert list((tmp_path / "runs" / "pretrain" / "default" / ".hydra").glob("*/config.yaml"))
+
+
+# where each stage's run writes (its schema's fields, with the overrides below): Hydra's record goes there too
+RUN_DIRS = {"pretrain": "runs/pretrain/default", "align": "runs/align/default", "reference": "runs/reference/default",
+            "evaluate": "runs/evaluate/default", "rl": "runs/rl/default", "pipeline": "runs/pipeline",
+            "tokenizer": "data/store/tokenizer/compact", "collect": "data/store.collect"}
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_a_stage_writes_its_hydra_record_inside_the_directory_of_its_run_and_nothing_under_outputs(stage, tmp_path, monkeypatch):
+    from hydra.core.hydra_config import HydraConfig
+
+    from fvla_rl.config import run_stage
+
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    run_stage(stage, lambda cfg: seen.append(HydraConfig.get().runtime.output_dir), [])
+    run = tmp_path / RUN_DIRS[stage]
+    assert seen == [str(run)]
+    (record,) = (run / ".hydra").iterdir()  # .hydra/<date>_<time>/
+    assert {p.name for p in record.iterdir()} == {"config.yaml", "hydra.yaml", "overrides.yaml"}
+    assert (run / f"{stage}.log").exists() and not (tmp_path / "outputs").exists()
+    assert OmegaConf.load(record / "hydra.yaml").hydra.runtime.choices  # the group choices, e.g. model: cpu
+    if stage == "collect":  # the store's directory gets no foreign file: a store is created only in an empty one
+        assert not (tmp_path / "data" / "store").exists()
+
+
+def test_the_run_directory_of_a_named_run_and_of_an_explicit_tokenizer_out(tmp_path, monkeypatch):
+    from hydra.core.hydra_config import HydraConfig
+
+    from fvla_rl.config import run_stage
+
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    for stage, argv in (("align", [f"run_root={tmp_path / 'r'}", "name=jvpm"]), ("tokenizer", ["out=tok"]),
+                        ("collect", ["store=data/s/"]), ("pipeline", ["root=p"])):
+        run_stage(stage, lambda cfg: seen.append(HydraConfig.get().runtime.output_dir), argv)
+    assert seen == [str(tmp_path / p) for p in ("r/align/jvpm", "tok", "data/s.collect", "p")]
+
+
+def test_a_resumed_run_keeps_the_record_of_each_invocation_beside_the_run_directorys_own_files(tmp_path, monkeypatch):
+    import time
+
+    from fvla_rl.config import run_stage
+    from fvla_rl.runs.rundir import RunDir, RunError
+
+    monkeypatch.chdir(tmp_path)
+
+    def train(cfg):  # what a training stage does with its run directory: create or resume, refuse another config
+        RunDir(tmp_path / "runs" / "pretrain" / cfg.name, {"lr": cfg.lr, "steps": cfg.steps}).close()
+
+    run_stage("pretrain", train, ["steps=4"])
+    time.sleep(1.1)  # records are named by the second
+    run_stage("pretrain", train, ["steps=8"])  # the resume that raises steps
+    run = tmp_path / "runs" / "pretrain" / "default"
+    records = sorted((run / ".hydra").iterdir())
+    assert [OmegaConf.load(r / "overrides.yaml") for r in records] == [["steps=4"], ["steps=8"]]
+    assert OmegaConf.load(records[0] / "config.yaml").steps == 4  # the config the run was started with
+    with pytest.raises(SystemExit) as e:  # another lr: refused by the run directory, which Hydra did not create
+        run_stage("pretrain", train, ["lr=0.1"])
+    assert e.value.code == 2 and (run / "config.json").exists()
+    with pytest.raises(RunError, match="another config"):
+        RunDir(run, {"lr": 0.1, "steps": 8})
+
+
+def test_a_refused_run_removes_the_directories_hydra_made_for_it_and_only_those(tmp_path, monkeypatch, capsys):
+    from fvla_rl.config import run_stage
+    from fvla_rl.stages.tokenizer import tokenizer_stage
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    with pytest.raises(SystemExit) as e:  # a store that is not collected yet
+        run_stage("tokenizer", tokenizer_stage, ["store=data/store"])
+    assert e.value.code == 2 and "no episode store at data/store" in capsys.readouterr().err
+    # Hydra made data/store/tokenizer/compact/ for the tokenizer's output: removed, so `fvla collect store=data/store`
+    # finds no foreign files there; data/ was there before: kept
+    assert os.listdir(tmp_path) == ["data"] and os.listdir(tmp_path / "data") == []
 
 
 def test_under_torchrun_only_rank_0_writes_the_record(tmp_path, monkeypatch):
@@ -236,8 +316,8 @@ def test_under_torchrun_only_rank_0_writes_the_record(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("RANK", "1")
-    run_stage("pretrain", lambda cfg: None, ["hydra.run.dir=run"])
-    assert (tmp_path / "run").is_dir() and not (tmp_path / "run" / ".hydra").exists()
+    run_stage("pretrain", lambda cfg: None, [])
+    assert not (tmp_path / "runs" / "pretrain" / "default" / ".hydra").exists()
 
 
 def test_info_defaults_lists_the_group_choices(capsys):

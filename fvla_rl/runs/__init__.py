@@ -10,6 +10,8 @@
         checkpoints/step-XXXXXXXX/   state.pt (optimizer, scheduler, step, RNG, sampler) + model directories
         checkpoints/latest.json      the last complete checkpoint (the commit point of a checkpoint)
         wandb/ | csv/      the TorchRL logger's files (wandb offline by default)
+        .hydra/<date>_<time>/   Hydra's record of each invocation (config.yaml, hydra.yaml, overrides.yaml) and
+        <stage>.log        the job's log (fvla_rl/config.py: hydra.run.dir is the run directory)
         .lock              held by the one process that writes the run
 """
 

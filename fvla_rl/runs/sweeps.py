@@ -3,7 +3,8 @@ and ``fvla sweep-summary DIR`` turns a sweep directory (finished or not) into a 
 
     <hydra.sweep.dir>/
         multirun.yaml                Hydra's record of the sweep
-        <job.num>/.hydra/overrides.yaml   the trial's overrides (its swept values among them)
+        <job.num>/.hydra/<date>_<time>/overrides.yaml   the trial's overrides (its swept values among them), one
+                                     record per invocation (conf/common/output.yaml): a rerun of the sweep adds one
         <job.num>/trial.json         written by the trial when it ends: objective, run directory, or the error
 
 A trial that crashed (an exception, a NaN stop) writes its error and re-raises, so Hydra marks it failed and runs
@@ -67,9 +68,12 @@ def record_trial(result=None, value: float | None = None, error: BaseException |
 
 
 def _overrides(job: Path) -> dict[str, str]:
+    """The trial's overrides: its latest record's (``.hydra/<date>_<time>/overrides.yaml``), or ``.hydra/overrides.yaml``
+    (Hydra's default ``hydra.output_subdir``)."""
     import yaml
 
-    path = job / ".hydra" / "overrides.yaml"
+    records = sorted(job.glob(".hydra/*/overrides.yaml")) or [job / ".hydra" / "overrides.yaml"]
+    path = records[-1]
     items = yaml.safe_load(path.read_text()) if path.exists() else []
     return dict(o.split("=", 1) for o in items or [] if "=" in o and not o.startswith(("hydra.", "hydra/")))
 

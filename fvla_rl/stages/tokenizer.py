@@ -67,7 +67,7 @@ class TokenizerStageConfig:
     store: str = "data/store"
     preset: str = "compact"  # "compact": fit on the store; "wan2.2": load pretrained_path, no fitting
     pretrained_path: str | None = None  # wan2.2 weights (a VAE dir or a pipeline dir with vae/)
-    out: str | None = None  # None: <store>/tokenizer/<preset>; e.g. ${hydra:runtime.output_dir} for a run dir
+    out: str | None = None  # None: <store>/tokenizer/<preset>; conf/tokenizer.yaml puts Hydra's record there too
     horizon: int = 17  # window length (4N+1)
     frames: int | None = None  # frame-index strategy (2, 5, 9, 17; None = all frames of the window)
     recon_frame: str = "first"  # the reconstruction target V_t (Table 13): "first" or "last"

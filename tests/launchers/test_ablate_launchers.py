@@ -65,6 +65,8 @@ def test_recon_frame_builds_the_last_frame_cache_from_the_stores_weights_without
     assert {"preset=wan2.2", f"pretrained_path={tmp_path}/store/tokenizer/compact", "horizon=17", "recon_frame=last",
             "cache_stride=4", "probe=false"} <= set(cache)
     assert value(cache, "frames") is None and value(cache, "steps") is None  # every frame; nothing is fitted
+    # Hydra's record goes into the tokenizer's output directory (its hydra.run.dir), not elsewhere
+    assert value(cache, "out") == f"{tmp_path}/store/tokenizer/ablate_h17_fall_last" and value(cache, "hydra.run.dir") is None
     assert value(multiruns(calls)[1], "recon_frame") == "first,last"
 
 
