@@ -34,9 +34,10 @@ There, one record per invocation in ``.hydra/<date>_<time>/`` (``config.yaml``, 
 ``config.json`` is what a resume is checked against), beside the job's log ``<stage>.log`` (appended by every
 invocation). A multirun's trials write theirs where ``hydra.sweep.dir`` says, in
 ``<sweep dir>/<job.num>/.hydra/<date>_<time>/`` (:mod:`fvla_rl.runs.sweeps`). Under torchrun only rank 0 writes a
-record. A run refused with a user error (exit 2) removes the directories Hydra created for it (:class:`MadeDirs`), so
-a mistyped path leaves nothing behind: a tokenizer pointed at a store that is not collected yet would otherwise leave
-``<store>/tokenizer/<preset>/`` behind, and ``fvla collect`` creates a store only in an empty directory.
+record. A run refused with a user error (exit 2) removes the directories Hydra created for it while they hold only
+Hydra's files (:class:`MadeDirs`), so a mistyped path leaves nothing behind: a tokenizer pointed at a store that is
+not collected yet would otherwise leave ``<store>/tokenizer/<preset>/`` behind, and ``fvla collect`` creates a store
+only in an empty directory.
 
 Resolvers of the YAML, registered when this module is imported: ``${fvla.or:a,b}`` (``a``, or ``b`` when ``a`` is
 null or empty), ``${fvla.path:p}`` (``p`` normalised: ``data/store/`` is ``data/store``) and ``${fvla.rank0:v}``

@@ -320,9 +320,10 @@ def test_under_torchrun_only_rank_0_writes_the_record(tmp_path, monkeypatch):
     assert not (tmp_path / "runs" / "pretrain" / "default" / ".hydra").exists()
 
 
-def test_info_defaults_lists_the_group_choices(capsys):
-    from fvla_rl.config import run_stage
-
-    run_stage("pretrain", lambda cfg: None, ["--info", "defaults", "model=paper"])
-    out = capsys.readouterr().out
-    assert all(c in out for c in ("model/paper", "head/flow", "ablation/d", "recon_frame/first")), out
+def test_info_defaults_lists_the_group_choices(tmp_path):
+    # in a process of its own: Hydra's --info sets the root logger to DEBUG on the stdout of the moment, for good
+    out = subprocess.run([sys.executable, "-m", "fvla_rl.cli", "pretrain", "--info", "defaults", "model=paper"], cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert all(c in out.stdout for c in ("model/paper", "head/flow", "ablation/d", "recon_frame/first")), out.stdout
+    assert os.listdir(tmp_path) == []  # --info runs nothing and writes nothing
