@@ -1,25 +1,54 @@
-"""Hydra wiring shared by every stage: where the configs live and how a stage's Hydra app runs.
+"""Hydra wiring shared by every stage: where the configs live, how a stage's Hydra app runs and where it writes.
 
-Schema in Python (each stage's config dataclass, registered by that stage as ``<stage>_schema``),
-values in YAML under ``conf/`` at the top of the repository, which installs as the package
+Schema in Python (each stage's config dataclass, registered by :func:`register_stage` in Hydra's ConfigStore as
+``<stage>_schema``), values in YAML under ``conf/`` at the top of the repository, which installs as the package
 ``fvla_rl.conf`` and is loaded as ``pkg://fvla_rl.conf`` (so a non-editable install finds it too).
 
 Every stage module ends with ``def main(argv=None): run_stage("<stage>", fn, argv)``;
-``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there.
+``fvla <stage> [overrides]`` and ``python -m fvla_rl.stages.<stage> [overrides]`` both land there, in a
+``hydra.main`` app of ``conf/<stage>.yaml``.
 
-Config groups (:data:`GROUPS`): typed option nodes registered in Hydra's ConfigStore and chosen on the command
-line like any field, e.g. ``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option is a
-dataclass whose fields are a subset of the stage's schema, merged at the top level (package ``_global_``) after
-the stage's YAML and before the command line: ``model=cpu`` is the YAML's values, ``model=paper`` replaces the
-ones the paper gives, and ``model=paper lr=2e-5`` still wins over both. ``fvla <stage> --info defaults`` lists
-the choices a run used; the run directory's ``.hydra/hydra.yaml`` records them (``runtime.choices``).
+Config groups are YAML files, chosen on the command line like any field, e.g.
+``fvla pretrain model=paper head=oft ablation=c recon_frame=last``. Each option file (``# @package _global_``)
+sets a few of the stage's schema fields, merged after the stage's YAML and before the command line (a stage's
+defaults list names its groups after ``_self_``): ``model=cpu`` is the YAML's values, ``model=paper`` replaces the
+ones the paper gives, and ``model=paper lr=2e-5`` still wins over both. The groups every stage reads alike are at the
+root of ``conf/`` (``head/``, ``ablation/``, ``recon_frame/``); ``model`` means another preset per stage, so its
+options live in a directory that the stage's YAML puts on its search path (``hydra.searchpath``):
+``conf/pretrain_align/model/`` (pretrain and align: one paper training protocol), ``conf/<stage>/model/`` for
+collect, tokenizer, rl and the pipeline. Each such directory is a package (``fvla_rl.conf.<dir>``, listed in
+``pyproject.toml``). ``fvla <stage> --info defaults`` lists the choices; the run's ``hydra.yaml`` records them
+(``runtime.choices``).
+
+One output tree: a run's Hydra record goes inside the directory the run writes. Each ``conf/<stage>.yaml`` sets
+``hydra.run.dir`` to it and lists ``conf/common/output.yaml`` (what every stage shares) in its defaults:
+
+    pretrain, align, reference, evaluate, rl   the run directory ``<run_root>/<stage>/<name>/``
+    pipeline                                   its ``root/``
+    tokenizer                                  its output directory ``out`` (default ``<store>/tokenizer/<preset>/``)
+    collect                                    ``<store>.collect/``, beside the store: a store is created only in an
+                                               empty directory, so nothing foreign goes into it
+
+There, one record per invocation in ``.hydra/<date>_<time>/`` (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``;
+``hydra.output_subdir``): a resumed run keeps the record of the invocation that started it (the run directory's own
+``config.json`` is what a resume is checked against), beside the job's log ``<stage>.log`` (appended by every
+invocation). A multirun's trials write theirs where ``hydra.sweep.dir`` says, in
+``<sweep dir>/<job.num>/.hydra/<date>_<time>/`` (:mod:`fvla_rl.runs.sweeps`). Under torchrun only rank 0 writes a
+record. A run refused with a user error (exit 2) removes the directories Hydra created for it while they hold only
+Hydra's files (:class:`MadeDirs`), so a mistyped path leaves nothing behind: a tokenizer pointed at a store that is
+not collected yet would otherwise leave ``<store>/tokenizer/<preset>/`` behind, and ``fvla collect`` creates a store
+only in an empty directory.
+
+Resolvers of the YAML, registered when this module is imported: ``${fvla.or:a,b}`` (``a``, or ``b`` when ``a`` is
+null or empty), ``${fvla.path:p}`` (``p`` normalised: ``data/store/`` is ``data/store``) and ``${fvla.rank0:v}``
+(``v``, or null on a torchrun rank other than 0).
 """
 
 from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -34,121 +63,32 @@ def conf_dir() -> Path:
     return Path(str(importlib.resources.files(CONF_PACKAGE)))
 
 
-# --- config groups ---------------------------------------------------------------------------------------
-@dataclass
-class YamlValues:
-    """``model=cpu``: the values of ``conf/<stage>.yaml`` as they are (the CPU scale is the embedded default)."""
+def _register_resolvers() -> None:
+    """The resolvers of ``conf/``'s YAML (module docstring). Registered when this module is imported, as Hydra registers
+    its ``now``: a Ray launcher's worker resolves a trial's ``hydra.output_subdir`` after unpickling the task, which
+    imports this module."""
+    from omegaconf import OmegaConf
+
+    resolvers = {"fvla.or": lambda a, b: a or b,
+                 "fvla.path": lambda p: os.path.normpath(str(p)),
+                 "fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None}
+    for name, fn in resolvers.items():
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
 
 
-@dataclass
-class PaperTraining:
-    """``model=paper`` for pretrain / align: the paper preset (224x224 views, Wan2.2 tokens, Qwen3-VL-4B student,
-    chunk 16, see :func:`fvla_rl.models.presets.get_preset`) and the paper's training protocol (appendix
-    "Training Protocol": batch 256, base lr 1e-5, 5,000 linear warm-up steps; 17-frame clips)."""
-
-    model: str = "paper"
-    batch_size: int = 256
-    lr: float = 1e-5
-    warmup_steps: int = 5000
-    horizon: int = 17
-
-
-@dataclass
-class PaperCollect:
-    """``model=paper`` for collect: the paper's 224x224 views (two cameras, as at the CPU scale)."""
-
-    resolution: int = 224
-
-
-@dataclass
-class PaperTokenizer:
-    """``model=paper`` for the tokenizer: load the frozen Wan2.2 VAE from ``pretrained_path`` (no fitting)."""
-
-    preset: str = "wan2.2"
-    horizon: int = 17
-
-
-@dataclass
-class PaperPipeline:
-    """``model=paper`` for the pipeline: every stage at the paper preset (needs ``vae_path`` and ``vlm_path``)."""
-
-    model: str = "paper"
-    resolution: int = 224
-
-
-@dataclass
-class PaperRL:
-    """``model=paper`` for rl: the paper preset's student (224x224 views) fine-tuned on ManiSkill's batched GPU env
-    (64 envs in one process, CUDA), 512 chunks per iteration; our choice, the paper does no RL."""
-
-    resolution: int = 224
-    num_envs: int = 64
-    frames_per_batch: int = 512
-    minibatch_size: int = 32
-    iterations: int = 200
-    critic_warmup: int = 5
-    eval_episodes: int = 50
-
-
-@dataclass
-class HeadChoice:
-    """``head=flow`` (GR00T-style flow-matching head) | ``head=oft`` (OFT-style regression head)."""
-
-    head: str = "flow"
-
-
-@dataclass
-class AblationChoice:
-    """``ablation=a|b|c|d``: the variants of the paper's Table 5 (``fvla_rl.models.gating``): (a) no future
-    guidance (no pretraining; the student with align_weight=0), (b) motor tokens only, (c) split + reconstruction
-    without the gate, (d) the full JVPM."""
-
-    ablation: str = "full"
-
-
-@dataclass
-class ReconFrameChoice:
-    """``recon_frame=first|last``: the frame the visual stream reconstructs (the paper's Table 13)."""
-
-    recon_frame: str = "first"
-
-
-_HEAD = {"flow": HeadChoice("flow"), "oft": HeadChoice("oft")}
-_RECON = {"first": ReconFrameChoice("first"), "last": ReconFrameChoice("last")}
-_ABLATION = {"a": AblationChoice("no_future"), "b": AblationChoice("motor_only"), "c": AblationChoice("split_no_gate"),
-             "d": AblationChoice("full")}
-
-#: stage -> group -> option -> node. A stage's YAML lists its groups (with their default option) in its
-#: defaults list, after ``_self_``.
-GROUPS: dict[str, dict[str, dict[str, Any]]] = {
-    "collect": {"model": {"cpu": YamlValues(), "paper": PaperCollect()}},
-    "tokenizer": {"model": {"cpu": YamlValues(), "paper": PaperTokenizer()}, "recon_frame": _RECON},
-    "pretrain": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD, "ablation": _ABLATION,
-                 "recon_frame": _RECON},
-    "align": {"model": {"cpu": YamlValues(), "paper": PaperTraining()}, "head": _HEAD},
-    "pipeline": {"model": {"cpu": YamlValues(), "paper": PaperPipeline()}, "head": _HEAD},
-    "rl": {"model": {"cpu": YamlValues(), "paper": PaperRL()}},
-}
+_register_resolvers()
 
 
 def register_stage(stage: str) -> type:
-    """Register ``<stage>_schema`` and the stage's config groups in Hydra's ConfigStore: the schema class.
-
-    Groups of the same name (``model``) hold different options per stage, so each compose registers its own
-    stage's right before it composes (the ConfigStore is per process and replaced entries are overwritten)."""
+    """Register ``<stage>_schema`` (the stage's ``SCHEMA`` dataclass, the first entry of its defaults list) in Hydra's
+    ConfigStore: the schema class."""
     import importlib
-    from dataclasses import asdict
 
     from hydra.core.config_store import ConfigStore
 
     schema = importlib.import_module(f"fvla_rl.stages.{stage}").SCHEMA
-    cs = ConfigStore.instance()
-    cs.store(name=f"{stage}_schema", node=schema)
-    for group, options in GROUPS.get(stage, {}).items():
-        for option, node in options.items():
-            # as a plain mapping: OmegaConf merges a structured node only into its own (sub)class, and the
-            # stage's schema type-checks every merged value anyway
-            cs.store(group=group, name=option, node=asdict(node), package="_global_")
+    ConfigStore.instance().store(name=f"{stage}_schema", node=schema)
     return schema
 
 
@@ -218,24 +158,70 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
     return str(exc)
 
 
+class MadeDirs:
+    """A Hydra callback (``hydra.callbacks`` of ``conf/common/output.yaml``): before Hydra creates a run's output
+    directory (``on_run_start``, RUN mode), note which of its directories do not exist yet, deepest first, so that
+    :func:`run_stage` can remove them again if the run is refused with a user error."""
+
+    def on_run_start(self, config, **kwargs) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        HydraConfig.instance().set_config(config)  # what run_job does first: hydra.run.dir may read ${hydra:...}
+        path = Path(os.path.abspath(str(config.hydra.run.dir)))
+        while not path.exists():
+            _MADE.append(path)
+            path = path.parent
+
+    def __getattr__(self, name: str):  # Hydra's other hooks (on_job_start, on_multirun_start, ...): nothing to do
+        if name.startswith("on_"):
+            return lambda *args, **kwargs: None
+        raise AttributeError(name)
+
+
+_MADE: list[Path] = []  # the directories Hydra created for the run in progress (MadeDirs)
+
+
+def _discard_made_dirs(output_dir: str | os.PathLike, job_name: str) -> None:
+    """A run refused with a user error: if Hydra created ``output_dir`` for it and it holds nothing but Hydra's own
+    files (``.hydra/`` and the job's log), remove it and the directories Hydra created above it."""
+    import shutil
+
+    out = Path(output_dir)
+    if out not in _MADE or not out.is_dir() or not set(os.listdir(out)) <= {".hydra", f"{job_name}.log"}:
+        return
+    shutil.rmtree(out)
+    for parent in _MADE[_MADE.index(out) + 1:]:
+        try:
+            parent.rmdir()
+        except OSError:  # not empty (another process wrote into it meanwhile): kept
+            break
+
+
 def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = None,
               interrupted: str = "interrupted: rerun the same command to continue.") -> None:
-    """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` with ``argv`` as its overrides.
+    """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` (``hydra.main``) with ``argv`` as its
+    command line (default: ``sys.argv[1:]``).
 
-    Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C.
+    Exits 2 with the message for a user error (:func:`user_errors`) and 130 on Ctrl-C. A multirun's trials record
+    their outcome (:mod:`fvla_rl.runs.sweeps`) and re-raise, so Hydra goes on with the others.
     """
-    from hydra import version
-    from hydra._internal.utils import _run_hydra, get_args_parser
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    version.setbase("1.3")  # what @hydra.main(version_base="1.3") sets: no chdir into the run directory
-
     schema = register_stage(stage)
+    argv = list(sys.argv[1:] if argv is None else argv)
 
     def task(dcfg):
         from fvla_rl.runs import sweeps
 
         trial = sweeps.in_multirun()
+        hc = HydraConfig.get()
+        out_dir, job_name = hc.runtime.output_dir, hc.job.name
+        # what the user typed, as typed (interpolations unresolved): the task's overrides, then the hydra.* ones but
+        # the one Hydra adds (hydra.mode)
+        typed = [*OmegaConf.to_container(hc.overrides.task),
+                 *(o for o in OmegaConf.to_container(hc.overrides.hydra) if not o.startswith("hydra.mode="))]
         cfg = None
         try:
             values = OmegaConf.to_container(dcfg, resolve=True)
@@ -252,17 +238,20 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
                 raise
             if isinstance(exc, user_errors()):
                 print(f"error: {error_line(exc, stage, cfg, typed)}", file=sys.stderr)
+                if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 owns the run directory
+                    _discard_made_dirs(out_dir, job_name)
                 raise SystemExit(2) from None
             raise
         if trial:
             sweeps.record_trial(result=result, value=objective(result))
         return objective(result)
 
-    # hydra.main() reads sys.argv; this is the call it makes with the parsed arguments (hydra-core 1.3.8 is
-    # pinned), so the CLI passes its own argv instead of rewriting sys.argv.
-    parser = get_args_parser()
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    typed = list(args.overrides)  # what the user typed (Hydra appends its own, e.g. hydra.mode=RUN)
-    if int(os.environ.get("RANK", "0")) > 0:  # under torchrun only rank 0 writes Hydra's .hydra/ record
-        args.overrides.append("hydra.output_subdir=null")
-    _run_hydra(args=args, args_parser=parser, task_function=task, config_path=CONF_PATH, config_name=stage)
+    # hydra.main() reads its command line from sys.argv: the CLI's argv goes there for the call
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else f"fvla {stage}", *argv]
+    _MADE.clear()
+    try:
+        hydra.main(config_path=CONF_PATH, config_name=stage, version_base="1.3")(task)()
+    finally:
+        sys.argv = saved
+        _MADE.clear()
