@@ -17,7 +17,7 @@ resolution: 64
 tokenizer_steps: 150      # the compact VAE's fit (null: conf/tokenizer.yaml's 300): minutes go to demos and training
 tokenizer_probe: false    # the tokenizer's linear probe (tokens -> object positions): a diagnostic, about a minute here
 pretrain_steps: 300
-align_steps: 1000
+align_steps: 1500          # validation seeds: 1,500 steps reached 15/20 on PushCube (docs/results.md)
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
 recon_weight: 1.0         # the paper's lambda (pretrain; Tab. 11)
 # the ablations' variant knobs (launchers/ablate_*.sh), passed on only where they differ from these defaults:
@@ -27,7 +27,7 @@ horizon: 17               # clip window in frames, 4N+1 (Fig. 5): tokenizer cach
 frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); null: every frame of the window
 baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 references: true          # the table's reference rows: the demonstrator (motion planner, same seeds) and the CNN reference policy
-reference_steps: 1100     # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)
+reference_steps: 1650     # the reference's steps at batch 32: a student's 1,500 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)
 proprio_dropout: 0.3       # the students' (align): a third of training samples with their proprio at its mean, so the views must carry the rest
 window_stride: 4          # the latent cache's stride and the windows every policy trains on
 concurrent: 2             # training steps side by side, one process each (one core each); 1: one after the other

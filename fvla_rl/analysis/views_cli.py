@@ -61,7 +61,7 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
             for variant, (pixels, proprio) in inputs.items():
                 td = TensorDict({keys.PIXELS: pixels, keys.PROPRIO: proprio}, [])
                 td.set_non_tensor(keys.INSTRUCTION, instruction)
-                chunk = policy._predict_chunk(td)[:execute]
+                chunk = policy(td)["vla_action", "chunk"]  # the env-facing output: the first `execute` steps
                 errors[variant].append(float((chunk - target).abs().mean()))
     if not errors["own"]:
         raise AnalysisError(f"no held-out episode of {store.path} has another of its task to swap with: views cannot be "

@@ -87,8 +87,11 @@ class Normalizer(nn.Module):
 
     def proprio_mean(self, td: TensorDictBase) -> torch.Tensor:
         """``[B, P]``: the proprio that normalises to 0 for each sample of ``td`` (what a dropped proprio becomes)."""
+        if self.proprio is None:
+            raise ValueError("this normaliser has no proprio statistics, so no proprio mean: it was built from a store "
+                             "without proprio (train with proprio_dropout=0, or proprio=false)")
         proprio = td.get(keys.PROPRIO)
-        return proprio if self.proprio is None else self.proprio.loc.to(proprio).expand_as(proprio)
+        return self.proprio.loc.to(proprio).expand_as(proprio)
 
     def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
         """A clip batch for the losses: its action chunk (and proprio, if present) normalised, in place."""
@@ -138,15 +141,11 @@ class StoreNormalizers(nn.Module):
         if keys.STORE_INDEX not in td.keys():
             raise KeyError(f"the batch has no {keys.STORE_INDEX!r}: a StoreNormalizers normalises mixture batches "
                            "(fvla_rl.data.mixture.MixtureSource); a one-store batch takes that store's Normalizer")
-        which = td.get(keys.STORE_INDEX)
         chunk, mask = td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK, None)
         has_proprio = keys.PROPRIO in td.keys()
         proprio = td.get(keys.PROPRIO) if has_proprio else None
         new_chunk, new_proprio = chunk.clone(), (proprio.clone() if has_proprio else None)
-        for i, norm in enumerate(self.normalizers):
-            sel = which == i
-            if not bool(sel.any()):
-                continue
+        for norm, sel in self._by_store(td):
             new_chunk[sel] = norm.normalize_actions(chunk[sel], None if mask is None else mask[sel]).to(chunk.dtype)
             if has_proprio:
                 new_proprio[sel] = norm.normalize_proprio(proprio[sel]).to(proprio.dtype)
@@ -157,12 +156,18 @@ class StoreNormalizers(nn.Module):
 
     def proprio_mean(self, td: TensorDictBase) -> torch.Tensor:
         """``[B, P]``: each sample's store's proprio mean (normalises to 0)."""
-        which, out = td.get(keys.STORE_INDEX), td.get(keys.PROPRIO).clone()
+        out = td.get(keys.PROPRIO).clone()
+        for norm, sel in self._by_store(td):
+            out[sel] = norm.proprio_mean(td[sel])
+        return out
+
+    def _by_store(self, td: TensorDictBase):
+        """``(normaliser, sample mask [B])`` of each store that has samples in the mixture batch ``td``."""
+        which = td.get(keys.STORE_INDEX)
         for i, norm in enumerate(self.normalizers):
             sel = which == i
             if bool(sel.any()):
-                out[sel] = norm.proprio_mean(td[sel])
-        return out
+                yield norm, sel
 
     def for_task(self, task: str | None, store: str | None = None) -> Normalizer:
         """The normaliser to act on ``task`` with (rule in the class docstring); ``store``: a store name, forced."""

@@ -51,7 +51,7 @@ class PipelineConfig:
     tokenizer_steps: int | None = 150  # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
     tokenizer_probe: bool = False  # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
     pretrain_steps: int = 300
-    align_steps: int = 1000
+    align_steps: int = 1500
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
     recon_weight: float = 1.0  # the paper's lambda (pretrain's recon_weight; Tab. 11)
     ablation: str = "d"  # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
@@ -60,7 +60,7 @@ class PipelineConfig:
     frames: int | None = None  # frame-index strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); None: every frame of the window
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
     references: bool = True  # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
-    reference_steps: int = 1100  # the reference's steps at batch 32: a student's 1000 steps at batch 16 in wall time (measured)
+    reference_steps: int = 1650  # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
     concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
     # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md

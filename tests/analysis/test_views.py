@@ -16,10 +16,14 @@ def _reference(path, store, blind: bool):
     from fvla_rl.models.reference import ReferenceConfig, ReferencePolicyNet
 
     torch.manual_seed(0)
-    net = ReferencePolicyNet(ReferenceConfig(channels=[8, 8], view_features=16, width=32, layers=1, horizon=8, resolution=32))
-    if blind:  # the first MLP layer ignores the view features: only proprio reaches the chunk
-        with torch.no_grad():
+    width = EpisodeStore.open(store).meta.row_schema["proprio"][0][-1]  # the store's proprio, as `fvla reference` sizes it
+    net = ReferencePolicyNet(ReferenceConfig(channels=[8, 8], view_features=16, width=32, layers=1, horizon=8, resolution=32,
+                                             proprio_dim=width))
+    with torch.no_grad():
+        if blind:  # the first MLP layer ignores the view features: only proprio reaches the chunk
             net.mlp[0].weight[:, : 2 * 16] = 0.0
+        else:  # the view features weigh on the chunk (at random init they may hardly move it)
+            net.mlp[0].weight[:, : 2 * 16] *= 20.0
     FutureVLAPolicy(net.eval(), Normalizer.from_stats(**store_statistics(EpisodeStore.open(store), "quantile"))).save(path)
     return path
 
