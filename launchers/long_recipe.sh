@@ -32,9 +32,9 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
 echo "[long] collect: $episodes demos per task into $store"
 "$py" -m fvla_rl.stages.collect "store=$store" "tasks=[PickCube,PushCube]" "episodes_per_task=$episodes" workers=2 \
-  resolution=64 "hydra.run.dir=$root/hydra/collect"
+  resolution=64
 echo "[long] tokenizer + latent cache on $store"
-"$py" -m fvla_rl.stages.tokenizer "store=$store" steps=150 probe=false cache_stride=4 "hydra.run.dir=$root/hydra/tokenizer"
+"$py" -m fvla_rl.stages.tokenizer "store=$store" steps=150 probe=false cache_stride=4
 status=0
 SWEEP_ROOT=${SWEEP_ROOT:-sweeps} launchers/sweep.sh "$name" pipeline "store=$store" "seed=${SEEDS:-0,1,2}" \
   baseline=true references=true align_steps=3000 reference_steps=3300 pretrain_steps=600 eval_episodes=50 "$@" || status=1

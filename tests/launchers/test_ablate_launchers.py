@@ -97,3 +97,26 @@ def test_every_launcher_header_states_its_command_and_an_estimated_time(table):
     head = (REPO / "launchers" / f"ablate_{table}.sh").read_text().split("set -euo", 1)[0]
     assert f"launchers/ablate_{table}.sh STORE [pipeline overrides...]" in head
     assert "ESTIMATE" in head and "not a measured run" in head
+
+
+def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_that_store_and_tables_them(tmp_path):
+    """launchers/long_recipe.sh: one store (collect, then its tokenizer + cache), then every training seed's pipeline
+    trial on it with the reference rows, then the gating table ((a) wo/ JVPM, (d) w/ JVPM) over the trials."""
+    log, stub = tmp_path / "calls.jsonl", tmp_path / "python"
+    stub.write_text(STUB.format(log=str(log)))
+    stub.chmod(0o755)
+    env = {**os.environ, "FVLA_PYTHON": str(stub), "SWEEP_ROOT": str(tmp_path / "sweeps"), "LONG_ROOT": str(tmp_path / "long"),
+           "EPISODES": "7"}
+    out = subprocess.run([str(REPO / "launchers" / "long_recipe.sh"), "align_steps=5"], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    calls = [line.split("\x1f")[:-1] for line in log.read_text().splitlines()]
+    store = f"{tmp_path}/long/store"
+    collect, tokenizer = calls[0], calls[1]
+    assert collect[:2] == ["-m", "fvla_rl.stages.collect"] and value(collect, "store") == store
+    assert value(collect, "episodes_per_task") == "7" and value(collect, "tasks") == "[PickCube,PushCube]"
+    assert tokenizer[:2] == ["-m", "fvla_rl.stages.tokenizer"] and value(tokenizer, "store") == store
+    assert value(tokenizer, "cache_stride") == "4" and value(tokenizer, "probe") == "false"
+    (trials,) = multiruns(calls)
+    assert value(trials, "store") == store and value(trials, "seed") == "0,1,2" and value(trials, "references") == "true"
+    assert value(trials, "eval_episodes") == "50" and trials[-1] == "align_steps=5"  # the caller's overrides come last
+    assert calls[-1][:3] == ["-m", "fvla_rl.cli", "ablation-table"] and calls[-1][3] == f"{tmp_path}/sweeps/long"
