@@ -160,6 +160,40 @@ def render_for(store: EpisodeStore, cfg: CollectConfig) -> dict:
     return render_settings(lite, backend)
 
 
+class DeferredInterrupt:
+    """Ctrl-C (SIGINT) during collection: the first one is noted and raised as ``KeyboardInterrupt`` by :meth:`check`,
+    which the loop calls between commits; a second one interrupts at once. With Python's default handling (the
+    exception raised wherever the signal lands, often inside Ray's calls) a Ctrl-C was seen lost now and then: the run
+    went on to its last episode and exited 0. Installed in the main thread only (elsewhere Python's handling stays)."""
+
+    def __enter__(self) -> "DeferredInterrupt":
+        import signal
+        import threading
+
+        self.requested, self._previous = False, None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nCtrl-C: stopping after the episodes that have arrived are committed (Ctrl-C again to stop now)",
+              file=sys.stderr)
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> bool:
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
 def check_proprio_layout(store: EpisodeStore) -> None:
     """A store with episodes must hold the proprio this collector records (qpos, qvel, task goal), else every new
     episode would be refused at its commit, minutes into the run."""
@@ -229,48 +263,50 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
                       ray_address=cfg.ray_address)
     bar = tqdm(total=total, desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     t0, frames, attempts, failed, refused = time.perf_counter(), 0, 0, 0, 0
-    try:
-        for res in pool.run(jobs, "demo", stop=stop):
-            attempts += 1
-            # judged on arrival: a refused demo must not count as a waiting success, or `stop` would skip the
-            # seeds that replace it and the content would depend on finishing order
-            refusal = demo_refusal(res.episode, cfg.min_demo_steps) if res.ok else None
-            finished[(res.task, res.seed)] = res, refusal
-            waiting_ok[res.task] += int(res.ok and refusal is None)
-            while dispatched and dispatched[0] in finished:
-                r, refusal = finished.pop(dispatched.popleft())
-                waiting_ok[r.task] -= int(r.ok and refusal is None)
-                if not remaining[r.task]:  # a surplus job of a complete task: not part of the content
-                    continue
-                if not r.ok:
-                    store.mark_failed(r.task, r.seed)
-                    failed += 1
-                    continue
-                if refusal is not None:
-                    store.mark_refused(r.task, r.seed)
-                    refused += 1
-                    log.info("refused the demo of %s seed %d: %s", r.task, r.seed, refusal)
-                    continue
-                store.meta.control_freq = store.meta.control_freq or r.info["control_freq"]
-                store.append_episode(r.episode, task=r.task, instruction=instruction_for(r.task),
-                                     seed=r.seed, worker=r.worker, source="motion_planning",
-                                     privileged_layout=r.info.get("privileged_layout"))
-                remaining[r.task] -= 1
-                frames += r.info["length"]
-                bar.update(1)
-            dt = time.perf_counter() - t0
-            bar.set_postfix(ep_s=f"{bar.n / dt:.2f}", fr_s=f"{frames / dt:.1f}", tried=attempts, failed=failed,
-                            refused=refused, restarts=pool.restarts)
-            if not any(remaining.values()):
-                break
-    except KeyboardInterrupt:
-        bar.close()
-        print(f"\ninterrupted: {store.path} holds {len(store)} whole episodes; rerun the same command to "
-              "continue.", file=sys.stderr)
-        raise
-    finally:
-        bar.close()
-        pool.shutdown()
+    with DeferredInterrupt() as interrupt:
+        try:
+            for res in pool.run(jobs, "demo", stop=stop):
+                attempts += 1
+                # judged on arrival: a refused demo must not count as a waiting success, or `stop` would skip the
+                # seeds that replace it and the content would depend on finishing order
+                refusal = demo_refusal(res.episode, cfg.min_demo_steps) if res.ok else None
+                finished[(res.task, res.seed)] = res, refusal
+                waiting_ok[res.task] += int(res.ok and refusal is None)
+                while dispatched and dispatched[0] in finished:
+                    r, refusal = finished.pop(dispatched.popleft())
+                    waiting_ok[r.task] -= int(r.ok and refusal is None)
+                    if not remaining[r.task]:  # a surplus job of a complete task: not part of the content
+                        continue
+                    if not r.ok:
+                        store.mark_failed(r.task, r.seed)
+                        failed += 1
+                        continue
+                    if refusal is not None:
+                        store.mark_refused(r.task, r.seed)
+                        refused += 1
+                        log.info("refused the demo of %s seed %d: %s", r.task, r.seed, refusal)
+                        continue
+                    store.meta.control_freq = store.meta.control_freq or r.info["control_freq"]
+                    store.append_episode(r.episode, task=r.task, instruction=instruction_for(r.task),
+                                         seed=r.seed, worker=r.worker, source="motion_planning",
+                                         privileged_layout=r.info.get("privileged_layout"))
+                    remaining[r.task] -= 1
+                    frames += r.info["length"]
+                    bar.update(1)
+                dt = time.perf_counter() - t0
+                bar.set_postfix(ep_s=f"{bar.n / dt:.2f}", fr_s=f"{frames / dt:.1f}", tried=attempts, failed=failed,
+                                refused=refused, restarts=pool.restarts)
+                interrupt.check()
+                if not any(remaining.values()):
+                    break
+        except KeyboardInterrupt:
+            bar.close()
+            print(f"\ninterrupted: {store.path} holds {len(store)} whole episodes; rerun the same command to "
+                  "continue.", file=sys.stderr)
+            raise
+        finally:
+            bar.close()
+            pool.shutdown()
     short = {t: n for t, n in remaining.items() if n}
     if short:
         log.warning("gave up on %s after the seed budget (planner or conversion failures, or refused demos)", short)

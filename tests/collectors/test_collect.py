@@ -225,6 +225,23 @@ def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_ne
     assert EpisodeStore.open(tmp_path / "new").meta.proprio_fields == PROPRIO_FIELDS
 
 
+def test_a_first_ctrl_c_is_raised_between_commits_a_second_at_once_and_the_handler_is_restored():
+    from fvla_rl.stages.collect import DeferredInterrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    with DeferredInterrupt() as interrupt:
+        interrupt.check()  # nothing asked yet
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert interrupt.requested
+        with pytest.raises(KeyboardInterrupt):
+            interrupt.check()
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGINT) is before
+
+
 def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_episode):
     from fvla_rl.data.store import StoreMeta
 

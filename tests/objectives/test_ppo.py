@@ -50,7 +50,7 @@ class FakeActor(nn.Module):
     def __init__(self):
         super().__init__()
         self.stochastic, self.value = _Stochastic(), _Value()
-        self.use_state = False
+        self.proprio_dim, self.use_state = 0, False
 
     def features(self, pixels, instructions, proprio=None):
         v = pixels.float().flatten(1)[:, :1].unsqueeze(-1).expand(-1, 3, 2)  # [B, L=3, D=2]
