@@ -48,10 +48,9 @@ from fvla_rl.envs import privileged
 # camera; ManiSkill's own RGB baselines read it this way), zeros where the task gives none in its visual obs modes
 # (PushCube's target is drawn in the scene). A store collected before the goal was appended holds the first 18 and its
 # policies read those (fvla_rl.models.policy.read_observation).
-ROBOT_PROPRIO_DIM = 18
-GOAL_DIM = 3
-PROPRIO_DIM = ROBOT_PROPRIO_DIM + GOAL_DIM
 PROPRIO_FIELDS = {"qpos": [0, 9], "qvel": [9, 18], "goal_pos": [18, 21]}  # recorded in the store (StoreMeta.proprio_fields)
+PROPRIO_DIM = PROPRIO_FIELDS["goal_pos"][1]
+GOAL_DIM = PROPRIO_DIM - PROPRIO_FIELDS["goal_pos"][0]
 GOAL_FIELDS = ("goal_pos",)  # what the task asks for, not the robot's state: proprio_dropout keeps them
 
 # One instruction per task, phrased like the task's success condition (ManiSkill ships none).
