@@ -52,6 +52,8 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, Callable
 
+from hydra.experimental.callback import Callback
+
 CONF_PACKAGE = "fvla_rl.conf"
 CONF_PATH = f"pkg://{CONF_PACKAGE}"
 
@@ -158,7 +160,7 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
     return str(exc)
 
 
-class MadeDirs:
+class MadeDirs(Callback):
     """A Hydra callback (``hydra.callbacks`` of ``conf/common/output.yaml``): before Hydra creates a run's output
     directory (``on_run_start``, RUN mode), note which of its directories do not exist yet, deepest first, so that
     :func:`run_stage` can remove them again if the run is refused with a user error."""
@@ -171,11 +173,6 @@ class MadeDirs:
         while not path.exists():
             _MADE.append(path)
             path = path.parent
-
-    def __getattr__(self, name: str):  # Hydra's other hooks (on_job_start, on_multirun_start, ...): nothing to do
-        if name.startswith("on_"):
-            return lambda *args, **kwargs: None
-        raise AttributeError(name)
 
 
 _MADE: list[Path] = []  # the directories Hydra created for the run in progress (MadeDirs)
