@@ -90,7 +90,14 @@ def test_every_group_option_composes_and_sets_the_fields_its_file_writes(stage, 
         return
     cfg = compose_stage(stage, [f"{group}={option}"])
     for key, value in written.items():
-        assert getattr(cfg, key) == value, (key, getattr(cfg, key), value)
+        assert _holds(getattr(cfg, key), value), (key, getattr(cfg, key), value)
+
+
+def _holds(got, written) -> bool:
+    """``got`` (a schema value) has what the YAML ``written`` sets; a node (``model: {name: paper}``) field by field."""
+    if isinstance(written, dict):
+        return all(_holds(getattr(got, k), v) for k, v in written.items())
+    return got == written
 
 
 def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
@@ -120,7 +127,7 @@ def test_the_paper_preset_carries_the_papers_training_values_and_the_command_lin
 
     for stage in ("pretrain", "align"):
         cfg = compose_stage(stage, ["model=paper"])
-        assert (cfg.model, cfg.batch_size, cfg.lr, cfg.warmup_steps, cfg.horizon) == ("paper", 256, 1e-5, 5000, 17)
+        assert (cfg.model.name, cfg.batch_size, cfg.lr, cfg.warmup_steps, cfg.horizon) == ("paper", 256, 1e-5, 5000, 17)
         assert compose_stage(stage, ["model=paper", "lr=2e-5"]).lr == 2e-5
         assert compose_stage(stage).batch_size < 256  # the CPU scale is the default
     preset = get_preset("paper")
@@ -131,7 +138,7 @@ def test_the_paper_preset_carries_the_papers_training_values_and_the_command_lin
 
 def test_group_choices_combine_and_reach_the_schema():
     cfg = compose_stage("pretrain", ["head=oft", "ablation=c", "recon_frame=last", "model=paper"])
-    assert (cfg.head, cfg.ablation, cfg.recon_frame, cfg.model) == ("oft", "split_no_gate", "last", "paper")
+    assert (cfg.head, cfg.ablation, cfg.recon_frame, cfg.model.name) == ("oft", "split_no_gate", "last", "paper")
     assert compose_stage("pretrain", ["ablation=b"]).ablation == "motor_only"
 
 

@@ -11,7 +11,7 @@ gives F_r: those values below are our choices (marked "ours").
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import torch
 
@@ -24,6 +24,128 @@ from fvla_rl.models.student import AdapterConfig, BackboneConfig, StudentConfig,
 from fvla_rl.models.tokenizer import TokenizerConfig, wan_vae_config
 
 TOKEN_DIM = 48  # Wan2.2's z_dim, shared by the compact VAE
+
+
+@dataclass
+class BackboneSizes:
+    """The student's VLM backbone (``model.backbone.*`` on the command line); ``None``: the named preset's value.
+
+    ``hidden_size``, ``layers``, ``patch_size``, ``vision_hidden``, ``vision_depth`` and ``vision_stem`` shape the tiny
+    Qwen3-VL that trains from scratch (:class:`fvla_rl.models.student.BackboneConfig`'s ``tiny_*`` fields); a
+    pretrained backbone (``qwen3-vl-4b``) keeps its own and refuses them.
+    """
+
+    preset: str | None = None  # tiny | qwen3-vl-4b
+    align_layer: int | None = None  # the VLM layer whose hidden states are F_r (0 = embeddings, -1 = last)
+    hidden_size: int | None = None
+    layers: int | None = None
+    # each view reaches the language model as (image_size / patch_size)^2 / 4 tokens after Qwen's 2x2 merge
+    patch_size: int | None = None
+    vision_hidden: int | None = None
+    vision_depth: int | None = None
+    vision_stem: str | None = None  # patch | conv
+    # OFT only: a linear readout of the image tokens added to every action query (docs/results.md "Levers");
+    # None: on for the tiny backbone's OFT student, off otherwise
+    image_readout: bool | None = None
+    dtype: str | None = None  # float32 | bfloat16
+
+
+TINY_SIZES = ("hidden_size", "layers", "patch_size", "vision_hidden", "vision_depth", "vision_stem")
+
+
+@dataclass
+class ModelSizes:
+    """A model scale as a config node (``model=paper model.width=512 model.backbone.patch_size=4``): ``name`` picks the
+    preset (:data:`PRESETS`) and every other field, where not ``None``, replaces that preset's value.
+
+    The pretrain model and the student share ``width`` (M_f and the adapter's output) and ``heads``; the action heads
+    (pretrain's and the student's) are ``head_width`` wide, the flow head ``flow_depth`` deep.
+    """
+
+    name: str = "cpu"  # cpu | paper
+    width: int | None = None
+    heads: int | None = None
+    mlp_ratio: float | None = None
+    head_width: int | None = None
+    flow_depth: int | None = None
+    adapter_width: int | None = None
+    adapter_layers: int | None = None
+    backbone: BackboneSizes = field(default_factory=BackboneSizes)
+
+    def __post_init__(self):
+        if isinstance(self.backbone, dict):  # from a composed (plain-container) config
+            self.backbone = BackboneSizes(**self.backbone)
+
+    def resolved(self, key: str):
+        """The value of ``key`` (``backbone.<k>`` for the backbone's): this node's, else the named preset's."""
+        node, base = (self.backbone, PRESETS[self.name].backbone) if key.startswith("backbone.") else (self, PRESETS[self.name])
+        key = key.removeprefix("backbone.")
+        value = getattr(node, key)
+        return getattr(base, key) if value is None else value
+
+    def filled(self) -> "ModelSizes":
+        """Every ``None`` replaced by the named preset's value (what a run records); sizes checked."""
+        if self.name not in PRESETS:
+            raise ValueError(f"model preset must be one of {sorted(PRESETS)} (model=cpu|paper), got {self.name!r}")
+        for key in ("width", "heads", "mlp_ratio", "head_width", "flow_depth", "adapter_width", "adapter_layers"):
+            if self.resolved(key) <= 0:
+                raise ValueError(f"model.{key} must be positive, got {self.resolved(key)}")
+        if self.resolved("width") % self.resolved("heads") or self.resolved("head_width") % self.resolved("heads"):
+            raise ValueError(f"model.width ({self.resolved('width')}) and model.head_width ({self.resolved('head_width')}) "
+                             f"must be multiples of model.heads ({self.resolved('heads')})")
+        b, preset = self.backbone, PRESETS[self.name].backbone
+        given = [k for k in TINY_SIZES if getattr(b, k) is not None and getattr(b, k) != getattr(preset, k)]
+        if self.resolved("backbone.preset") != "tiny" and given:
+            raise ValueError(f"model.backbone.{given[0]} sizes the tiny backbone; the pretrained "
+                             f"{self.resolved('backbone.preset')} keeps its own (drop it, or set model.backbone.preset=tiny)")
+        top = {f.name: self.resolved(f.name) for f in fields(self) if f.name not in ("name", "backbone")}
+        back = {f.name: self.resolved(f"backbone.{f.name}") for f in fields(BackboneSizes)}
+        return ModelSizes(self.name, **top, backbone=BackboneSizes(**back))
+
+
+def model_sizes(value: "str | dict | ModelSizes") -> ModelSizes:
+    """A stage's ``model`` field as a filled :class:`ModelSizes`: a preset name (Python callers), the composed config's
+    node (a dict) or a node."""
+    if isinstance(value, str):
+        value = ModelSizes(value)
+    elif isinstance(value, dict):
+        value = ModelSizes(**value)
+    return value.filled()
+
+
+def size_overrides(sizes: "ModelSizes | str | dict") -> list[str]:
+    """The ``model.<key>=<value>`` overrides that give ``sizes`` on top of ``model=<its name>`` (the pipeline passes
+    them on to pretrain and align): one per value that differs from the preset's."""
+    s = model_sizes(sizes)
+    base = PRESETS[s.name].filled()
+    keys = [f.name for f in fields(s) if f.name not in ("name", "backbone")] + [f"backbone.{f.name}" for f in fields(BackboneSizes)]
+    out = []
+    for key in keys:
+        value = s.resolved(key)
+        if value != base.resolved(key):
+            out.append(f"model.{key}={str(value).lower() if isinstance(value, bool) else value}")
+    return out
+
+
+# The two scales. The paper does not state the transformer width, head counts, adapter/head depths or the VLM layer
+# that gives F_r: those paper values are ours.
+PRESETS = {
+    "cpu": ModelSizes(
+        "cpu", width=64, heads=4, mlp_ratio=2.0, head_width=64, flow_depth=2, adapter_width=64, adapter_layers=1,
+        # patch 8: each 64x64 view reaches the language model as 16 tokens (4 with patch 16, too coarse to place a
+        # 4-pixel cube); a 64-wide vision tower (docs/results.md "Levers")
+        backbone=BackboneSizes("tiny", align_layer=1, hidden_size=64, layers=2, patch_size=8, vision_hidden=64,
+                               vision_depth=2, vision_stem="patch", dtype="float32"),
+    ),
+    "paper": ModelSizes(
+        "paper", width=1024, heads=16, mlp_ratio=4.0, head_width=1024, flow_depth=8, adapter_width=1024, adapter_layers=2,
+        backbone=BackboneSizes("qwen3-vl-4b", align_layer=18, dtype="bfloat16"),
+    ),
+}
+# what a scale is beyond its sizes: the views' resolution, the tokenizer, the adapter's query count (F_a has one token
+# per motor token of M_f: 80 for 17 frames of two 64x64 views, 980 at the paper's 224x224)
+_SCALE = {"cpu": (64, "compact", 80), "paper": (224, "wan2.2", 980)}
+CHUNK, ACTION_DIM = 16, 7  # the action chunk H and the env's action dims
 
 
 @dataclass
@@ -54,41 +176,29 @@ def _head(kind: str, like: HeadConfig, student: bool = False) -> HeadConfig:
     return head_config(kind, **shared)
 
 
-def _make(name, resolution, frames, width, heads, mlp, head_width, flow_depth, tokenizer, backbone, adapter_width, adapter_layers, adapter_queries, horizon=16, action_dim=7):
-    head = head_config("flow", width=head_width, depth=flow_depth, heads=heads, horizon=horizon, action_dim=action_dim)
-    jvpm = JVPMConfig(encoder=GatedEncoderConfig(width=width, heads=heads, mlp_ratio=mlp),
-                      decoder=ReconstructionConfig(heads=heads, mlp_ratio=mlp), head=head)
-    student = StudentConfig(backbone=backbone, head=head,
-                            adapter=AdapterConfig(width=adapter_width, out_dim=width, num_queries=adapter_queries, layers=adapter_layers, heads=heads))
-    return ModelPreset(name, resolution, tokenizer, jvpm, student)
+def build_preset(sizes: "ModelSizes | str", head: str = "flow") -> ModelPreset:
+    """The component configs of ``sizes`` (a :class:`ModelSizes` or a preset name) with action heads of ``head``."""
+    s = model_sizes(sizes)
+    b = s.backbone
+    resolution, tokenizer, queries = _SCALE[s.name]
+    tiny = b.preset == "tiny"
+    readout = (tiny and head == "oft") if b.image_readout is None else b.image_readout
+    backbone = BackboneConfig(preset=b.preset, image_size=resolution, align_layer=b.align_layer, dtype=b.dtype,
+                              image_readout=readout,
+                              **{f"tiny_{k}": getattr(b, k) for k in TINY_SIZES if tiny and getattr(b, k) is not None})
+    flow = head_config("flow", width=s.head_width, depth=s.flow_depth, heads=s.heads, horizon=CHUNK, action_dim=ACTION_DIM)
+    jvpm = JVPMConfig(encoder=GatedEncoderConfig(width=s.width, heads=s.heads, mlp_ratio=s.mlp_ratio),
+                      decoder=ReconstructionConfig(heads=s.heads, mlp_ratio=s.mlp_ratio), head=flow)
+    student = StudentConfig(backbone=backbone, head=flow,
+                            adapter=AdapterConfig(width=s.adapter_width, out_dim=s.width, num_queries=queries,
+                                                  layers=s.adapter_layers, heads=s.heads))
+    pre = ModelPreset(s.name, resolution, TokenizerConfig(preset=tokenizer, clip_frames=17), jvpm, student)
+    return pre if head == "flow" else pre.with_head(head)
 
 
 def get_preset(name: str, head: str = "flow") -> ModelPreset:
-    if name == "cpu":
-        pre = _make(
-            "cpu", resolution=64, frames=17, width=64, heads=4, mlp=2.0, head_width=64, flow_depth=2,
-            tokenizer=TokenizerConfig(preset="compact", clip_frames=17),
-            # patch 8: each 64x64 view reaches the language model as 16 tokens (4 with patch 16, too coarse to place a
-            # 4-pixel cube); a 64-wide vision tower (docs/results.md "Levers")
-            backbone=BackboneConfig(preset="tiny", image_size=64, align_layer=1, tiny_hidden_size=64, tiny_layers=2,
-                                    tiny_patch_size=8, tiny_vision_hidden=64),
-            adapter_width=64, adapter_layers=1, adapter_queries=80,
-        )
-    elif name == "paper":
-        pre = _make(
-            "paper", resolution=224, frames=17, width=1024, heads=16, mlp=4.0, head_width=1024, flow_depth=8,  # widths: ours
-            tokenizer=TokenizerConfig(preset="wan2.2", clip_frames=17),
-            backbone=BackboneConfig(preset="qwen3-vl-4b", image_size=224, align_layer=18, dtype="bfloat16"),  # F_r layer: ours
-            adapter_width=1024, adapter_layers=2, adapter_queries=980,  # adapter: ours
-        )
-    else:
-        raise ValueError(f"model preset must be 'cpu' or 'paper', got {name!r}")
-    if head == "flow":
-        return pre
-    pre = pre.with_head(head)
-    if name == "cpu" and head == "oft":  # the tiny student's OFT queries read the image tokens through a readout
-        pre = replace(pre, student=replace(pre.student, backbone=replace(pre.student.backbone, image_readout=True)))
-    return pre
+    """The preset ``name`` (cpu | paper) at its own sizes."""
+    return build_preset(name, head)
 
 
 def build_jvpm(preset: ModelPreset, device=None, layout: TokenLayout | None = None) -> JVPModel:

@@ -40,11 +40,12 @@ beta: the paper gives no value; our default starts at 1.0 and decays along a cos
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from fvla_rl.models.presets import ModelSizes, model_sizes
 from fvla_rl.stages.policy_training import PolicyTrainConfig
 
 
@@ -54,7 +55,9 @@ class AlignConfig(PolicyTrainConfig):
     proprio, eval_every) plus the student's and beta's."""
 
     teacher: str = "runs/pretrain/default/model"  # a pretrain model directory (unused when align_weight=0)
-    model: str = "cpu"  # student preset: cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path)
+    # the student's sizes: model=cpu (tiny Qwen3-VL) | paper (Qwen3-VL-4B from pretrained_path) picks the preset,
+    # model.head_width=... model.backbone.patch_size=... replace its values (fvla_rl.models.presets.ModelSizes)
+    model: ModelSizes = field(default_factory=ModelSizes)
     pretrained_path: str | None = None  # local Qwen3-VL-4B-Instruct directory for model=paper
     head: str = "flow"  # the student's head: flow | oft
     align_weight: float = 1.0  # beta at step 0
@@ -76,6 +79,7 @@ class AlignConfig(PolicyTrainConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        self.model = model_sizes(self.model)  # a preset name or the composed node: checked and filled in
         if self.align_weight < 0 or self.align_weight_end < 0:
             raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
         if self.tokens not in ("cache", "pixels"):
@@ -128,7 +132,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
     store = mix.stores[0]
     evaluation = PeriodicEvaluation(cfg, store, ranks)  # eval_every on the first store's tasks: seeds checked now
-    preset = presets.get_preset(cfg.model, head=cfg.head)
+    preset = presets.build_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
         preset = replace(preset, student=replace(preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)))
     use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0

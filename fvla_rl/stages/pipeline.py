@@ -38,6 +38,8 @@ from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 
+from fvla_rl.models.presets import ModelSizes, model_sizes, size_overrides
+
 
 @dataclass
 class PipelineConfig:
@@ -69,7 +71,9 @@ class PipelineConfig:
     # the students' proprio_dropout (align): with the image readout 13/20 PushCube validation scenes against 9/20
     # without (docs/results.md "Levers"); the reference keeps its proprio on every sample, as measured
     proprio_dropout: float = 0.3
-    model: str = "cpu"  # cpu | paper (config group `model`)
+    # every stage's scale: model=cpu|paper (config group `model`); pretrain and align also get the sizes set here
+    # (model.width=... model.backbone.patch_size=..., fvla_rl.models.presets.ModelSizes)
+    model: ModelSizes = field(default_factory=ModelSizes)
     vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
     vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
     eval_episodes: int = 10
@@ -82,7 +86,8 @@ class PipelineConfig:
     def __post_init__(self):
         from fvla_rl.data.clips import frame_offsets
 
-        if self.model == "paper" and not (self.vae_path and self.vlm_path):
+        self.model = model_sizes(self.model)  # a preset name or the composed node: checked and filled in
+        if self.model.name == "paper" and not (self.vae_path and self.vlm_path):
             raise ValueError("model=paper runs every stage at the paper preset: give vae_path=<Wan2.2 VAE dir> and "
                              "vlm_path=<Qwen3-VL-4B-Instruct dir> (neither can be downloaded here).")
         if self.ablation not in ABLATION_LETTERS:
@@ -123,8 +128,9 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     tasks = "[" + ",".join(cfg.tasks) + "]"
     teacher = root / "pretrain" / "default" / "model"
     # the CPU scale is every stage's default; model=paper is passed on with the weights it needs
-    paper = cfg.model == "paper"
+    paper = cfg.model.name == "paper"
     model = ["model=paper"] if paper else []
+    sizes = size_overrides(cfg.model)  # pretrain's and the students' sizes where they differ from the preset's
     windows = [f"window_stride={cfg.window_stride}"]
     # the clip strategy decides the latent cache (its fingerprint) and the token count of M_f and F_a: every stage
     # that builds or reads clips gets it; recon_frame changes the cache's target (tokenizer) and what pretrain
@@ -133,7 +139,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     target = [f"recon_frame={cfg.recon_frame}"] if differs(cfg, "recon_frame") else []
     variant = [f"ablation={cfg.ablation}"] if differs(cfg, "ablation") else []  # the group choice, as `fvla pretrain ablation=c`
     align = ([f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}",
-              f"proprio_dropout={cfg.proprio_dropout}"] + common + model + windows
+              f"proprio_dropout={cfg.proprio_dropout}"] + common + model + sizes + windows
              + ([f"pretrained_path={cfg.vlm_path}"] if paper else []) + clip)
     limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
     evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
@@ -146,7 +152,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
                      + ([] if cfg.tokenizer_probe else ["probe=false"])
                      + (model + [f"pretrained_path={cfg.vae_path}"] if paper else []) + clip + target,
         "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}", f"recon_weight={cfg.recon_weight}"] + common
-                    + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []) + variant + target + clip,
+                    + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []) + sizes + variant + target + clip,
         "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
         "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
         "reference": [f"store={store}", f"steps={cfg.reference_steps}", "name=cnn"] + common + windows,

@@ -27,11 +27,12 @@ shorter warm-up so that a few hundred steps on a laptop learn something.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from fvla_rl.models.presets import ModelSizes, model_sizes
 from fvla_rl.runs.train import TrainLoopConfig
 
 
@@ -39,7 +40,9 @@ from fvla_rl.runs.train import TrainLoopConfig
 class PretrainConfig(TrainLoopConfig):
     """The shared training fields (:class:`fvla_rl.runs.train.TrainLoopConfig`) plus the pretrain model's."""
 
-    model: str = "cpu"  # model preset: cpu | paper (config group `model`)
+    # the model's sizes: model=cpu|paper (config group `model`) picks the preset, model.width=... model.heads=...
+    # replace its values (fvla_rl.models.presets.ModelSizes)
+    model: ModelSizes = field(default_factory=ModelSizes)
     head: str = "flow"  # flow | oft (config group `head`)
     ablation: str = "full"  # Table 5 (config group `ablation=a|b|c|d`): full | split_no_gate | motor_only
     recon_weight: float = 1.0  # lambda
@@ -53,6 +56,7 @@ class PretrainConfig(TrainLoopConfig):
         from fvla_rl.models.gating import GatedEncoderConfig
 
         super().__post_init__()
+        self.model = model_sizes(self.model)  # a preset name or the composed node: checked and filled in
         GatedEncoderConfig(ablation=self.ablation)  # variant (a) and unknown names: the clear error, now
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}")
@@ -101,7 +105,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
     store = mix.stores[0]
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
-    preset = presets.get_preset(cfg.model, head=cfg.head)
+    preset = presets.build_preset(cfg.model, head=cfg.head)
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
     tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
                                                 clip_frames=clip_frames, recon_frame=cfg.recon_frame))

@@ -54,3 +54,39 @@ def test_paper_preset_parameter_counts_match_the_published_models():
     counts = presets.parameter_counts("paper")
     assert abs(counts["tokenizer (VAE, frozen)"] / 1e6 - 704.7) < 0.5  # Wan2.2-TI2V-5B VAE
     assert 4.3e9 < counts["student VLM backbone"] < 4.6e9  # Qwen3-VL-4B-Instruct
+
+
+def test_sizes_set_on_the_command_line_reach_the_built_student_and_teacher():
+    from fvla_rl.config import compose_stage
+    from fvla_rl.models.student import ConvPatchStem
+
+    sizes = ["model.head_width=128", "model.width=32", "model.backbone.patch_size=4", "model.backbone.vision_stem=conv"]
+    cfg = compose_stage("align", ["head=oft", *sizes])
+    pre = presets.build_preset(cfg.model, head=cfg.head)
+    student = presets.build_student(pre)
+    assert student.head.config.width == student.head.out[1].in_features == 128 and pre.student.adapter.out_dim == pre.jvpm.encoder.width == 32
+    assert student.backbone.tokens_per_image == (64 // 4) ** 2 // 4  # Qwen's 2x2 merge after patch 4
+    assert isinstance(student.backbone.vlm.model.visual.patch_embed, ConvPatchStem)
+    assert pre.student.backbone.image_readout  # unset: on for the tiny OFT student, as the preset
+    # what the pipeline passes on gives the same node back; a default run passes nothing
+    assert compose_stage("align", presets.size_overrides(cfg.model)).model == cfg.model
+    assert presets.size_overrides(compose_stage("align").model) == []
+    assert compose_stage("pretrain", ["model=paper", "model.width=512"]).model.resolved("heads") == 16  # the rest: paper's
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["model.width=30"], "multiples of model.heads"),
+    (["model.heads=0"], "must be positive"),
+    (["model=paper", "model.backbone.patch_size=4"], "sizes the tiny backbone"),
+])
+def test_sizes_that_cannot_build_are_refused_when_the_config_is_made(overrides, message):
+    from fvla_rl.config import compose_stage
+
+    with pytest.raises(ValueError, match=message):
+        compose_stage("align", overrides)
+
+
+def test_the_preset_name_is_checked_and_python_callers_may_give_it_as_a_string():
+    assert presets.model_sizes("paper") == presets.PRESETS["paper"].filled()
+    with pytest.raises(ValueError, match="cpu"):
+        presets.model_sizes("large")
