@@ -1,27 +1,27 @@
 """The ``fvla`` command: one entry point for the stages and the store tools.
 
-    fvla pipeline [hydra overrides...]       the whole recipe at CPU scale: collect -> tokenizer -> pretrain ->
-                                             align w/ and wo/ JVPM -> evaluate both (conf/pipeline.yaml)
-    fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
-    fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
-    fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
-    fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
-    fvla reference [hydra overrides...]      the plain CNN reference policy on the same data, runs/reference/<name> (conf/reference.yaml)
-    fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
-    fvla rl [hydra overrides...]             PPO fine-tuning of a student on ManiSkill, runs/rl/<name> (conf/rl.yaml)
-    fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
-    fvla analyze paac MODEL_DIR [...] --out DIR   Fig. 8: PAAC of the top-3 embedding neighbours (docs/analyses.md)
-    fvla analyze robustness MODEL_DIR [...] --out DIR   Tab. 14: M_f and action drift under colour jitter / pixel noise
-    fvla analyze views POLICY_DIR [...]   does a policy act on its views or on its proprio alone? (docs/analyses.md)
-    fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
-    fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
-    fvla ablation-table SWEEP_DIR [...] [--table gating|lambda|recon_frame|frames] [--json]
-                                             an ablation table over variants x training seeds, beside the paper's
-                                             numbers (ablation.md / ablation.json; launchers/ablate_*.sh)
-    fvla export-video STORE EPISODE OUT.mp4  both views side by side
-    fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
-    fvla check                               can ManiSkill render here?
-    fvla bench {collect,render,clips,demos,model,pretrain,evaluate,align,ddp,rl} [--quick]
+fvla pipeline [hydra overrides...]       the whole recipe at CPU scale: collect -> tokenizer -> pretrain ->
+                                         align w/ and wo/ JVPM -> evaluate both (conf/pipeline.yaml)
+fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
+fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
+fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
+fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
+fvla reference [hydra overrides...]      the plain CNN reference policy on the same data, runs/reference/<name> (conf/reference.yaml)
+fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
+fvla rl [hydra overrides...]             PPO fine-tuning of a student on ManiSkill, runs/rl/<name> (conf/rl.yaml)
+fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
+fvla analyze paac MODEL_DIR [...] --out DIR   Fig. 8: PAAC of the top-3 embedding neighbours (docs/analyses.md)
+fvla analyze robustness MODEL_DIR [...] --out DIR   Tab. 14: M_f and action drift under colour jitter / pixel noise
+fvla analyze views POLICY_DIR [...]   does a policy act on its views or on its proprio alone? (docs/analyses.md)
+fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
+fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
+fvla ablation-table SWEEP_DIR [...] [--table gating|lambda|recon_frame|frames] [--json]
+                                         an ablation table over variants x training seeds, beside the paper's
+                                         numbers (ablation.md / ablation.json; launchers/ablate_*.sh)
+fvla export-video STORE EPISODE OUT.mp4  both views side by side
+fvla import-lerobot ROOT STORE [...]     import a local LeRobot dataset (v2.0 / v2.1 / v3.0)
+fvla check                               can ManiSkill render here?
+fvla bench {collect,render,clips,demos,model,pretrain,evaluate,align,ddp,rl} [--quick]
 """
 
 from __future__ import annotations
@@ -50,7 +50,9 @@ def _store_summary(argv):
 
 
 def _sweep_summary(argv):
-    p = argparse.ArgumentParser(prog="fvla sweep-summary", description="table + plot of a sweep's trials (finished or not)")
+    p = argparse.ArgumentParser(
+        prog="fvla sweep-summary", description="table + plot of a sweep's trials (finished or not)"
+    )
     p.add_argument("sweep_dir", help="the sweep's hydra.sweep.dir (trial directories 0/, 1/, ...)")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--plot", help="PNG path (default: <sweep_dir>/sweep.png)")
@@ -100,11 +102,18 @@ def _main_of(module: str):
     return run
 
 
-BENCHES = {"collect": "fvla_rl.benchmarks.collect", "render": "fvla_rl.benchmarks.render",
-           "clips": "fvla_rl.benchmarks.clips", "demos": "fvla_rl.benchmarks.demos",
-           "model": "fvla_rl.benchmarks.model_step", "pretrain": "fvla_rl.benchmarks.pretrain",
-           "evaluate": "fvla_rl.benchmarks.evaluate", "align": "fvla_rl.benchmarks.align", "ddp": "fvla_rl.benchmarks.ddp",
-           "rl": "fvla_rl.benchmarks.rl"}
+BENCHES = {
+    "collect": "fvla_rl.benchmarks.collect",
+    "render": "fvla_rl.benchmarks.render",
+    "clips": "fvla_rl.benchmarks.clips",
+    "demos": "fvla_rl.benchmarks.demos",
+    "model": "fvla_rl.benchmarks.model_step",
+    "pretrain": "fvla_rl.benchmarks.pretrain",
+    "evaluate": "fvla_rl.benchmarks.evaluate",
+    "align": "fvla_rl.benchmarks.align",
+    "ddp": "fvla_rl.benchmarks.ddp",
+    "rl": "fvla_rl.benchmarks.rl",
+}
 
 
 def _bench(argv):
@@ -114,13 +123,18 @@ def _bench(argv):
     return _main_of(BENCHES[argv[0]])(argv[1:])
 
 
-ANALYSES = {"paac": "fvla_rl.analysis.paac_cli", "robustness": "fvla_rl.analysis.robustness_cli",
-            "views": "fvla_rl.analysis.views_cli"}  # the paper's analyses (docs/analyses.md)
+ANALYSES = {
+    "paac": "fvla_rl.analysis.paac_cli",
+    "robustness": "fvla_rl.analysis.robustness_cli",
+    "views": "fvla_rl.analysis.views_cli",
+}  # the paper's analyses (docs/analyses.md)
 
 
 def _analyze(argv):
     if not argv or argv[0] not in ANALYSES:
-        print(f"usage: fvla analyze {{{','.join(ANALYSES)}}} ... (--help after the name for its options)", file=sys.stderr)
+        print(
+            f"usage: fvla analyze {{{','.join(ANALYSES)}}} ... (--help after the name for its options)", file=sys.stderr
+        )
         return 2
     return _main_of(ANALYSES[argv[0]])(argv[1:])
 

@@ -71,9 +71,11 @@ def _register_resolvers() -> None:
     imports this module."""
     from omegaconf import OmegaConf
 
-    resolvers = {"fvla.or": lambda a, b: a or b,
-                 "fvla.path": lambda p: os.path.normpath(str(p)),
-                 "fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None}
+    resolvers = {
+        "fvla.or": lambda a, b: a or b,
+        "fvla.path": lambda p: os.path.normpath(str(p)),
+        "fvla.rank0": lambda value: value if int(os.environ.get("RANK", "0")) == 0 else None,
+    }
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)
@@ -155,8 +157,10 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
     lr, name, run_root = (getattr(cfg, k, None) for k in ("lr", "name", "run_root"))
     if isinstance(exc, NonFiniteLossError) and isinstance(lr, (int, float)) and name and run_root:
         lower = f"{lr / 10:.3g}"
-        return (f"{Path(run_root) / stage / name}: {exc.what.rstrip('.')}. Lower the learning rate (lr={lr:g}) in a new run: "
-                f"{rerun_command(stage, overrides, lr=lower, name=f'{name}-lr{lower}')} (or check the data: fvla store-summary)")
+        return (
+            f"{Path(run_root) / stage / name}: {exc.what.rstrip('.')}. Lower the learning rate (lr={lr:g}) in a new run: "
+            f"{rerun_command(stage, overrides, lr=lower, name=f'{name}-lr{lower}')} (or check the data: fvla store-summary)"
+        )
     return str(exc)
 
 
@@ -187,15 +191,19 @@ def _discard_made_dirs(output_dir: str | os.PathLike, job_name: str) -> None:
     if out not in _MADE or not out.is_dir() or not set(os.listdir(out)) <= {".hydra", f"{job_name}.log"}:
         return
     shutil.rmtree(out)
-    for parent in _MADE[_MADE.index(out) + 1:]:
+    for parent in _MADE[_MADE.index(out) + 1 :]:
         try:
             parent.rmdir()
         except OSError:  # not empty (another process wrote into it meanwhile): kept
             break
 
 
-def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = None,
-              interrupted: str = "interrupted: rerun the same command to continue.") -> None:
+def run_stage(
+    stage: str,
+    fn: Callable[[Any], Any],
+    argv: list[str] | None = None,
+    interrupted: str = "interrupted: rerun the same command to continue.",
+) -> None:
     """Run ``fn(SCHEMA(**cfg))`` as the Hydra app ``conf/<stage>.yaml`` (``hydra.main``) with ``argv`` as its
     command line (default: ``sys.argv[1:]``).
 
@@ -217,8 +225,10 @@ def run_stage(stage: str, fn: Callable[[Any], Any], argv: list[str] | None = Non
         out_dir, job_name = hc.runtime.output_dir, hc.job.name
         # what the user typed, as typed (interpolations unresolved): the task's overrides, then the hydra.* ones but
         # the one Hydra adds (hydra.mode)
-        typed = [*OmegaConf.to_container(hc.overrides.task),
-                 *(o for o in OmegaConf.to_container(hc.overrides.hydra) if not o.startswith("hydra.mode="))]
+        typed = [
+            *OmegaConf.to_container(hc.overrides.task),
+            *(o for o in OmegaConf.to_container(hc.overrides.hydra) if not o.startswith("hydra.mode=")),
+        ]
         cfg = None
         try:
             values = OmegaConf.to_container(dcfg, resolve=True)

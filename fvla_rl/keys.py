@@ -112,7 +112,10 @@ EPISODE_REWARD = "episode_reward"  # the undiscounted return since the reset (To
 
 # --- clip batch
 CLIP_PIXELS = "clip_pixels"
-ACTION_CHUNK = ("vla_action", "chunk")  # torchrl.data.vla.schema.ACTION_CHUNK_KEY (not imported: torchrl.data pulls in Ray)
+ACTION_CHUNK = (
+    "vla_action",
+    "chunk",
+)  # torchrl.data.vla.schema.ACTION_CHUNK_KEY (not imported: torchrl.data pulls in Ray)
 ACTION_MASK = "action_mask"
 CLIP_TOKENS = "clip_tokens"
 RECON_TARGET = "recon_target"

@@ -20,7 +20,9 @@ def save_recon_png(path: Path, clips: list[torch.Tensor], recons: list[torch.Ten
         times = sorted({0, t // 2, t - 1})
         for label, x in (("orig", clip[0]), ("recon", rec[0])):  # [T, V, 3, R, R]
             tiles = [x[i, v].permute(1, 2, 0).numpy() for v in range(x.shape[1]) for i in times]
-            row = np.concatenate([np.pad(tile, ((1, 1), (1, 1), (0, 0)), constant_values=255) for tile in tiles], axis=1)
+            row = np.concatenate(
+                [np.pad(tile, ((1, 1), (1, 1), (0, 0)), constant_values=255) for tile in tiles], axis=1
+            )
             rows.append((label, row))
     scale = max(1, 128 // clips[0].shape[-1])
     margin = 56
@@ -34,8 +36,16 @@ def save_recon_png(path: Path, clips: list[torch.Tensor], recons: list[torch.Ten
     header = np.full((18, out[0].shape[1], 3), 255, np.uint8)
     times = sorted({0, t // 2, t - 1})
     for j, (view, i) in enumerate((v, i) for v in keys.VIEWS for i in times):
-        cv2.putText(header, f"{view.split('_')[0]} t{i + 1}", (margin + j * r + 4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            header,
+            f"{view.split('_')[0]} t{i + 1}",
+            (margin + j * r + 4, 13),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
     img = np.concatenate([header] + out, axis=0)
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 

@@ -20,8 +20,13 @@ def init_ray(num_cpus: int | None = None, address: str | None = None) -> None:
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(num_cpus=num_cpus, log_to_driver=False, include_dashboard=False,
-                     configure_logging=True, logging_level=logging.WARNING)
+            ray.init(
+                num_cpus=num_cpus,
+                log_to_driver=False,
+                include_dashboard=False,
+                configure_logging=True,
+                logging_level=logging.WARNING,
+            )
     have = ray.cluster_resources().get("CPU", 0)
     if num_cpus and have < num_cpus:
         raise RuntimeError(

@@ -35,8 +35,13 @@ def synthetic_episode(length: int, resolution: int = 16, action_dim: int = 7, se
             keys.ACTION: action.clone(),
             keys.STEP: step,
             keys.NEXT: TensorDict(
-                {keys.DONE: done, keys.TERMINATED: done.clone(), keys.TRUNCATED: torch.zeros_like(done),
-                 keys.SUCCESS: done.clone(), keys.REWARD: torch.zeros(length, 1)},
+                {
+                    keys.DONE: done,
+                    keys.TERMINATED: done.clone(),
+                    keys.TRUNCATED: torch.zeros_like(done),
+                    keys.SUCCESS: done.clone(),
+                    keys.REWARD: torch.zeros(length, 1),
+                },
                 [length],
             ),
         },

@@ -24,8 +24,21 @@ def store(tmp_path_factory):
 
 def pretrain(store, tmp_path, **kw) -> list[str]:
     """``fvla pretrain ...`` of a 8-step run with checkpoints at steps 4 and 8 under ``tmp_path/runs``."""
-    base = dict(store=store, run_root=tmp_path / "runs", horizon=5, steps=8, batch_size=4, warmup_steps=2, val_every=100,
-                val_batches=1, checkpoint_every=4, log_every=2, logger="none", progress="false", threads=1)
+    base = dict(
+        store=store,
+        run_root=tmp_path / "runs",
+        horizon=5,
+        steps=8,
+        batch_size=4,
+        warmup_steps=2,
+        val_every=100,
+        val_batches=1,
+        checkpoint_every=4,
+        log_every=2,
+        logger="none",
+        progress="false",
+        threads=1,
+    )
     return ["pretrain", *(f"{k}={v}" for k, v in {**base, **kw}.items()), f"hydra.run.dir={tmp_path / 'hydra'}"]
 
 
@@ -60,7 +73,9 @@ def test_a_non_finite_loss_is_one_line_whose_command_starts_a_new_run(store, tmp
     monkeypatch.setattr(obj.PretrainLoss, "forward", poisoned)
     line = one_error_line(*fvla(pretrain(store, tmp_path), capsys)[::2])
     run = tmp_path / "runs" / "pretrain" / "default"
-    assert line.startswith(f"error: {run}: non-finite loss at step 6") and "last good checkpoint (step 4) is kept" in line
+    assert (
+        line.startswith(f"error: {run}: non-finite loss at step 6") and "last good checkpoint (step 4) is kept" in line
+    )
     command = re.search(r"in a new run: (fvla pretrain .*?) \(or check the data", line).group(1)
     argv = shlex.split(command)  # the command typed, at a tenth of the learning rate, in a run of its own
     assert argv == ["fvla"] + [str(a) for a in pretrain(store, tmp_path)] + ["lr=3e-05", "name=default-lr3e-05"]
@@ -70,10 +85,14 @@ def test_a_non_finite_loss_is_one_line_whose_command_starts_a_new_run(store, tmp
     assert code == 0, err
     new = tmp_path / "runs" / "pretrain" / "default-lr3e-05"
     assert json.loads((new / "config.json").read_text())["lr"] == 3e-05 and (new / "model" / "config.json").exists()
-    assert json.loads((run / "config.json").read_text())["lr"] == 3e-4 and load_checkpoint(run / "checkpoints").step == 4
+    assert (
+        json.loads((run / "config.json").read_text())["lr"] == 3e-4 and load_checkpoint(run / "checkpoints").step == 4
+    )
 
 
-def test_a_config_change_in_an_existing_run_is_one_line_naming_the_keys_and_the_old_values_resume_it(store, tmp_path, capsys):
+def test_a_config_change_in_an_existing_run_is_one_line_naming_the_keys_and_the_old_values_resume_it(
+    store, tmp_path, capsys
+):
     assert fvla(pretrain(store, tmp_path, steps=4), capsys)[0] == 0
     line = one_error_line(*fvla(pretrain(store, tmp_path, steps=8, lr=1e-3, head="oft"), capsys)[::2])
     run = tmp_path / "runs" / "pretrain" / "default"

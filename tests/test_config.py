@@ -39,7 +39,12 @@ def group_options(stage: str, group: str) -> dict[str, Path]:
 
 
 # every option of every group of every stage
-OPTIONS = [(stage, group, option) for stage in STAGES for group in stage_groups(stage) for option in group_options(stage, group)]
+OPTIONS = [
+    (stage, group, option)
+    for stage in STAGES
+    for group in stage_groups(stage)
+    for option in group_options(stage, group)
+]
 
 
 def test_the_installed_configs_are_the_repositorys():
@@ -68,10 +73,17 @@ def test_every_value_a_stage_yaml_writes_is_its_schemas_default(name):
     from fvla_rl.config import register_stage
 
     schema = register_stage(name)
-    defaults = {f.name: f.default if f.default is not MISSING else f.default_factory() for f in fields(schema)
-                if f.default is not MISSING or f.default_factory is not MISSING}
+    defaults = {
+        f.name: f.default if f.default is not MISSING else f.default_factory()
+        for f in fields(schema)
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
     raw = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / f"{name}.yaml"))
-    differ = {k: (v, defaults.get(k, "<no such field>")) for k, v in raw.items() if k not in ("defaults", "hydra") and v != defaults.get(k)}
+    differ = {
+        k: (v, defaults.get(k, "<no such field>"))
+        for k, v in raw.items()
+        if k not in ("defaults", "hydra") and v != defaults.get(k)
+    }
     assert not differ, f"conf/{name}.yaml differs from {schema.__name__}'s defaults (yaml, schema): {differ}"
 
 
@@ -101,8 +113,16 @@ def _holds(got, written) -> bool:
 
 
 def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
-    expected = {"collect": {"model"}, "tokenizer": {"model", "recon_frame"}, "pretrain": {"model", "head", "ablation", "recon_frame"},
-                "align": {"model", "head"}, "pipeline": {"model", "head"}, "rl": {"model"}, "evaluate": set(), "reference": set()}
+    expected = {
+        "collect": {"model"},
+        "tokenizer": {"model", "recon_frame"},
+        "pretrain": {"model", "head", "ablation", "recon_frame"},
+        "align": {"model", "head"},
+        "pipeline": {"model", "head"},
+        "rl": {"model"},
+        "evaluate": set(),
+        "reference": set(),
+    }
     assert {s: set(stage_groups(s)) for s in STAGES} == expected
     used = set()
     for stage in STAGES:
@@ -165,7 +185,9 @@ def test_every_package_directory_is_listed_for_installation():
     # conf/ installs as fvla_rl.conf; its option directories on a stage's search path (pkg://) are packages too
     confs = {".".join((CONF_PACKAGE, *p.parent.relative_to(CONF).parts)) for p in CONF.rglob("__init__.py")}
     assert found | confs == listed
-    searched = {s.removeprefix("pkg://") for stage in STAGES for s in stage_yaml(stage).get("hydra", {}).get("searchpath", [])}
+    searched = {
+        s.removeprefix("pkg://") for stage in STAGES for s in stage_yaml(stage).get("hydra", {}).get("searchpath", [])
+    }
     assert searched <= confs
 
 
@@ -176,13 +198,33 @@ def test_a_non_editable_install_finds_and_composes_every_stage_config(tmp_path):
     src, site = tmp_path / "src", tmp_path / "site"
     # a clean copy of the sources: an in-tree build/ would otherwise be left in the checkout (and reused)
     top = {".git", ".venv", "build", "runs", "data", "outputs"}
-    shutil.copytree(REPO, src, ignore=lambda d, names: [n for n in names if (Path(d) == REPO and n in top)
-                                                        or n == "__pycache__" or n.endswith(".egg-info")])
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(site), str(src)],
-                   check=True, capture_output=True)
+    shutil.copytree(
+        REPO,
+        src,
+        ignore=lambda d, names: [
+            n for n in names if (Path(d) == REPO and n in top) or n == "__pycache__" or n.endswith(".egg-info")
+        ],
+    )
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(src),
+        ],
+        check=True,
+        capture_output=True,
+    )
     # every stage at its defaults, and with each option of its groups that is not refused (found on its search path)
-    choices = [(name, []) for name in STAGES] + [(stage, [f"{group}={option}"]) for stage, group, option in OPTIONS
-                                                 if (stage, group, option) not in REFUSED]
+    choices = [(name, []) for name in STAGES] + [
+        (stage, [f"{group}={option}"]) for stage, group, option in OPTIONS if (stage, group, option) not in REFUSED
+    ]
     code = f"""
 import importlib, fvla_rl
 from hydra import compose, initialize_config_module
@@ -196,8 +238,13 @@ for name, overrides in {choices!r}:
 print("composed")
 """
     # from an empty directory, with only the installed copy on the path
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)},
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(site)},
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0 and "composed" in out.stdout, out.stderr[-2000:]
 
 
@@ -207,10 +254,19 @@ def test_run_stage_passes_its_argv_as_overrides_and_keeps_the_working_directory(
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", ["pytest", "workers=7"])  # must be ignored: argv is passed explicitly
     seen = []
-    run_stage("collect", lambda cfg: seen.append((cfg, os.getcwd(), list(sys.argv))), ["workers=0", "seed=5", "hydra.run.dir=run"])
+    run_stage(
+        "collect",
+        lambda cfg: seen.append((cfg, os.getcwd(), list(sys.argv))),
+        ["workers=0", "seed=5", "hydra.run.dir=run"],
+    )
     cfg, cwd, argv = seen[0]
-    assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and len(list((tmp_path / "run" / ".hydra").glob("*/config.yaml"))) == 1
-    assert argv == ["pytest", "workers=0", "seed=5", "hydra.run.dir=run"] and sys.argv == ["pytest", "workers=7"]  # restored
+    assert (cfg.workers, cfg.seed, cwd) == (0, 5, str(tmp_path)) and len(
+        list((tmp_path / "run" / ".hydra").glob("*/config.yaml"))
+    ) == 1
+    assert argv == ["pytest", "workers=0", "seed=5", "hydra.run.dir=run"] and sys.argv == [
+        "pytest",
+        "workers=7",
+    ]  # restored
 
 
 def test_run_stage_turns_a_user_error_into_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
@@ -242,13 +298,22 @@ def test_run_stage_exits_130_on_ctrl_c_and_keeps_the_record(tmp_path, monkeypatc
 
 
 # where each stage's run writes (its schema's fields, with the overrides below): Hydra's record goes there too
-RUN_DIRS = {"pretrain": "runs/pretrain/default", "align": "runs/align/default", "reference": "runs/reference/default",
-            "evaluate": "runs/evaluate/default", "rl": "runs/rl/default", "pipeline": "runs/pipeline",
-            "tokenizer": "data/store/tokenizer/compact", "collect": "data/store.collect"}
+RUN_DIRS = {
+    "pretrain": "runs/pretrain/default",
+    "align": "runs/align/default",
+    "reference": "runs/reference/default",
+    "evaluate": "runs/evaluate/default",
+    "rl": "runs/rl/default",
+    "pipeline": "runs/pipeline",
+    "tokenizer": "data/store/tokenizer/compact",
+    "collect": "data/store.collect",
+}
 
 
 @pytest.mark.parametrize("stage", STAGES)
-def test_a_stage_writes_its_hydra_record_inside_the_directory_of_its_run_and_nothing_under_outputs(stage, tmp_path, monkeypatch):
+def test_a_stage_writes_its_hydra_record_inside_the_directory_of_its_run_and_nothing_under_outputs(
+    stage, tmp_path, monkeypatch
+):
     from hydra.core.hydra_config import HydraConfig
 
     from fvla_rl.config import run_stage
@@ -273,8 +338,12 @@ def test_the_run_directory_of_a_named_run_and_of_an_explicit_tokenizer_out(tmp_p
 
     monkeypatch.chdir(tmp_path)
     seen = []
-    for stage, argv in (("align", [f"run_root={tmp_path / 'r'}", "name=jvpm"]), ("tokenizer", ["out=tok"]),
-                        ("collect", ["store=data/s/"]), ("pipeline", ["root=p"])):
+    for stage, argv in (
+        ("align", [f"run_root={tmp_path / 'r'}", "name=jvpm"]),
+        ("tokenizer", ["out=tok"]),
+        ("collect", ["store=data/s/"]),
+        ("pipeline", ["root=p"]),
+    ):
         run_stage(stage, lambda cfg: seen.append(HydraConfig.get().runtime.output_dir), argv)
     assert seen == [str(tmp_path / p) for p in ("r/align/jvpm", "tok", "data/s.collect", "p")]
 
@@ -329,8 +398,14 @@ def test_under_torchrun_only_rank_0_writes_the_record(tmp_path, monkeypatch):
 
 def test_info_defaults_lists_the_group_choices(tmp_path):
     # in a process of its own: Hydra's --info sets the root logger to DEBUG on the stdout of the moment, for good
-    out = subprocess.run([sys.executable, "-m", "fvla_rl.cli", "pretrain", "--info", "defaults", "model=paper"], cwd=tmp_path,
-                         env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "fvla_rl.cli", "pretrain", "--info", "defaults", "model=paper"],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert all(c in out.stdout for c in ("model/paper", "head/flow", "ablation/d", "recon_frame/first")), out.stdout
     assert os.listdir(tmp_path) == []  # --info runs nothing and writes nothing

@@ -93,7 +93,9 @@ def imports_of(module: str, source: str, is_package: bool = False):
                 yield node.lineno, name
 
 
-def violations(module: str, source: str, path: str, layers: list[tuple[str, ...]], is_package: bool = False) -> list[Violation]:
+def violations(
+    module: str, source: str, path: str, layers: list[tuple[str, ...]], is_package: bool = False
+) -> list[Violation]:
     """The imports of ``module`` that break the rule: to a higher layer, to another part of its own layer, from or
     to a part the table does not place (a new part must be placed first), and what :data:`NEVER` forbids."""
     layer = {p: i for i, parts in enumerate(layers) for p in parts}
@@ -106,8 +108,13 @@ def violations(module: str, source: str, path: str, layers: list[tuple[str, ...]
         if src not in layer or dst not in layer or layer[dst] >= layer[src]:
             found.append(Violation(path, line, src, dst, target))
     for node in ast.walk(ast.parse(source)):
-        names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-            [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+        names = (
+            [a.name for a in node.names]
+            if isinstance(node, ast.Import)
+            else [node.module or ""]
+            if isinstance(node, ast.ImportFrom) and not node.level
+            else []
+        )
         for name in names:
             if name.split(".")[0] in NEVER.get(src, ()):
                 found.append(Violation(path, node.lineno, src, name.split(".")[0], name))
@@ -122,17 +129,25 @@ def layers():
 def test_every_import_in_fvla_rl_follows_the_layers_of_the_architecture_page(layers):
     broken = []
     for path in sorted(PACKAGE.rglob("*.py")):
-        broken += violations(module_name(path), path.read_text(), str(path.relative_to(ROOT)), layers,
-                             is_package=path.name == "__init__.py")
-    assert not broken, (f"{len(broken)} import(s) break the dependency rule of {DOC.relative_to(ROOT)} (a part may "
-                        "import its own part and lower layers only):\n" + "\n".join(map(str, broken)))
+        broken += violations(
+            module_name(path),
+            path.read_text(),
+            str(path.relative_to(ROOT)),
+            layers,
+            is_package=path.name == "__init__.py",
+        )
+    assert not broken, (
+        f"{len(broken)} import(s) break the dependency rule of {DOC.relative_to(ROOT)} (a part may "
+        "import its own part and lower layers only):\n" + "\n".join(map(str, broken))
+    )
 
 
 def test_the_table_places_every_part_of_the_package_once(layers):
     parts = [p for ps in layers for p in ps]
     assert len(parts) == len(set(parts)), parts
-    have = {p.stem for p in PACKAGE.glob("*.py") if p.name != "__init__.py"} | \
-        {p.parent.name for p in PACKAGE.glob("*/__init__.py")}
+    have = {p.stem for p in PACKAGE.glob("*.py") if p.name != "__init__.py"} | {
+        p.parent.name for p in PACKAGE.glob("*/__init__.py")
+    }
     assert have - set(parts) == set(), f"parts of fvla_rl that {DOC.name} does not place in a layer"
     assert set(parts) - have == set(), f"layers of {DOC.name} that name no part of fvla_rl"
 
@@ -141,25 +156,32 @@ LAYERS = [("keys", "atomic"), ("envs", "data", "models"), ("runs", "collectors")
 
 
 def test_the_check_names_file_line_and_edge_of_a_forbidden_import_at_module_level_and_inside_a_function():
-    source = ("from fvla_rl import keys\n"  # a lower layer: allowed
-              "from fvla_rl.runs.train import fit\n"  # its own part: allowed
-              "from fvla_rl.stages.pretrain import pretrain\n"  # a higher layer
-              "\n"
-              "def f():\n"
-              "    from fvla_rl.collectors import pool\n"  # its own layer, another part: inside a function too
-              "    import fvla_rl.data.store\n")  # a lower layer: allowed
+    source = (
+        "from fvla_rl import keys\n"  # a lower layer: allowed
+        "from fvla_rl.runs.train import fit\n"  # its own part: allowed
+        "from fvla_rl.stages.pretrain import pretrain\n"  # a higher layer
+        "\n"
+        "def f():\n"
+        "    from fvla_rl.collectors import pool\n"  # its own layer, another part: inside a function too
+        "    import fvla_rl.data.store\n"
+    )  # a lower layer: allowed
     found = violations("fvla_rl.runs.fake", source, "fvla_rl/runs/fake.py", LAYERS)
-    assert [str(v) for v in found] == ["fvla_rl/runs/fake.py:3: runs -> stages (fvla_rl.stages.pretrain)",
-                                       "fvla_rl/runs/fake.py:6: runs -> collectors (fvla_rl.collectors.pool)"]
+    assert [str(v) for v in found] == [
+        "fvla_rl/runs/fake.py:3: runs -> stages (fvla_rl.stages.pretrain)",
+        "fvla_rl/runs/fake.py:6: runs -> collectors (fvla_rl.collectors.pool)",
+    ]
 
 
 def test_the_check_resolves_relative_imports_skips_type_checking_blocks_and_refuses_unplaced_parts():
-    source = ("from typing import TYPE_CHECKING\n"
-              "from ..envs import maniskill\n"  # data -> envs, written relatively
-              "if TYPE_CHECKING:\n"
-              "    from fvla_rl.models.heads import ActionHead\n")  # an annotation only: not counted
-    assert [str(v) for v in violations("fvla_rl.data.fake", source, "d.py", LAYERS)] == \
-        ["d.py:2: data -> envs (fvla_rl.envs.maniskill)"]
+    source = (
+        "from typing import TYPE_CHECKING\n"
+        "from ..envs import maniskill\n"  # data -> envs, written relatively
+        "if TYPE_CHECKING:\n"
+        "    from fvla_rl.models.heads import ActionHead\n"
+    )  # an annotation only: not counted
+    assert [str(v) for v in violations("fvla_rl.data.fake", source, "d.py", LAYERS)] == [
+        "d.py:2: data -> envs (fvla_rl.envs.maniskill)"
+    ]
     assert [v.target for v in violations("fvla_rl.newpart", "import fvla_rl.keys\n", "n.py", LAYERS)] == ["keys"]
     assert [v.target for v in violations("fvla_rl.models.fake", "import ray\n", "m.py", LAYERS)] == ["ray"]
 
@@ -180,5 +202,7 @@ def test_importing_the_package_and_its_cli_loads_no_heavy_library(module):
     import sys
 
     code = f"import sys, {module}; print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    ).stdout.split()
     assert out == [], f"import {module} loads {out}: import them inside the function that needs them"

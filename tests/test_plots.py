@@ -13,7 +13,9 @@ def test_recon_png_shows_each_clip_above_its_reconstruction(tmp_path):
     img = cv2.cvtColor(cv2.imread(str(tmp_path / "r.png")), cv2.COLOR_BGR2RGB)
     # header 18 px, then 2 rows of (32 + 2 border) * 4 px; label margin 56 px, then 2 views x frames {1, 3, 5}
     assert img.shape == (18 + 2 * 136, 56 + 6 * 136, 3)
-    tile = lambda row, col: torch.from_numpy(img[18 + row * 136 + 4 : 18 + row * 136 + 132, 56 + col * 136 + 4 : 56 + col * 136 + 132])
+    tile = lambda row, col: torch.from_numpy(
+        img[18 + row * 136 + 4 : 18 + row * 136 + 132, 56 + col * 136 + 4 : 56 + col * 136 + 132]
+    )
     up = lambda x: x.permute(1, 2, 0).repeat_interleave(4, 0).repeat_interleave(4, 1)
     assert torch.equal(tile(0, 0), up(clip[0, 0, 0]))  # original, base view, frame 1
     assert torch.equal(tile(1, 5), up(recon[0, 4, 1]))  # reconstruction, wrist view, frame 5

@@ -43,8 +43,22 @@ PRETRAIN_ONLY = ("recon_weight", "recon_frame")  # they reach pretrain only: the
 REFERENCE, DEMONSTRATOR = "reference", "demonstrator"  # the pipeline's reference rows
 ROW_NAMES = {REFERENCE: "reference CNN", DEMONSTRATOR: "demonstrator (ceiling)"}
 # settings that must be equal for trials to be compared: a warning names any that differ
-COMPARED = ("tasks", "episodes_per_task", "resolution", "eval_episodes", "eval_max_steps", "execute_steps", "pretrain_steps",
-            "align_steps", "align_weight", "reference_steps", "window_stride", "head", "model", "store")
+COMPARED = (
+    "tasks",
+    "episodes_per_task",
+    "resolution",
+    "eval_episodes",
+    "eval_max_steps",
+    "execute_steps",
+    "pretrain_steps",
+    "align_steps",
+    "align_weight",
+    "reference_steps",
+    "window_stride",
+    "head",
+    "model",
+    "store",
+)
 
 
 class Variant(NamedTuple):
@@ -80,28 +94,60 @@ D = Variant("d", 1.0, "first", 17, None)  # the paper's defaults: the full JVPM,
 BASE = D._replace(ablation="a")  # no future guidance: the wo/ JVPM student (Tab. 5 (a), Tab. 4's wo/ JVPM)
 
 # --- the paper's numbers (FutureVLA.tex), FutureVLA-GT (GR00T-style head), SimplerEnv WidowX -----------------------
-WIDOWX = ("SimplerEnv WidowX robot (Bridge), FutureVLA-GT (GR00T-style flow head) at the paper's scale (Qwen3-VL-4B student, "
-          "frozen Wan2.2 VAE): success % per task (the values are multiples of 1/24: 24 episodes per task). Not ManiSkill: "
-          "compare the order of the variants, not the numbers.")
+WIDOWX = (
+    "SimplerEnv WidowX robot (Bridge), FutureVLA-GT (GR00T-style flow head) at the paper's scale (Qwen3-VL-4B student, "
+    "frozen Wan2.2 VAE): success % per task (the values are multiples of 1/24: 24 episodes per task). Not ManiSkill: "
+    "compare the order of the variants, not the numbers."
+)
 COLUMNS = ("Put Spoon", "Put Carrot", "Stack Cube", "Put Eggplant", "Avg.")
 WO_JVPM = (79.2, 58.3, 20.8, 91.7, 62.5)  # Tab. 4 "FutureVLA-GT wo/ JVPM", the same numbers as Tab. 5 (a)
-FULL = (83.3, 75.0, 29.2, 100.0, 71.9)  # Tab. 4 w/ JVPM = Tab. 5 (d) = Tab. 11 lambda 1 = Tab. 13 first frame (the defaults)
+FULL = (
+    83.3,
+    75.0,
+    29.2,
+    100.0,
+    71.9,
+)  # Tab. 4 w/ JVPM = Tab. 5 (d) = Tab. 11 lambda 1 = Tab. 13 first frame (the defaults)
 PAPER: dict[str, dict] = {
-    "gating": {"source": "Tab. 5 (Joint Visuomotor Gate ablation)", "benchmark": WIDOWX, "columns": COLUMNS,
-               "rows": {BASE: WO_JVPM, D._replace(ablation="b"): (66.7, 54.2, 16.7, 95.8, 58.4),
-                        D._replace(ablation="c"): (66.7, 62.5, 37.5, 95.8, 65.6), D: FULL}},
-    "lambda": {"source": "Tab. 11 (reconstruction weight lambda); wo/ JVPM row: Tab. 4", "benchmark": WIDOWX, "columns": COLUMNS,
-               "rows": {BASE: WO_JVPM, D._replace(recon_weight=0.5): (70.8, 75.0, 29.2, 95.8, 67.7), D: FULL,
-                        D._replace(recon_weight=1.5): (79.2, 70.8, 29.2, 100.0, 69.8)}},
-    "recon_frame": {"source": "Tab. 13 (reconstruction target); wo/ JVPM row: Tab. 4", "benchmark": WIDOWX, "columns": COLUMNS,
-                    "rows": {BASE: WO_JVPM, D: FULL, D._replace(recon_frame="last"): (75.0, 75.0, 29.2, 95.8, 68.8)}},
-    "frames": {"source": "Fig. 4 (frame density, indices of Tab. 16) and Fig. 5 (horizon); the 17/17 row: Tab. 5 (d); "
-                         "wo/ JVPM row: Tab. 4", "benchmark": WIDOWX, "columns": COLUMNS,
-               "rows": {BASE: WO_JVPM, D: FULL},
-               "claims": "Fig. 4 and Fig. 5 are plots whose values are not in the paper's source, so only what its text says "
-                         "is given: success falls as the 17-frame window is sampled more sparsely (17 > 9 > 5 > 2 frames; "
-                         "2 frames are indices 1,1,17,17,17, 5 are 1,6,10,14,17, 9 are the odd ones, Tab. 16), and rises "
-                         "from a 9- to a 17-frame horizon, then falls at 21 (the action chunk is 16 steps)."},
+    "gating": {
+        "source": "Tab. 5 (Joint Visuomotor Gate ablation)",
+        "benchmark": WIDOWX,
+        "columns": COLUMNS,
+        "rows": {
+            BASE: WO_JVPM,
+            D._replace(ablation="b"): (66.7, 54.2, 16.7, 95.8, 58.4),
+            D._replace(ablation="c"): (66.7, 62.5, 37.5, 95.8, 65.6),
+            D: FULL,
+        },
+    },
+    "lambda": {
+        "source": "Tab. 11 (reconstruction weight lambda); wo/ JVPM row: Tab. 4",
+        "benchmark": WIDOWX,
+        "columns": COLUMNS,
+        "rows": {
+            BASE: WO_JVPM,
+            D._replace(recon_weight=0.5): (70.8, 75.0, 29.2, 95.8, 67.7),
+            D: FULL,
+            D._replace(recon_weight=1.5): (79.2, 70.8, 29.2, 100.0, 69.8),
+        },
+    },
+    "recon_frame": {
+        "source": "Tab. 13 (reconstruction target); wo/ JVPM row: Tab. 4",
+        "benchmark": WIDOWX,
+        "columns": COLUMNS,
+        "rows": {BASE: WO_JVPM, D: FULL, D._replace(recon_frame="last"): (75.0, 75.0, 29.2, 95.8, 68.8)},
+    },
+    "frames": {
+        "source": "Fig. 4 (frame density, indices of Tab. 16) and Fig. 5 (horizon); the 17/17 row: Tab. 5 (d); "
+        "wo/ JVPM row: Tab. 4",
+        "benchmark": WIDOWX,
+        "columns": COLUMNS,
+        "rows": {BASE: WO_JVPM, D: FULL},
+        "claims": "Fig. 4 and Fig. 5 are plots whose values are not in the paper's source, so only what its text says "
+        "is given: success falls as the 17-frame window is sampled more sparsely (17 > 9 > 5 > 2 frames; "
+        "2 frames are indices 1,1,17,17,17, 5 are 1,6,10,14,17, 9 are the odd ones, Tab. 16), and rises "
+        "from a 9- to a 17-frame horizon, then falls at 21 (the action chunk is 16 steps).",
+    },
 }
 
 
@@ -114,19 +160,47 @@ class Table:
 
 
 TABLES: dict[str, Table] = {
-    "gating": Table("gating", "Joint Visuomotor Gate variants (a)-(d)", ("ablation",),
-                    (BASE, D._replace(ablation="b"), D._replace(ablation="c"), D)),
-    "lambda": Table("lambda", "reconstruction weight lambda", ("recon_weight",),
-                    (BASE, D._replace(recon_weight=0.5), D, D._replace(recon_weight=1.5))),
-    "recon_frame": Table("recon_frame", "reconstruction target: first vs last frame", ("recon_frame",),
-                         (BASE, D, D._replace(recon_frame="last"))),
-    "frames": Table("frames", "frame density (17-frame window) and horizon", ("horizon", "frames"),
-                    (BASE, D._replace(frames=2), D._replace(frames=5), D._replace(frames=9), D,
-                     D._replace(horizon=9), D._replace(horizon=13), D._replace(horizon=21))),
+    "gating": Table(
+        "gating",
+        "Joint Visuomotor Gate variants (a)-(d)",
+        ("ablation",),
+        (BASE, D._replace(ablation="b"), D._replace(ablation="c"), D),
+    ),
+    "lambda": Table(
+        "lambda",
+        "reconstruction weight lambda",
+        ("recon_weight",),
+        (BASE, D._replace(recon_weight=0.5), D, D._replace(recon_weight=1.5)),
+    ),
+    "recon_frame": Table(
+        "recon_frame",
+        "reconstruction target: first vs last frame",
+        ("recon_frame",),
+        (BASE, D, D._replace(recon_frame="last")),
+    ),
+    "frames": Table(
+        "frames",
+        "frame density (17-frame window) and horizon",
+        ("horizon", "frames"),
+        (
+            BASE,
+            D._replace(frames=2),
+            D._replace(frames=5),
+            D._replace(frames=9),
+            D,
+            D._replace(horizon=9),
+            D._replace(horizon=13),
+            D._replace(horizon=21),
+        ),
+    ),
 }
 
-GATING = {"a": "(a) no future guidance (wo/ JVPM)", "b": "(b) motor tokens only", "c": "(c) split + reconstruction, no gate",
-          "d": "(d) full JVPM (gated)"}
+GATING = {
+    "a": "(a) no future guidance (wo/ JVPM)",
+    "b": "(b) motor tokens only",
+    "c": "(c) split + reconstruction, no gate",
+    "d": "(d) full JVPM (gated)",
+}
 
 
 def label(key: Variant | str, table: str) -> str:
@@ -145,8 +219,11 @@ def label(key: Variant | str, table: str) -> str:
     else:
         main = f"horizon {key.horizon}, " + (f"{key.frames} frames" if key.frames else "all frames")
         own = ("horizon", "frames")
-    extra = [f"{k}={getattr(key, k) if k != 'recon_weight' else f'{key.recon_weight:g}'}" for k in KNOBS
-             if k not in own and getattr(key, k) != getattr(D, k) and not (key.ablation == "a" and k in PRETRAIN_ONLY)]
+    extra = [
+        f"{k}={getattr(key, k) if k != 'recon_weight' else f'{key.recon_weight:g}'}"
+        for k in KNOBS
+        if k not in own and getattr(key, k) != getattr(D, k) and not (key.ablation == "a" and k in PRETRAIN_ONLY)
+    ]
     return main + (f" [{', '.join(extra)}]" if extra else "")
 
 
@@ -221,13 +298,25 @@ def load_trials(sweep_dirs: list[str | Path]) -> Trials:
                 for name in summary.get("success", {}):
                     key = variant_of(config, name) if name in ("jvpm", "wo_jvpm") else name
                     if name in ("jvpm", "wo_jvpm", REFERENCE, DEMONSTRATOR):
-                        out.samples.append(Sample(key, int(config["seed"]), counts_of(summary, name, config), summary.get("max_steps"),
-                                                  source))
+                        out.samples.append(
+                            Sample(
+                                key,
+                                int(config["seed"]),
+                                counts_of(summary, name, config),
+                                summary.get("max_steps"),
+                                source,
+                            )
+                        )
                 continue
             overrides = {k: _parse(v) for k, v in row["overrides"].items() if k in defaults}
             config = {**defaults, **overrides}
-            reason = (f"failed: {row['error']}" if row["status"] == "failed" else "running or killed" if row["status"] != "ok"
-                      else f"finished without a pipeline summary.json (run directory {row['run_dir']})")
+            reason = (
+                f"failed: {row['error']}"
+                if row["status"] == "failed"
+                else "running or killed"
+                if row["status"] != "ok"
+                else f"finished without a pipeline summary.json (run directory {row['run_dir']})"
+            )
             out.unfinished.append({"source": source, "config": config, "seed": int(config["seed"]), "reason": reason})
     return out
 
@@ -254,15 +343,34 @@ def pool(samples: list[Sample]) -> dict:
     """Success per task and overall summed over ``samples`` (one per seed) with 95% Wilson intervals, each seed's
     overall success, their spread, and the episode limits."""
     tasks = sorted({t for s in samples for t in s.tasks})
-    pooled = {t: rate_cell(sum(s.tasks[t][0] for s in samples if t in s.tasks), sum(s.tasks[t][1] for s in samples if t in s.tasks))
-              for t in tasks}
+    pooled = {
+        t: rate_cell(
+            sum(s.tasks[t][0] for s in samples if t in s.tasks), sum(s.tasks[t][1] for s in samples if t in s.tasks)
+        )
+        for t in tasks
+    }
     overall = rate_cell(sum(s.overall[0] for s in samples), sum(s.overall[1] for s in samples))
-    per_seed = {s.seed: {"success_rate": s.overall[0] / s.overall[1] if s.overall[1] else None, "successes": s.overall[0],
-                         "episodes": s.overall[1], "tasks": {t: c[0] / c[1] if c[1] else None for t, c in s.tasks.items()},
-                         "source": s.source} for s in sorted(samples, key=lambda s: s.seed)}
+    per_seed = {
+        s.seed: {
+            "success_rate": s.overall[0] / s.overall[1] if s.overall[1] else None,
+            "successes": s.overall[0],
+            "episodes": s.overall[1],
+            "tasks": {t: c[0] / c[1] if c[1] else None for t, c in s.tasks.items()},
+            "source": s.source,
+        }
+        for s in sorted(samples, key=lambda s: s.seed)
+    }
     rates = [v["success_rate"] for v in per_seed.values() if v["success_rate"] is not None]
-    spread = {"min": min(rates), "max": max(rates), "mean": statistics.fmean(rates),
-              "sd": statistics.stdev(rates) if len(rates) > 1 else None} if rates else None
+    spread = (
+        {
+            "min": min(rates),
+            "max": max(rates),
+            "mean": statistics.fmean(rates),
+            "sd": statistics.stdev(rates) if len(rates) > 1 else None,
+        }
+        if rates
+        else None
+    )
     limits = sorted({f"{t}: {v}" for s in samples for t, v in (s.max_steps or {}).items()})
     return {"tasks": pooled, "overall": overall, "per_seed": per_seed, "spread": spread, "max_steps": limits}
 
@@ -270,12 +378,21 @@ def pool(samples: list[Sample]) -> dict:
 def infer_table(keys: list[Variant]) -> str:
     """The table whose knob the trials vary (variant (a) aside, which every launcher adds)."""
     trained = [k for k in keys if k.ablation != "a"]
-    varies = [name for name, knobs in (("gating", ("ablation",)), ("lambda", ("recon_weight",)), ("recon_frame", ("recon_frame",)),
-                                        ("frames", ("horizon", "frames")))
-              if any(len({getattr(k, knob) for k in trained}) > 1 for knob in knobs)]
+    varies = [
+        name
+        for name, knobs in (
+            ("gating", ("ablation",)),
+            ("lambda", ("recon_weight",)),
+            ("recon_frame", ("recon_frame",)),
+            ("frames", ("horizon", "frames")),
+        )
+        if any(len({getattr(k, knob) for k in trained}) > 1 for knob in knobs)
+    ]
     if len(varies) != 1:
-        raise ValueError(f"cannot tell which table these trials make (they vary {varies or 'nothing'} besides variant (a)): "
-                         f"give --table {{{','.join(TABLES)}}}")
+        raise ValueError(
+            f"cannot tell which table these trials make (they vary {varies or 'nothing'} besides variant (a)): "
+            f"give --table {{{','.join(TABLES)}}}"
+        )
     return varies[0]
 
 
@@ -295,11 +412,15 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
         if seed in slot:
             if s.key == DEMONSTRATOR:
                 if s.overall != slot[seed].overall:
-                    warnings.append(f"the demonstrator's repeated evaluations differ ({slot[seed].overall[0]}/{slot[seed].overall[1]} "
-                                    f"in {slot[seed].source}, {s.overall[0]}/{s.overall[1]} in {s.source}): the first is shown")
+                    warnings.append(
+                        f"the demonstrator's repeated evaluations differ ({slot[seed].overall[0]}/{slot[seed].overall[1]} "
+                        f"in {slot[seed].source}, {s.overall[0]}/{s.overall[1]} in {s.source}): the first is shown"
+                    )
             else:
-                warnings.append(f"{label(s.key, table)}, seed {s.seed}: a second evaluation ({s.source}) ignored, "
-                                f"{slot[seed].source} kept (one sample per variant and seed)")
+                warnings.append(
+                    f"{label(s.key, table)}, seed {s.seed}: a second evaluation ({s.source}) ignored, "
+                    f"{slot[seed].source} kept (one sample per variant and seed)"
+                )
             continue
         slot[seed] = s
     seeds = sorted({s.seed for s in trials.samples} | {u["seed"] for u in trials.unfinished})
@@ -307,30 +428,58 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
     for u in trials.unfinished:
         for k in expected_keys(u["config"]):
             pending.setdefault((k, u["seed"]), f"{u['reason']} ({u['source']})")
-    order = list(spec.expected) + sorted((k for k in groups if isinstance(k, Variant) and k not in spec.expected), key=str)
+    order = list(spec.expected) + sorted(
+        (k for k in groups if isinstance(k, Variant) and k not in spec.expected), key=str
+    )
     order += [k for k in (DEMONSTRATOR, REFERENCE) if k in groups or any(k == key for key, _ in pending)]
     if not any(k in groups or any(k == key for key, _ in pending) for k in (DEMONSTRATOR, REFERENCE)):
-        warnings.append("no reference rows (demonstrator, reference CNN): the launchers' base sweep (ablation=a references=true) "
-                        "gives them; without them the rows cannot be read against what this data allows")
+        warnings.append(
+            "no reference rows (demonstrator, reference CNN): the launchers' base sweep (ablation=a references=true) "
+            "gives them; without them the rows cannot be read against what this data allows"
+        )
     rows, missing = [], []
     for key in order:
         got = groups.get(key, {})
         if not got and not any(k == key for k, _ in pending):
-            missing.append({"variant": label(key, table), "seed": None, "reason": "no trial of it in the given sweep directories"})
+            missing.append(
+                {"variant": label(key, table), "seed": None, "reason": "no trial of it in the given sweep directories"}
+            )
         elif key == DEMONSTRATOR and not got:  # one evaluation, whichever trial would have given it
-            missing.append({"variant": label(key, table), "seed": None, "reason": next(r for (k, _), r in pending.items() if k == key)})
+            missing.append(
+                {
+                    "variant": label(key, table),
+                    "seed": None,
+                    "reason": next(r for (k, _), r in pending.items() if k == key),
+                }
+            )
         elif key != DEMONSTRATOR:
-            missing += [{"variant": label(key, table), "seed": seed,
-                         "reason": pending.get((key, seed), "no trial of it in the given sweep directories")}
-                        for seed in seeds if seed not in got]
-        row = {"key": key._asdict() if isinstance(key, Variant) else key, "label": label(key, table),
-               "seeds": sorted(got) if key != DEMONSTRATOR else [], "expected_seeds": [] if key == DEMONSTRATOR else seeds,
-               "paper": list(paper["rows"][key]) if key in paper["rows"] else None}
-        row.update(pool(list(got.values())) if got else {"tasks": {}, "overall": None, "per_seed": {}, "spread": None, "max_steps": []})
+            missing += [
+                {
+                    "variant": label(key, table),
+                    "seed": seed,
+                    "reason": pending.get((key, seed), "no trial of it in the given sweep directories"),
+                }
+                for seed in seeds
+                if seed not in got
+            ]
+        row = {
+            "key": key._asdict() if isinstance(key, Variant) else key,
+            "label": label(key, table),
+            "seeds": sorted(got) if key != DEMONSTRATOR else [],
+            "expected_seeds": [] if key == DEMONSTRATOR else seeds,
+            "paper": list(paper["rows"][key]) if key in paper["rows"] else None,
+        }
+        row.update(
+            pool(list(got.values()))
+            if got
+            else {"tasks": {}, "overall": None, "per_seed": {}, "spread": None, "max_steps": []}
+        )
         rows.append(row)
     limits = {lim for r in rows for lim in r["max_steps"]}
     if len({lim.split(":")[0] for lim in limits}) < len(limits):
-        warnings.append(f"the rows were measured at different episode limits ({sorted(limits)}): they are not comparable")
+        warnings.append(
+            f"the rows were measured at different episode limits ({sorted(limits)}): they are not comparable"
+        )
     for setting in COMPARED:
         values = {json.dumps(c.get(setting), sort_keys=True) for _, c in trials.configs}
         if len(values) > 1:
@@ -338,19 +487,35 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
     tasks = sorted({t for r in rows for t in r["tasks"]})
     eval_episodes = sorted({c["eval_episodes"] for _, c in trials.configs})
     unfinished = [{"source": u["source"], "seed": u["seed"], "reason": u["reason"]} for u in trials.unfinished]
-    return {"table": table, "title": spec.title, "sweeps": trials.directories, "tasks": tasks, "seeds": seeds,
-            "eval_episodes_per_task": eval_episodes, "rows": rows, "missing": missing, "unfinished": unfinished,
-            "warnings": warnings, "paper": {"source": paper["source"], "benchmark": paper["benchmark"], "columns": list(paper["columns"]),
-                                            "rows": [{"label": label(k, table), "values": list(v)} for k, v in paper["rows"].items()],
-                                            "claims": paper.get("claims")},
-            "ours": OURS}
+    return {
+        "table": table,
+        "title": spec.title,
+        "sweeps": trials.directories,
+        "tasks": tasks,
+        "seeds": seeds,
+        "eval_episodes_per_task": eval_episodes,
+        "rows": rows,
+        "missing": missing,
+        "unfinished": unfinished,
+        "warnings": warnings,
+        "paper": {
+            "source": paper["source"],
+            "benchmark": paper["benchmark"],
+            "columns": list(paper["columns"]),
+            "rows": [{"label": label(k, table), "values": list(v)} for k, v in paper["rows"].items()],
+            "claims": paper.get("claims"),
+        },
+        "ours": OURS,
+    }
 
 
-OURS = ("ManiSkill3 at this repository's scale: closed-loop success of each row's policy on the same held-out test seeds "
-        "(evaluate's 100000.. for every trial, whatever its training seed), pooled over the training seeds with a 95% Wilson "
-        "interval. The interval treats the pooled episodes as independent; the per-seed rates and their spread show how far "
-        "training seeds alone move a variant. Two variants differ when their intervals do not overlap; read each against the "
-        "reference CNN (what this data and evaluator allow a plain policy) and the demonstrator (the ceiling).")
+OURS = (
+    "ManiSkill3 at this repository's scale: closed-loop success of each row's policy on the same held-out test seeds "
+    "(evaluate's 100000.. for every trial, whatever its training seed), pooled over the training seeds with a 95% Wilson "
+    "interval. The interval treats the pooled episodes as independent; the per-seed rates and their spread show how far "
+    "training seeds alone move a variant. Two variants differ when their intervals do not overlap; read each against the "
+    "reference CNN (what this data and evaluator allow a plain policy) and the demonstrator (the ceiling)."
+)
 
 
 def _pct(x: float | None) -> str:
@@ -365,31 +530,68 @@ def _cell(c: dict | None) -> str:
 
 def format_markdown(t: dict) -> str:
     paper = t["paper"]
-    lines = [f"# Ablation `{t['table']}`: {t['title']}, beside the paper's {paper['source']}", "",
-             f"Ours: {t['ours']} Tasks {', '.join(t['tasks']) or '-'}; {'/'.join(map(str, t['eval_episodes_per_task'])) or '?'} "
-             f"test episodes per task and trial; training seeds {', '.join(map(str, t['seeds'])) or '-'}. "
-             f"Sweeps: {', '.join(t['sweeps'])}.", ""]
-    head = ["variant", "seeds", *t["tasks"], "overall (pooled)", "per seed (overall)", "spread", "limit", f"paper {paper['columns'][-1]}"]
+    lines = [
+        f"# Ablation `{t['table']}`: {t['title']}, beside the paper's {paper['source']}",
+        "",
+        f"Ours: {t['ours']} Tasks {', '.join(t['tasks']) or '-'}; {'/'.join(map(str, t['eval_episodes_per_task'])) or '?'} "
+        f"test episodes per task and trial; training seeds {', '.join(map(str, t['seeds'])) or '-'}. "
+        f"Sweeps: {', '.join(t['sweeps'])}.",
+        "",
+    ]
+    head = [
+        "variant",
+        "seeds",
+        *t["tasks"],
+        "overall (pooled)",
+        "per seed (overall)",
+        "spread",
+        "limit",
+        f"paper {paper['columns'][-1]}",
+    ]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t["rows"]:
         seeds = "-" if r["key"] == DEMONSTRATOR else f"{len(r['seeds'])}/{len(r['expected_seeds'])}"
-        per_seed = ", ".join(f"s{s}: {_pct(v['success_rate'])}" for s, v in r["per_seed"].items()) if r["key"] != DEMONSTRATOR else ""
+        per_seed = (
+            ", ".join(f"s{s}: {_pct(v['success_rate'])}" for s, v in r["per_seed"].items())
+            if r["key"] != DEMONSTRATOR
+            else ""
+        )
         sp = r["spread"]
-        spread = "-" if not sp or r["key"] == DEMONSTRATOR else (f"{sp['min']:.0%}-{sp['max']:.0%}"
-                                                                  + (f", sd {100 * sp['sd']:.1f} pp" if sp["sd"] is not None else ""))
+        spread = (
+            "-"
+            if not sp or r["key"] == DEMONSTRATOR
+            else (
+                f"{sp['min']:.0%}-{sp['max']:.0%}" + (f", sd {100 * sp['sd']:.1f} pp" if sp["sd"] is not None else "")
+            )
+        )
         limits = ", ".join(sorted({lim.split(": ")[1] for lim in r["max_steps"]})) or "-"
-        cells = [r["label"], seeds, *(_cell(r["tasks"].get(task)) for task in t["tasks"]), _cell(r["overall"]), per_seed, spread, limits,
-                 "" if r["paper"] is None else f"{r['paper'][-1]:.1f}"]
+        cells = [
+            r["label"],
+            seeds,
+            *(_cell(r["tasks"].get(task)) for task in t["tasks"]),
+            _cell(r["overall"]),
+            per_seed,
+            spread,
+            limits,
+            "" if r["paper"] is None else f"{r['paper'][-1]:.1f}",
+        ]
         cells[len(t["tasks"]) + 3] = cells[len(t["tasks"]) + 3] or "-"
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", f"Paper, {paper['source']}: {paper['benchmark']}", "",
-              "| variant | " + " | ".join(paper["columns"]) + " |", "|" + "---|" * (len(paper["columns"]) + 1)]
+    lines += [
+        "",
+        f"Paper, {paper['source']}: {paper['benchmark']}",
+        "",
+        "| variant | " + " | ".join(paper["columns"]) + " |",
+        "|" + "---|" * (len(paper["columns"]) + 1),
+    ]
     lines += ["| " + r["label"] + " | " + " | ".join(f"{v:.1f}" for v in r["values"]) + " |" for r in paper["rows"]]
     if paper.get("claims"):
         lines += ["", paper["claims"]]
     if t["missing"]:
         lines += ["", "Missing (a row's seeds that gave no result):"] + [
-            f"- {m['variant']}" + ("" if m["seed"] is None else f", seed {m['seed']}") + f": {m['reason']}" for m in t["missing"]]
+            f"- {m['variant']}" + ("" if m["seed"] is None else f", seed {m['seed']}") + f": {m['reason']}"
+            for m in t["missing"]
+        ]
     if t["warnings"]:
         lines += ["", "Warnings:"] + [f"- {w}" for w in t["warnings"]]
     return "\n".join(lines) + "\n"
@@ -398,14 +600,22 @@ def format_markdown(t: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     from fvla_rl.atomic import atomic_write_json, atomic_write_text
 
-    p = argparse.ArgumentParser(prog="fvla ablation-table",
-                                description="one of the paper's ablation tables from pipeline sweeps (variants x training seeds), "
-                                            "beside the paper's numbers; writes ablation.md and ablation.json")
-    p.add_argument("sweep_dirs", nargs="+", metavar="SWEEP_DIR",
-                   help="sweep directories (sweeps/NAME or its hydra/), e.g. the launcher's base sweep and its variants' sweep(s)")
+    p = argparse.ArgumentParser(
+        prog="fvla ablation-table",
+        description="one of the paper's ablation tables from pipeline sweeps (variants x training seeds), "
+        "beside the paper's numbers; writes ablation.md and ablation.json",
+    )
+    p.add_argument(
+        "sweep_dirs",
+        nargs="+",
+        metavar="SWEEP_DIR",
+        help="sweep directories (sweeps/NAME or its hydra/), e.g. the launcher's base sweep and its variants' sweep(s)",
+    )
     p.add_argument("--table", choices=sorted(TABLES), help="which table (default: the one whose knob the trials vary)")
     p.add_argument("--json", action="store_true", help="print the table as JSON instead of markdown")
-    p.add_argument("--out", help="directory for ablation.md / ablation.json (default: the first SWEEP_DIR's sweep directory)")
+    p.add_argument(
+        "--out", help="directory for ablation.md / ablation.json (default: the first SWEEP_DIR's sweep directory)"
+    )
     a = p.parse_args(argv)
     try:
         table = build_table(load_trials(a.sweep_dirs), a.table)

@@ -50,7 +50,9 @@ def held_out_episodes(store: EpisodeStore, run: Path | None, holdout_fraction: f
     same = lambda path: bool(path) and Path(path).resolve() == Path(store.path).resolve()  # noqa: E731
     if holdout_fraction is None and run is not None:
         split = read_json(run / "split.json")
-        if "held_out_episodes" in split and same(read_json(run / "config.json").get("store")):  # not another store's ids
+        if "held_out_episodes" in split and same(
+            read_json(run / "config.json").get("store")
+        ):  # not another store's ids
             return list(split["held_out_episodes"]), f"{run / 'split.json'}"
         for entry in split.get("stores", []):
             if same(entry.get("path")):
@@ -101,8 +103,15 @@ class ModelEntry:
     frames: int | None
 
 
-def open_entry(directory: str, label: str, store_arg: str | None, stride: int | None, horizon: int | None,
-               frames: int | None, kinds: tuple[str, ...] = KINDS) -> ModelEntry:
+def open_entry(
+    directory: str,
+    label: str,
+    store_arg: str | None,
+    stride: int | None,
+    horizon: int | None,
+    frames: int | None,
+    kinds: tuple[str, ...] = KINDS,
+) -> ModelEntry:
     """The model directory ``directory`` with its run, store and clip geometry; nothing heavy is loaded."""
     d = Path(directory)
     raw = read_config(d, kinds)  # CheckpointError: not a model, or another kind
@@ -110,17 +119,28 @@ def open_entry(directory: str, label: str, store_arg: str | None, stride: int | 
     run_cfg = read_json(run / "config.json") if run is not None else {}
     store_path = store_arg or raw.get("extra", {}).get("store") or run_cfg.get("store")
     if not store_path:
-        raise AnalysisError(f"{d} does not record the episode store it was trained on (config.json extra.store, or a run "
-                            f"config.json beside it): pass --store STORE.")
+        raise AnalysisError(
+            f"{d} does not record the episode store it was trained on (config.json extra.store, or a run "
+            f"config.json beside it): pass --store STORE."
+        )
     store = EpisodeStore.open(store_path)
     cfg = raw["config"]["jvpm" if raw["kind"] == "jvpm" else "student"]
     if raw["kind"] == "student" and stride is None:
         from fvla_rl.stages.policy_training import PolicyTrainConfig
 
         stride = int(run_cfg.get("window_stride", PolicyTrainConfig.window_stride))
-    return ModelEntry(d, label, raw["kind"], raw, run, store, int(cfg["head"]["horizon"]), stride,
-                      int(horizon if horizon is not None else run_cfg.get("horizon", 17)),
-                      frames if frames is not None else run_cfg.get("frames"))
+    return ModelEntry(
+        d,
+        label,
+        raw["kind"],
+        raw,
+        run,
+        store,
+        int(cfg["head"]["horizon"]),
+        stride,
+        int(horizon if horizon is not None else run_cfg.get("horizon", 17)),
+        frames if frames is not None else run_cfg.get("frames"),
+    )
 
 
 def load_tokenizer(entry: ModelEntry):
@@ -133,10 +153,17 @@ def load_tokenizer(entry: ModelEntry):
     extra = entry.raw.get("extra", {})
     tok_dir = extra.get("tokenizer_dir") or str(Path(entry.store.path) / "tokenizer" / "compact")
     try:
-        tokenizer = build_tokenizer(TokenizerConfig(pretrained_path=tok_dir, clip_frames=len(frame_offsets(entry.horizon, entry.frames)),
-                                                    recon_frame=extra.get("recon_frame", "first")))
+        tokenizer = build_tokenizer(
+            TokenizerConfig(
+                pretrained_path=tok_dir,
+                clip_frames=len(frame_offsets(entry.horizon, entry.frames)),
+                recon_frame=extra.get("recon_frame", "first"),
+            )
+        )
     except FileNotFoundError as exc:
-        raise AnalysisError(f"{entry.directory} was pretrained with the tokenizer {tok_dir}, which does not load: {exc}") from None
+        raise AnalysisError(
+            f"{entry.directory} was pretrained with the tokenizer {tok_dir}, which does not load: {exc}"
+        ) from None
     return tok_dir, tokenizer
 
 
@@ -154,16 +181,23 @@ def teacher_source(entry: ModelEntry):
     try:
         cache = store_latent_cache(entry.store, tokenizer, entry.horizon, entry.frames, tok_dir)
     except FileNotFoundError as exc:
-        raise AnalysisError(f"{entry.directory}: {str(exc).split(', or train with')[0]} (the teacher's tokenizer {tok_dir}; "
-                            "--horizon/--frames must be the pretraining run's).") from None
+        raise AnalysisError(
+            f"{entry.directory}: {str(exc).split(', or train with')[0]} (the teacher's tokenizer {tok_dir}; "
+            "--horizon/--frames must be the pretraining run's)."
+        ) from None
     tokens, want = cache.meta["shapes"][keys.CLIP_TOKENS][0], teacher_tokens(entry)
     if tokens != want:
-        raise AnalysisError(f"the latent cache {cache.path} holds {tokens} tokens a window, the teacher {entry.directory} reads {want}: "
-                            "it was pretrained on clips of another geometry (--horizon/--frames, resolution).")
+        raise AnalysisError(
+            f"the latent cache {cache.path} holds {tokens} tokens a window, the teacher {entry.directory} reads {want}: "
+            "it was pretrained on clips of another geometry (--horizon/--frames, resolution)."
+        )
     return tok_dir, cache
 
 
 def default_labels(dirs: list[str]) -> list[str]:
     """Each model directory's name, or its run's name for the generic ``model`` / ``model_best``; duplicates numbered."""
-    names = [Path(d).resolve().parent.name if Path(d).resolve().name in ("model", "model_best") else Path(d).resolve().name for d in dirs]
+    names = [
+        Path(d).resolve().parent.name if Path(d).resolve().name in ("model", "model_best") else Path(d).resolve().name
+        for d in dirs
+    ]
     return [f"{n}{i}" if names.count(n) > 1 else n for i, n in enumerate(names)]

@@ -57,7 +57,9 @@ def dtw_distance(a, b) -> float:
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or not len(a) or not len(b):
-        raise ValueError(f"dtw_distance needs two non-empty [T, D] sequences of the same D, got {a.shape} and {b.shape}")
+        raise ValueError(
+            f"dtw_distance needs two non-empty [T, D] sequences of the same D, got {a.shape} and {b.shape}"
+        )
     cost = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
     r = np.full((len(a) + 1, len(b) + 1), np.inf)
     r[0, 0] = 0.0
@@ -131,8 +133,10 @@ def paac_matrix(d: torch.Tensor, sigma: float | None = None) -> torch.Tensor:
     """
     sigma = median_bandwidth(d) if sigma is None else float(sigma)
     if not sigma > 0:
-        raise ValueError("the median of the pairwise DTW distances is 0: at least half of the pairs of action chunks are identical, "
-                         "so PAAC's median-heuristic bandwidth is undefined; use windows of more varied episodes.")
+        raise ValueError(
+            "the median of the pairwise DTW distances is 0: at least half of the pairs of action chunks are identical, "
+            "so PAAC's median-heuristic bandwidth is undefined; use windows of more varied episodes."
+        )
     return torch.exp(-d.to(torch.float64) / (2 * sigma**2))
 
 
@@ -159,8 +163,10 @@ def _candidates(n: int, exclude: torch.Tensor | None, k: int) -> torch.Tensor:
         allowed &= ~exclude.to(torch.bool)
     short = (allowed.sum(1) < k).nonzero().flatten()
     if short.numel():
-        raise ValueError(f"{short.numel()} of the {n} embeddings have fewer than k={k} candidate neighbours "
-                         f"(e.g. index {int(short[0])}): use more windows or a smaller k")
+        raise ValueError(
+            f"{short.numel()} of the {n} embeddings have fewer than k={k} candidate neighbours "
+            f"(e.g. index {int(short[0])}): use more windows or a smaller k"
+        )
     return allowed
 
 
@@ -170,8 +176,9 @@ def _top_scores(rank_by: torch.Tensor, s: torch.Tensor, k: int, exclude: torch.T
     return s.to(torch.float64).gather(1, idx).reshape(-1)
 
 
-def neighbour_consistency(embeddings: torch.Tensor, s: torch.Tensor, k: int = 3, pool: Pool = "flatten",
-                          exclude: torch.Tensor | None = None) -> torch.Tensor:
+def neighbour_consistency(
+    embeddings: torch.Tensor, s: torch.Tensor, k: int = 3, pool: Pool = "flatten", exclude: torch.Tensor | None = None
+) -> torch.Tensor:
     """PAAC scores ``[N * k]`` of each embedding's top-``k`` cosine neighbours (itself excluded): Fig. 8's samples.
 
     ``embeddings [N, ...]`` and ``s [N, N]`` (:func:`paac_matrix`) index the same windows; row-major, so
@@ -181,8 +188,9 @@ def neighbour_consistency(embeddings: torch.Tensor, s: torch.Tensor, k: int = 3,
     return _top_scores(cosine_matrix(embeddings, pool), s, k, exclude)
 
 
-def random_neighbour_scores(s: torch.Tensor, k: int = 3, generator: torch.Generator | None = None,
-                            exclude: torch.Tensor | None = None) -> torch.Tensor:
+def random_neighbour_scores(
+    s: torch.Tensor, k: int = 3, generator: torch.Generator | None = None, exclude: torch.Tensor | None = None
+) -> torch.Tensor:
     """The same statistic for ``k`` distinct neighbours drawn uniformly per target ``[N * k]``: the chance baseline."""
     return _top_scores(torch.rand(s.shape, generator=generator, dtype=torch.float64), s, k, exclude)
 
@@ -219,8 +227,14 @@ def similarity_correlation(cos: torch.Tensor, s: torch.Tensor, exclude: torch.Te
     return {"spearman": _pearson(_ranks(x), _ranks(y)), "pearson": _pearson(x, y)}
 
 
-def consistency_summary(embeddings: torch.Tensor, s: torch.Tensor, k: int = 3, pool: Pool = "flatten",
-                        exclude: torch.Tensor | None = None, generator: torch.Generator | None = None) -> dict:
+def consistency_summary(
+    embeddings: torch.Tensor,
+    s: torch.Tensor,
+    k: int = 3,
+    pool: Pool = "flatten",
+    exclude: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> dict:
     """Everything Fig. 8 and ``paac.json`` report for one embedding of one window set.
 
     Returns ``{"scores", "random_scores"}`` (float64 ``[N * k]`` tensors) and the numbers: ``mean``/``median``
@@ -230,9 +244,16 @@ def consistency_summary(embeddings: torch.Tensor, s: torch.Tensor, k: int = 3, p
     cos = cosine_matrix(embeddings, pool)
     scores = _top_scores(cos, s, k, exclude)
     rand = random_neighbour_scores(s, k, generator, exclude)
-    return {"scores": scores, "random_scores": rand, "mean": float(scores.mean()), "median": float(scores.median()),
-            "chance_mean": float(rand.mean()), "chance_median": float(rand.median()),
-            "oracle_mean": float(oracle_neighbour_scores(s, k, exclude).mean()), **similarity_correlation(cos, s, exclude)}
+    return {
+        "scores": scores,
+        "random_scores": rand,
+        "mean": float(scores.mean()),
+        "median": float(scores.median()),
+        "chance_mean": float(rand.mean()),
+        "chance_median": float(rand.median()),
+        "oracle_mean": float(oracle_neighbour_scores(s, k, exclude).mean()),
+        **similarity_correlation(cos, s, exclude),
+    }
 
 
 def density(values, grid, bandwidth: float | None = None) -> np.ndarray:

@@ -48,8 +48,16 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.analysis import paac
-from fvla_rl.analysis.loading import (AnalysisError, ModelEntry, default_labels, full_chunk_windows, held_out_episodes,
-                                      open_entry, pick_windows, teacher_source)
+from fvla_rl.analysis.loading import (
+    AnalysisError,
+    ModelEntry,
+    default_labels,
+    full_chunk_windows,
+    held_out_episodes,
+    open_entry,
+    pick_windows,
+    teacher_source,
+)
 from fvla_rl.atomic import atomic_write_json
 from fvla_rl.data.store import StoreError
 from fvla_rl.models.checkpoint import CheckpointError
@@ -78,7 +86,9 @@ class EmbeddingSet:
 # --- the analysis on tensors
 
 
-def paac_report(sets: list[EmbeddingSet], k: int = 3, pool: paac.Pool = "flatten", seed: int = 0) -> tuple[list[dict], list[dict]]:
+def paac_report(
+    sets: list[EmbeddingSet], k: int = 3, pool: paac.Pool = "flatten", seed: int = 0
+) -> tuple[list[dict], list[dict]]:
     """PAAC neighbour consistency of each embedding set: ``(rows for paac.json, curves for paac.png)``.
 
     The DTW matrix of a window set is computed once and shared by every model that has those windows.
@@ -95,16 +105,36 @@ def paac_report(sets: list[EmbeddingSet], k: int = 3, pool: paac.Pool = "flatten
         same_episode = es.episode[:, None] == es.episode[None, :]
         main = paac.consistency_summary(es.embeddings, s, k, pool, generator=torch.Generator().manual_seed(seed))
         try:
-            other = paac.consistency_summary(es.embeddings, s, k, pool, exclude=same_episode,
-                                             generator=torch.Generator().manual_seed(seed))
+            other = paac.consistency_summary(
+                es.embeddings, s, k, pool, exclude=same_episode, generator=torch.Generator().manual_seed(seed)
+            )
         except ValueError as exc:  # one held-out episode, or one with nearly all the windows
             other = {"skipped": str(exc)}
-        row = {"label": es.label, **es.info, "windows": int(es.chunks.shape[0]), "episodes": int(es.episode.unique().numel()),
-               "chunk": list(es.chunks.shape[1:]), "embedding_shape": list(es.embeddings.shape[1:]), "k": k, "pool": pool,
-               "sigma": sigma, **_numbers(main), "other_episodes": _numbers(other), "seconds_dtw": round(dtw_s, 3)}
+        row = {
+            "label": es.label,
+            **es.info,
+            "windows": int(es.chunks.shape[0]),
+            "episodes": int(es.episode.unique().numel()),
+            "chunk": list(es.chunks.shape[1:]),
+            "embedding_shape": list(es.embeddings.shape[1:]),
+            "k": k,
+            "pool": pool,
+            "sigma": sigma,
+            **_numbers(main),
+            "other_episodes": _numbers(other),
+            "seconds_dtw": round(dtw_s, 3),
+        }
         rows.append(row)
-        curves.append({"label": es.label, "scores": main["scores"].numpy(), "random_scores": main["random_scores"].numpy(),
-                       "mean": main["mean"], "chance_mean": main["chance_mean"], "windows": key})
+        curves.append(
+            {
+                "label": es.label,
+                "scores": main["scores"].numpy(),
+                "random_scores": main["random_scores"].numpy(),
+                "mean": main["mean"],
+                "chance_mean": main["chance_mean"],
+                "windows": key,
+            }
+        )
     return rows, curves
 
 
@@ -134,14 +164,22 @@ def save_paac_png(path: Path, curves: list[dict], k: int) -> None:
         if not shared or i == 0:
             rcol = "0.45" if shared else col
             name = "random neighbours" if shared else f"{c['label']}: random neighbours"
-            ax.plot(grid, paac.density(c["random_scores"], grid), color=rcol, lw=1.2, ls="--",
-                    label=f"{name} (mean {c['chance_mean']:.3f})")
+            ax.plot(
+                grid,
+                paac.density(c["random_scores"], grid),
+                color=rcol,
+                lw=1.2,
+                ls="--",
+                label=f"{name} (mean {c['chance_mean']:.3f})",
+            )
             ax.axvline(c["chance_mean"], color=rcol, lw=0.8, ls="--")
     ax.set_xlim(0, 1)
     ax.set_ylim(bottom=0)
     ax.set_xlabel(f"PAAC of each window and its top-{k} cosine neighbours")
     ax.set_ylabel("probability density")
-    ax.set_title(f"latent proximity vs. action consistency ({len(curves[0]['scores']) // k} held-out windows)", fontsize=10)
+    ax.set_title(
+        f"latent proximity vs. action consistency ({len(curves[0]['scores']) // k} held-out windows)", fontsize=10
+    )
     ax.legend(fontsize=7, frameon=False)
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
@@ -162,9 +200,11 @@ def teacher_embeddings(entry: ModelEntry, cache, starts: torch.Tensor, batch_siz
     if missing:
         from fvla_rl.data.latents import rebuild_command
 
-        raise AnalysisError(f"the latent cache {cache.path} lacks {len(missing)} of the {starts.numel()} windows (built with "
-                            f"cache_stride={cache.info.get('stride')}): pass --stride {cache.info.get('stride')} or rebuild it "
-                            f"(`{rebuild_command(entry.store, entry.stride)}`).")
+        raise AnalysisError(
+            f"the latent cache {cache.path} lacks {len(missing)} of the {starts.numel()} windows (built with "
+            f"cache_stride={cache.info.get('stride')}): pass --stride {cache.info.get('stride')} or rebuild it "
+            f"(`{rebuild_command(entry.store, entry.stride)}`)."
+        )
     teacher = Teacher.from_pretrained(entry.directory, target_tokens=None)
     return torch.cat([teacher(cache.get(b, [keys.CLIP_TOKENS])[keys.CLIP_TOKENS]) for b in starts.split(batch_size)])
 
@@ -176,8 +216,16 @@ def student_embeddings(entry: ModelEntry, episodes: list[int], starts: torch.Ten
     from fvla_rl.models import graphs
     from fvla_rl.models.student import StudentVLA
 
-    sampler = ClipSampler(entry.store, batch_size=batch_size, horizon=entry.horizon, frames=entry.frames, chunk=entry.chunk,
-                          pixels=True, clip_pixels=False, episodes=episodes)  # the current frame of each window
+    sampler = ClipSampler(
+        entry.store,
+        batch_size=batch_size,
+        horizon=entry.horizon,
+        frames=entry.frames,
+        chunk=entry.chunk,
+        pixels=True,
+        clip_pixels=False,
+        episodes=episodes,
+    )  # the current frame of each window
     student = StudentVLA.from_pretrained(entry.directory).eval()
     rep = graphs.make_student_representation(student)
     out = []
@@ -199,39 +247,87 @@ def embed(entry: ModelEntry, n: int, seed: int, holdout_fraction: float | None, 
     held, split_from = held_out_episodes(entry.store, entry.run, holdout_fraction)
     available = full_chunk_windows(entry.store, held, entry.stride, entry.chunk)
     if available.numel() < MIN_WINDOWS:
-        raise AnalysisError(f"only {available.numel()} held-out windows with a full {entry.chunk}-step action chunk in {entry.store.path} "
-                            f"({len(held)} held-out episodes, stride {entry.stride}): PAAC needs at least {MIN_WINDOWS}; "
-                            f"collect more episodes, or pass --stride 1 or a larger --holdout-fraction.")
+        raise AnalysisError(
+            f"only {available.numel()} held-out windows with a full {entry.chunk}-step action chunk in {entry.store.path} "
+            f"({len(held)} held-out episodes, stride {entry.stride}): PAAC needs at least {MIN_WINDOWS}; "
+            f"collect more episodes, or pass --stride 1 or a larger --holdout-fraction."
+        )
     starts = pick_windows(available, n, seed)
-    batch = ClipSampler(entry.store, horizon=entry.horizon, frames=entry.frames, chunk=entry.chunk, pixels=False,
-                        episodes=held).gather(starts)  # the chunks (and episode ids) of the windows
+    batch = ClipSampler(
+        entry.store, horizon=entry.horizon, frames=entry.frames, chunk=entry.chunk, pixels=False, episodes=held
+    ).gather(starts)  # the chunks (and episode ids) of the windows
     t0 = time.perf_counter()
-    emb = (teacher_embeddings(entry, cache, starts, batch_size) if entry.kind == "jvpm"
-           else student_embeddings(entry, held, starts, batch_size))
-    info = {"dir": str(entry.directory), "kind": entry.kind, "embedding": EMBEDDING[entry.kind], "store": str(entry.store.path),
-            "held_out_from": split_from, "held_out_episodes": len(held), "stride": entry.stride,
-            "windows_available": int(available.numel()), "windows_requested": n, "seconds_embed": round(time.perf_counter() - t0, 3)}
-    return EmbeddingSet(entry.label, emb, batch[keys.ACTION_CHUNK].float(), batch[keys.EPISODE], tuple(starts.tolist()),
-                        str(Path(entry.store.path).resolve()), info)
+    emb = (
+        teacher_embeddings(entry, cache, starts, batch_size)
+        if entry.kind == "jvpm"
+        else student_embeddings(entry, held, starts, batch_size)
+    )
+    info = {
+        "dir": str(entry.directory),
+        "kind": entry.kind,
+        "embedding": EMBEDDING[entry.kind],
+        "store": str(entry.store.path),
+        "held_out_from": split_from,
+        "held_out_episodes": len(held),
+        "stride": entry.stride,
+        "windows_available": int(available.numel()),
+        "windows_requested": n,
+        "seconds_embed": round(time.perf_counter() - t0, 3),
+    }
+    return EmbeddingSet(
+        entry.label,
+        emb,
+        batch[keys.ACTION_CHUNK].float(),
+        batch[keys.EPISODE],
+        tuple(starts.tolist()),
+        str(Path(entry.store.path).resolve()),
+        info,
+    )
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(prog="fvla analyze paac", description=__doc__.split("\n")[0])
     p.add_argument("models", nargs="+", metavar="MODEL_DIR", help="pretrain (jvpm) or student model directories")
-    p.add_argument("--store", default=None, help="episode store (default: the one each model's config.json extra.store records)")
-    p.add_argument("--windows", type=int, default=256, help="held-out windows to compare (default 256; fewer if fewer exist)")
+    p.add_argument(
+        "--store", default=None, help="episode store (default: the one each model's config.json extra.store records)"
+    )
+    p.add_argument(
+        "--windows", type=int, default=256, help="held-out windows to compare (default 256; fewer if fewer exist)"
+    )
     p.add_argument("--seed", type=int, default=0, help="which windows, and the random-neighbour baseline (default 0)")
     p.add_argument("--out", required=True, help="directory for paac.json and paac.png")
-    p.add_argument("--labels", default=None, help="comma-separated names in the order of the models (default: directory names)")
+    p.add_argument(
+        "--labels", default=None, help="comma-separated names in the order of the models (default: directory names)"
+    )
     p.add_argument("-k", type=int, default=3, help="neighbours per window (default 3, the paper's top-3)")
-    p.add_argument("--pool", choices=("flatten", "mean"), default="flatten", help="embedding tokens flattened (default) or averaged")
-    p.add_argument("--stride", type=int, default=None, help="window starts every STRIDE frames (default: a teacher's latent-cache "
-                                                           "stride, a student's window_stride)")
-    p.add_argument("--horizon", type=int, default=None, help="clip length of the teacher's latent cache (default: the run's, else 17)")
-    p.add_argument("--frames", type=int, default=None, help="frame-index strategy of that cache (default: the run's, else all)")
-    p.add_argument("--holdout-fraction", type=float, default=None,
-                   help="hold out this fraction of the store's episodes (default: the model's run split.json, else 0.1)")
+    p.add_argument(
+        "--pool",
+        choices=("flatten", "mean"),
+        default="flatten",
+        help="embedding tokens flattened (default) or averaged",
+    )
+    p.add_argument(
+        "--stride",
+        type=int,
+        default=None,
+        help="window starts every STRIDE frames (default: a teacher's latent-cache stride, a student's window_stride)",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="clip length of the teacher's latent cache (default: the run's, else 17)",
+    )
+    p.add_argument(
+        "--frames", type=int, default=None, help="frame-index strategy of that cache (default: the run's, else all)"
+    )
+    p.add_argument(
+        "--holdout-fraction",
+        type=float,
+        default=None,
+        help="hold out this fraction of the store's episodes (default: the model's run split.json, else 0.1)",
+    )
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -242,7 +338,9 @@ def main(argv=None) -> int:
         if len(labels) != len(a.models):
             raise AnalysisError(f"--labels names {len(labels)} models, {len(a.models)} model directories were given.")
         if a.windows < MIN_WINDOWS or a.k < 1 or a.k >= a.windows:
-            raise AnalysisError(f"--windows must be at least {MIN_WINDOWS} and -k in 1..windows-1, got {a.windows} and {a.k}.")
+            raise AnalysisError(
+                f"--windows must be at least {MIN_WINDOWS} and -k in 1..windows-1, got {a.windows} and {a.k}."
+            )
         entries = [open_entry(d, lab, a.store, a.stride, a.horizon, a.frames) for d, lab in zip(a.models, labels)]
         sets = [embed(e, a.windows, a.seed, a.holdout_fraction, a.batch_size) for e in entries]
         rows, curves = paac_report(sets, a.k, a.pool, a.seed)
@@ -252,14 +350,22 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     save_paac_png(out / "paac.png", curves, a.k)
-    atomic_write_json(out / "paac.json", {"command": "fvla analyze paac " + shlex.join(argv), "models": rows,
-                                          "note": "PAAC = exp(-DTW/(2 sigma^2)), sigma = median sqrt(DTW) over pairs; top_k_*: "
-                                                  "PAAC of each window and its k nearest embeddings by cosine; chance_*: k random "
-                                                  "neighbours; oracle_mean: the k neighbours of highest PAAC; other_episodes: "
-                                                  "neighbours from the window's own episode excluded"})
+    atomic_write_json(
+        out / "paac.json",
+        {
+            "command": "fvla analyze paac " + shlex.join(argv),
+            "models": rows,
+            "note": "PAAC = exp(-DTW/(2 sigma^2)), sigma = median sqrt(DTW) over pairs; top_k_*: "
+            "PAAC of each window and its k nearest embeddings by cosine; chance_*: k random "
+            "neighbours; oracle_mean: the k neighbours of highest PAAC; other_episodes: "
+            "neighbours from the window's own episode excluded",
+        },
+    )
     for r in rows:
-        print(f"{r['label']:<16} {r['embedding']} N={r['windows']:<4} top-{a.k} PAAC mean {r['top_k_mean']:.3f} "
-              f"(chance {r['chance_mean']:.3f}, oracle {r['oracle_mean']:.3f})  spearman {r['spearman']:+.3f}  sigma {r['sigma']:.3g}")
+        print(
+            f"{r['label']:<16} {r['embedding']} N={r['windows']:<4} top-{a.k} PAAC mean {r['top_k_mean']:.3f} "
+            f"(chance {r['chance_mean']:.3f}, oracle {r['oracle_mean']:.3f})  spearman {r['spearman']:+.3f}  sigma {r['sigma']:.3g}"
+        )
     print(f"wrote {out / 'paac.json'} and {out / 'paac.png'}")
     return 0
 

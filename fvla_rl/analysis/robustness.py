@@ -52,13 +52,27 @@ from fvla_rl.models.heads import masked_mean
 # visual perturbations"), copied from the tex. Its columns are two latent-action baselines re-implemented on the
 # paper's backbone and FutureVLA; it reports one number per metric (no perturbation breakdown, strengths or N).
 PAPER_TABLE_14: dict[str, dict[str, float]] = {
-    "LAPA-style": {"embedding_mse": 0.3047, "origin_action_mse": 0.0691, "noise_action_mse": 0.0752, "action_bias": 0.0061},
-    "Villa-X-style": {"embedding_mse": 0.0188, "origin_action_mse": 0.0399, "noise_action_mse": 0.0435, "action_bias": 0.0036},
+    "LAPA-style": {
+        "embedding_mse": 0.3047,
+        "origin_action_mse": 0.0691,
+        "noise_action_mse": 0.0752,
+        "action_bias": 0.0061,
+    },
+    "Villa-X-style": {
+        "embedding_mse": 0.0188,
+        "origin_action_mse": 0.0399,
+        "noise_action_mse": 0.0435,
+        "action_bias": 0.0036,
+    },
     "Ours": {"embedding_mse": 0.0054, "origin_action_mse": 0.0371, "noise_action_mse": 0.0398, "action_bias": 0.0027},
 }
 METRICS = ("embedding_mse", "origin_action_mse", "noise_action_mse", "action_bias")
-METRIC_NAMES = {"embedding_mse": "Embedding MSE", "origin_action_mse": "Origin Action MSE",
-                "noise_action_mse": "Noise Action MSE", "action_bias": "Action Bias"}
+METRIC_NAMES = {
+    "embedding_mse": "Embedding MSE",
+    "origin_action_mse": "Origin Action MSE",
+    "noise_action_mse": "Noise Action MSE",
+    "action_bias": "Action Bias",
+}
 
 # Gray and YIQ weights (ITU-R 601 luma, as torchvision's rgb_to_grayscale; the NTSC YIQ matrix)
 _GRAY = (0.299, 0.587, 0.114)
@@ -92,8 +106,14 @@ def _rotate_hue(x: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
     return torch.einsum("ij,btvjhw->btvihw", torch.linalg.inv(yiq), z)
 
 
-def color_jitter(clip: torch.Tensor, brightness: float = 0.4, contrast: float = 0.4, saturation: float = 0.4, hue: float = 0.1,
-                 generator: torch.Generator | None = None) -> torch.Tensor:
+def color_jitter(
+    clip: torch.Tensor,
+    brightness: float = 0.4,
+    contrast: float = 0.4,
+    saturation: float = 0.4,
+    hue: float = 0.1,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Colour jitter of ``clip`` uint8 ``[B, T, V, 3, R, R]`` -> uint8, same shape.
 
     One factor set per clip and view, shared over its T frames: brightness ``x * f``, contrast ``f x + (1 - f) mean(gray)``
@@ -102,11 +122,18 @@ def color_jitter(clip: torch.Tensor, brightness: float = 0.4, contrast: float = 
     strength set to 0 leaves the other factors of the same generator unchanged; an op of strength 0 is skipped (exact).
     """
     _check_clip(clip)
-    for name, s, top in (("brightness", brightness, 1.0), ("contrast", contrast, 1.0), ("saturation", saturation, 1.0), ("hue", hue, 0.5)):
+    for name, s, top in (
+        ("brightness", brightness, 1.0),
+        ("contrast", contrast, 1.0),
+        ("saturation", saturation, 1.0),
+        ("hue", hue, 0.5),
+    ):
         if not 0.0 <= s <= top:
             raise ValueError(f"colour-jitter {name} must be in [0, {top}], got {s}")
     b, _, v = clip.shape[:3]
-    u = 2.0 * torch.rand(b, 1, v, 4, generator=generator, dtype=torch.float64) - 1.0  # U[-1, 1]: one set per clip and view
+    u = (
+        2.0 * torch.rand(b, 1, v, 4, generator=generator, dtype=torch.float64) - 1.0
+    )  # U[-1, 1]: one set per clip and view
     x = clip.double() / 255.0
 
     def f(k: int, s: float) -> torch.Tensor:  # the k-th factor U[1 - s, 1 + s], [B, 1, V, 1, 1, 1]
@@ -136,11 +163,15 @@ def gaussian_noise(clip: torch.Tensor, std: float = 0.05, generator: torch.Gener
 
 
 PERTURBATIONS: dict[str, Callable[..., torch.Tensor]] = {"jitter": color_jitter, "noise": gaussian_noise}
-DEFAULTS: dict[str, dict[str, float]] = {"jitter": {"brightness": 0.4, "contrast": 0.4, "saturation": 0.4, "hue": 0.1},
-                                         "noise": {"std": 0.05}}
+DEFAULTS: dict[str, dict[str, float]] = {
+    "jitter": {"brightness": 0.4, "contrast": 0.4, "saturation": 0.4, "hue": 0.1},
+    "noise": {"std": 0.05},
+}
 
 
-def perturb(name: str, clip: torch.Tensor, settings: dict[str, float], generator: torch.Generator | None = None) -> torch.Tensor:
+def perturb(
+    name: str, clip: torch.Tensor, settings: dict[str, float], generator: torch.Generator | None = None
+) -> torch.Tensor:
     """The perturbation ``name`` of :data:`PERTURBATIONS` with its strengths ``settings``."""
     if name not in PERTURBATIONS:
         raise ValueError(f"unknown perturbation {name!r}: one of {sorted(PERTURBATIONS)}")
@@ -183,8 +214,9 @@ def _sem(x: torch.Tensor) -> float:
     return float(x.std(unbiased=True) / math.sqrt(x.numel())) if x.numel() > 1 else float("nan")
 
 
-def action_metrics(clean_pred: torch.Tensor, perturbed_pred: torch.Tensor, target: torch.Tensor,
-                   mask: torch.Tensor | None = None) -> dict[str, float]:
+def action_metrics(
+    clean_pred: torch.Tensor, perturbed_pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> dict[str, float]:
     """Table 14's action rows from chunks ``[N, H, A]`` (normalised units) and ``mask [N, H]`` (valid steps).
 
     ``action_bias`` = noise - origin action MSE (the paper's numbers; module docstring); ``action_bias_sem`` is the
@@ -193,12 +225,20 @@ def action_metrics(clean_pred: torch.Tensor, perturbed_pred: torch.Tensor, targe
     measure the deviation of the perturbed from the clean prediction directly.
     """
     if not clean_pred.shape == perturbed_pred.shape == target.shape:
-        raise ValueError(f"chunks of different shapes: {tuple(clean_pred.shape)}, {tuple(perturbed_pred.shape)}, {tuple(target.shape)}")
+        raise ValueError(
+            f"chunks of different shapes: {tuple(clean_pred.shape)}, {tuple(perturbed_pred.shape)}, {tuple(target.shape)}"
+        )
     c, p, t = clean_pred.double(), perturbed_pred.double(), target.double()
     origin, noise = masked_mse(c, t, mask), masked_mse(p, t, mask)
     paired = _per_window((p - t).pow(2), mask) - _per_window((c - t).pow(2), mask)
-    return {"origin_action_mse": origin, "noise_action_mse": noise, "action_bias": noise - origin, "action_bias_sem": _sem(paired),
-            "prediction_shift_mse": masked_mse(p, c, mask), "mean_signed_shift": float(masked_mean(p - c, mask))}
+    return {
+        "origin_action_mse": origin,
+        "noise_action_mse": noise,
+        "action_bias": noise - origin,
+        "action_bias_sem": _sem(paired),
+        "prediction_shift_mse": masked_mse(p, c, mask),
+        "mean_signed_shift": float(masked_mean(p - c, mask)),
+    }
 
 
 def mean_chunk_mse(target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
@@ -210,15 +250,25 @@ def mean_chunk_mse(target: torch.Tensor, mask: torch.Tensor | None = None) -> fl
     return masked_mse(mean.expand_as(target), target, m)
 
 
-def robustness_metrics(clean_emb: torch.Tensor, perturbed_emb: torch.Tensor, clean_pred: torch.Tensor, perturbed_pred: torch.Tensor,
-                       target: torch.Tensor, mask: torch.Tensor | None = None) -> dict[str, float]:
+def robustness_metrics(
+    clean_emb: torch.Tensor,
+    perturbed_emb: torch.Tensor,
+    clean_pred: torch.Tensor,
+    perturbed_pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> dict[str, float]:
     """Every number of one model under one perturbation: embeddings ``[N, ...]``, chunks ``[N, H, A]``, ``mask [N, H]``."""
     mse = embedding_mse(clean_emb, perturbed_emb)
     spread = embedding_spread(clean_emb)
     per_window = (clean_emb.double() - perturbed_emb.double()).pow(2).flatten(1).mean(1)
-    return {"embedding_mse": mse, "embedding_mse_sem": _sem(per_window), "embedding_spread": spread,
-            "embedding_mse_relative": mse / spread if spread > 0 else float("nan"),
-            **action_metrics(clean_pred, perturbed_pred, target, mask)}
+    return {
+        "embedding_mse": mse,
+        "embedding_mse_sem": _sem(per_window),
+        "embedding_spread": spread,
+        "embedding_mse_relative": mse / spread if spread > 0 else float("nan"),
+        **action_metrics(clean_pred, perturbed_pred, target, mask),
+    }
 
 
 # --- the table
@@ -233,13 +283,31 @@ def _fmt(x: float | None) -> str:
 def markdown_table(rows: list[dict], paper: dict[str, dict[str, float]] = PAPER_TABLE_14) -> str:
     """One row per (model, perturbation) of ``rows`` (each with ``label``, ``variant``, ``perturbation``, ``windows`` and
     the metrics), then the paper's Table 14 rows (``paper``) under the same columns."""
-    head = ["perturbation", "model", "variant", "N", *(METRIC_NAMES[m] for m in METRICS), "rel. emb. MSE", "pred. shift MSE"]
+    head = [
+        "perturbation",
+        "model",
+        "variant",
+        "N",
+        *(METRIC_NAMES[m] for m in METRICS),
+        "rel. emb. MSE",
+        "pred. shift MSE",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["---:"] * (len(head) - 3)) + "|"]
     for r in rows:
         sem = r.get("action_bias_sem")
         bias = _fmt(r["action_bias"]) + (f" ± {_fmt(sem)}" if sem is not None and not math.isnan(sem) else "")
-        cells = [r["perturbation"], r["label"], r["variant"], str(r["windows"]), _fmt(r["embedding_mse"]), _fmt(r["origin_action_mse"]),
-                 _fmt(r["noise_action_mse"]), bias, _fmt(r.get("embedding_mse_relative")), _fmt(r.get("prediction_shift_mse"))]
+        cells = [
+            r["perturbation"],
+            r["label"],
+            r["variant"],
+            str(r["windows"]),
+            _fmt(r["embedding_mse"]),
+            _fmt(r["origin_action_mse"]),
+            _fmt(r["noise_action_mse"]),
+            bias,
+            _fmt(r.get("embedding_mse_relative")),
+            _fmt(r.get("prediction_shift_mse")),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     for name, p in paper.items():
         cells = ["paper Tab. 14 (mix unstated)", name, "paper", "-", *(_fmt(p[m]) for m in METRICS), "-", "-"]

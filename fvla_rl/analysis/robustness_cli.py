@@ -50,8 +50,17 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.analysis import robustness
-from fvla_rl.analysis.loading import (AnalysisError, ModelEntry, default_labels, held_out_episodes, load_tokenizer, open_entry,
-                                      pick_windows, read_json, teacher_tokens)
+from fvla_rl.analysis.loading import (
+    AnalysisError,
+    ModelEntry,
+    default_labels,
+    held_out_episodes,
+    load_tokenizer,
+    open_entry,
+    pick_windows,
+    read_json,
+    teacher_tokens,
+)
 from fvla_rl.atomic import atomic_write_json, atomic_write_text
 from fvla_rl.data.store import StoreError
 from fvla_rl.models.checkpoint import CheckpointError
@@ -91,16 +100,25 @@ def model_windows(entry: ModelEntry, n: int, seed: int, holdout_fraction: float 
     held, split_from = held_out_episodes(entry.store, entry.run, holdout_fraction)
     available = window_starts(entry.store, held, entry.stride)
     if available.numel() < MIN_WINDOWS:
-        raise AnalysisError(f"only {available.numel()} held-out windows in {entry.store.path} ({len(held)} held-out episodes, stride "
-                            f"{entry.stride}): the robustness analysis needs at least {MIN_WINDOWS}; collect more episodes, or pass "
-                            "--stride 1 or a larger --holdout-fraction.")
+        raise AnalysisError(
+            f"only {available.numel()} held-out windows in {entry.store.path} ({len(held)} held-out episodes, stride "
+            f"{entry.stride}): the robustness analysis needs at least {MIN_WINDOWS}; collect more episodes, or pass "
+            "--stride 1 or a larger --holdout-fraction."
+        )
     starts = pick_windows(available, n, seed)
-    batch = ClipSampler(entry.store, horizon=entry.horizon, frames=entry.frames, chunk=entry.chunk, pixels=False,
-                        episodes=held).gather(starts)
+    batch = ClipSampler(
+        entry.store, horizon=entry.horizon, frames=entry.frames, chunk=entry.chunk, pixels=False, episodes=held
+    ).gather(starts)
     proprio = batch.get(keys.PROPRIO) if keys.PROPRIO in batch.keys() else None
-    info = {"held_out_from": split_from, "held_out_episodes": len(held), "episodes": int(batch[keys.EPISODE].unique().numel()),
-            "stride": entry.stride, "windows_available": int(available.numel()), "windows_requested": n,
-            "valid_chunk_steps": int(batch[keys.ACTION_MASK].sum())}
+    info = {
+        "held_out_from": split_from,
+        "held_out_episodes": len(held),
+        "episodes": int(batch[keys.EPISODE].unique().numel()),
+        "stride": entry.stride,
+        "windows_available": int(available.numel()),
+        "windows_requested": n,
+        "valid_chunk_steps": int(batch[keys.ACTION_MASK].sum()),
+    }
     return Windows(starts, batch[keys.ACTION_CHUNK].float(), batch[keys.ACTION_MASK], proprio, info)
 
 
@@ -129,7 +147,9 @@ def model_normalizer(entry: ModelEntry):
 
     mode = read_json(entry.run / "config.json").get("norm_mode") if entry.run is not None else None
     mode = mode or TrainLoopConfig.norm_mode
-    return Normalizer.from_stats(**store_statistics(entry.store, mode)), f"store statistics ({mode}; the model records none)"
+    return Normalizer.from_stats(
+        **store_statistics(entry.store, mode)
+    ), f"store statistics ({mode}; the model records none)"
 
 
 def check_geometry(entry: ModelEntry, tok_dir: str, tokenizer) -> None:
@@ -139,22 +159,27 @@ def check_geometry(entry: ModelEntry, tok_dir: str, tokenizer) -> None:
     layout = TokenLayout.from_clip(tokenizer.clip_frames, entry.store.meta.resolution, tokenizer.num_views)
     have, want = (layout.num_tokens, tokenizer.token_dim), (teacher_tokens(entry), entry.raw["config"]["token_dim"])
     if have != want:
-        raise AnalysisError(f"the tokenizer {tok_dir} makes {have[0]} tokens of width {have[1]} of a {tokenizer.clip_frames}-frame clip "
-                            f"of {entry.store.path}, the model {entry.directory} reads {want[0]} of width {want[1]}: it was pretrained "
-                            "on clips of another geometry (pass the pretraining run's --horizon/--frames, or its store).")
+        raise AnalysisError(
+            f"the tokenizer {tok_dir} makes {have[0]} tokens of width {have[1]} of a {tokenizer.clip_frames}-frame clip "
+            f"of {entry.store.path}, the model {entry.directory} reads {want[0]} of width {want[1]}: it was pretrained "
+            "on clips of another geometry (pass the pretraining run's --horizon/--frames, or its store)."
+        )
 
 
 # --- the analysis
 
 
 @torch.no_grad()
-def clip_tokens(entry: ModelEntry, tokenizer, starts: torch.Tensor, perturbations: dict[str, dict], seed: int,
-                batch_size: int) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+def clip_tokens(
+    entry: ModelEntry, tokenizer, starts: torch.Tensor, perturbations: dict[str, dict], seed: int, batch_size: int
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Tokens ``{"clean" | name: [N, N_tok, C]}`` of the clips at ``starts`` clean and under each perturbation, and the
     first window's clips ``{"clean" | name: [T, V, 3, R, R]}`` (for the figure)."""
     from fvla_rl.data.clips import ClipSampler
 
-    sampler = ClipSampler(entry.store, horizon=entry.horizon, frames=entry.frames, chunk=1, pixels=True, clip_pixels=True)
+    sampler = ClipSampler(
+        entry.store, horizon=entry.horizon, frames=entry.frames, chunk=1, pixels=True, clip_pixels=True
+    )
     names = ["clean", *perturbations]
     tokens, sample = {k: [] for k in names}, {}
     for b in starts.split(batch_size):
@@ -163,9 +188,17 @@ def clip_tokens(entry: ModelEntry, tokenizer, starts: torch.Tensor, perturbation
             if name == "clean":
                 x = clip
             else:
-                x = torch.cat([robustness.perturb(name, clip[i : i + 1], perturbations[name],
-                                                  torch.Generator().manual_seed(window_seed(seed, stream, int(row))))
-                               for i, row in enumerate(b.tolist())])
+                x = torch.cat(
+                    [
+                        robustness.perturb(
+                            name,
+                            clip[i : i + 1],
+                            perturbations[name],
+                            torch.Generator().manual_seed(window_seed(seed, stream, int(row))),
+                        )
+                        for i, row in enumerate(b.tolist())
+                    ]
+                )
             if name not in sample:
                 sample[name] = x[0].clone()
             tokens[name].append(tokenizer(x)[0].float())
@@ -173,7 +206,9 @@ def clip_tokens(entry: ModelEntry, tokenizer, starts: torch.Tensor, perturbation
 
 
 @torch.no_grad()
-def predict(model, tokens: torch.Tensor, proprio: torch.Tensor | None, noise: torch.Tensor, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def predict(
+    model, tokens: torch.Tensor, proprio: torch.Tensor | None, noise: torch.Tensor, batch_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(M_f ``[N, N_m, D]``, predicted chunk ``[N, H, A]``, normalised units) of ``tokens [N, N_tok, C]``.
 
     A flow head integrates from ``noise [N, H, A]`` (the same for clean and perturbed tokens); the OFT head is deterministic.
@@ -206,16 +241,33 @@ def analyse(entry: ModelEntry, tokens: dict[str, torch.Tensor], win: Windows, se
     proprio = None
     if model.head.proprio_dim > 0:
         if win.proprio is None:
-            raise AnalysisError(f"{entry.directory}'s action head reads proprio, which the store {entry.store.path} does not hold.")
+            raise AnalysisError(
+                f"{entry.directory}'s action head reads proprio, which the store {entry.store.path} does not hold."
+            )
         proprio = normalizer.normalize_proprio(win.proprio.float()).float()
     h, a = model.head.horizon, model.head.action_dim
-    noise = torch.cat([torch.randn(1, h, a, generator=torch.Generator().manual_seed(window_seed(seed, 0, int(r)))) for r in win.starts])
+    noise = torch.cat(
+        [
+            torch.randn(1, h, a, generator=torch.Generator().manual_seed(window_seed(seed, 0, int(r))))
+            for r in win.starts
+        ]
+    )
     clean_emb, clean_pred = predict(model, tokens["clean"], proprio, noise, batch_size)
     ablation = entry.raw["config"]["jvpm"]["encoder"].get("ablation", "full")
-    common = {"label": entry.label, "dir": str(entry.directory), "ablation": ablation, "variant": ABLATIONS.get(ablation, ablation),
-              "head": entry.raw["config"]["jvpm"]["head"]["kind"], "store": str(entry.store.path), "windows": int(win.starts.numel()),
-              **win.info, "chunk": [h, a], "embedding_shape": list(clean_emb.shape[1:]), "normalizer": norm_from,
-              "mean_chunk_mse": robustness.mean_chunk_mse(target, win.mask)}
+    common = {
+        "label": entry.label,
+        "dir": str(entry.directory),
+        "ablation": ablation,
+        "variant": ABLATIONS.get(ablation, ablation),
+        "head": entry.raw["config"]["jvpm"]["head"]["kind"],
+        "store": str(entry.store.path),
+        "windows": int(win.starts.numel()),
+        **win.info,
+        "chunk": [h, a],
+        "embedding_shape": list(clean_emb.shape[1:]),
+        "normalizer": norm_from,
+        "mean_chunk_mse": robustness.mean_chunk_mse(target, win.mask),
+    }
     rows = []
     for name in tokens:
         if name == "clean":
@@ -261,32 +313,81 @@ def save_perturbations_png(path: Path, sample: dict[str, torch.Tensor], settings
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(prog="fvla analyze robustness", description=__doc__.split("\n")[0])
-    p.add_argument("models", nargs="+", metavar="MODEL_DIR", help="pretrain (jvpm) model directories, e.g. the (b)/(c)/(d) ablations")
-    p.add_argument("--store", default=None, help="episode store (default: the one each model's config.json extra.store records)")
+    p.add_argument(
+        "models",
+        nargs="+",
+        metavar="MODEL_DIR",
+        help="pretrain (jvpm) model directories, e.g. the (b)/(c)/(d) ablations",
+    )
+    p.add_argument(
+        "--store", default=None, help="episode store (default: the one each model's config.json extra.store records)"
+    )
     p.add_argument("--out", required=True, help="directory for robustness.json, robustness.md and perturbations.png")
-    p.add_argument("--labels", default=None, help="comma-separated names in the order of the models (default: directory names)")
+    p.add_argument(
+        "--labels", default=None, help="comma-separated names in the order of the models (default: directory names)"
+    )
     p.add_argument("--windows", type=int, default=256, help="held-out windows (default 256; fewer if fewer exist)")
-    p.add_argument("--seed", type=int, default=0, help="which windows, the perturbations and a flow head's noise (default 0)")
-    p.add_argument("--perturbations", default="jitter,noise", help="comma-separated, of: " + ", ".join(robustness.PERTURBATIONS))
+    p.add_argument(
+        "--seed", type=int, default=0, help="which windows, the perturbations and a flow head's noise (default 0)"
+    )
+    p.add_argument(
+        "--perturbations", default="jitter,noise", help="comma-separated, of: " + ", ".join(robustness.PERTURBATIONS)
+    )
     d = robustness.DEFAULTS
-    p.add_argument("--brightness", type=float, default=d["jitter"]["brightness"], help="jitter: factor ~ U[1-b, 1+b] (default %(default)s)")
-    p.add_argument("--contrast", type=float, default=d["jitter"]["contrast"], help="jitter: factor ~ U[1-c, 1+c] (default %(default)s)")
-    p.add_argument("--saturation", type=float, default=d["jitter"]["saturation"], help="jitter: factor ~ U[1-s, 1+s] (default %(default)s)")
-    p.add_argument("--hue", type=float, default=d["jitter"]["hue"], help="jitter: hue rotation ~ U[-h, h] turns (default %(default)s)")
-    p.add_argument("--noise-std", type=float, default=d["noise"]["std"], help="noise: std as a fraction of 0-255 (default %(default)s)")
+    p.add_argument(
+        "--brightness",
+        type=float,
+        default=d["jitter"]["brightness"],
+        help="jitter: factor ~ U[1-b, 1+b] (default %(default)s)",
+    )
+    p.add_argument(
+        "--contrast",
+        type=float,
+        default=d["jitter"]["contrast"],
+        help="jitter: factor ~ U[1-c, 1+c] (default %(default)s)",
+    )
+    p.add_argument(
+        "--saturation",
+        type=float,
+        default=d["jitter"]["saturation"],
+        help="jitter: factor ~ U[1-s, 1+s] (default %(default)s)",
+    )
+    p.add_argument(
+        "--hue",
+        type=float,
+        default=d["jitter"]["hue"],
+        help="jitter: hue rotation ~ U[-h, h] turns (default %(default)s)",
+    )
+    p.add_argument(
+        "--noise-std",
+        type=float,
+        default=d["noise"]["std"],
+        help="noise: std as a fraction of 0-255 (default %(default)s)",
+    )
     p.add_argument("--stride", type=int, default=STRIDE, help=f"window starts every STRIDE frames (default {STRIDE})")
-    p.add_argument("--horizon", type=int, default=None, help="clip length the models were pretrained on (default: the run's, else 17)")
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="clip length the models were pretrained on (default: the run's, else 17)",
+    )
     p.add_argument("--frames", type=int, default=None, help="frame-index strategy (default: the run's, else all)")
-    p.add_argument("--holdout-fraction", type=float, default=None,
-                   help="hold out this fraction of the store's episodes (default: the model's run split.json, else 0.1)")
+    p.add_argument(
+        "--holdout-fraction",
+        type=float,
+        default=None,
+        help="hold out this fraction of the store's episodes (default: the model's run split.json, else 0.1)",
+    )
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     labels = a.labels.split(",") if a.labels else default_labels(a.models)
-    settings = {"jitter": {"brightness": a.brightness, "contrast": a.contrast, "saturation": a.saturation, "hue": a.hue},
-                "noise": {"std": a.noise_std}}
+    settings = {
+        "jitter": {"brightness": a.brightness, "contrast": a.contrast, "saturation": a.saturation, "hue": a.hue},
+        "noise": {"std": a.noise_std},
+    }
     t_start = time.perf_counter()
     try:
         if len(labels) != len(a.models):
@@ -294,14 +395,19 @@ def main(argv=None) -> int:
         names = [n.strip() for n in a.perturbations.split(",") if n.strip()]
         unknown = [n for n in names if n not in robustness.PERTURBATIONS]
         if unknown or not names or len(set(names)) != len(names):
-            raise AnalysisError(f"--perturbations must name distinct perturbations of {', '.join(robustness.PERTURBATIONS)}, got {a.perturbations!r}.")
+            raise AnalysisError(
+                f"--perturbations must name distinct perturbations of {', '.join(robustness.PERTURBATIONS)}, got {a.perturbations!r}."
+            )
         if a.windows < MIN_WINDOWS or a.stride < 1 or a.batch_size < 1:
             raise AnalysisError(f"--windows must be at least {MIN_WINDOWS}, --stride and --batch-size at least 1.")
         perturbations = {n: settings[n] for n in names}
         probe = torch.zeros(1, 1, 1, 3, 1, 1, dtype=torch.uint8)
         for n in names:  # strengths out of range: one line before anything loads
             robustness.perturb(n, probe, perturbations[n], torch.Generator().manual_seed(0))
-        entries = [open_entry(dr, lab, a.store, a.stride, a.horizon, a.frames, kinds=("jvpm",)) for dr, lab in zip(a.models, labels)]
+        entries = [
+            open_entry(dr, lab, a.store, a.stride, a.horizon, a.frames, kinds=("jvpm",))
+            for dr, lab in zip(a.models, labels)
+        ]
         loaded = []
         for e in entries:  # every cheap check (tokenizer loads, enough windows) before any tokenising
             tok_dir, tokenizer = load_tokenizer(e)
@@ -309,7 +415,13 @@ def main(argv=None) -> int:
             loaded.append((e, tok_dir, tokenizer, model_windows(e, a.windows, a.seed, a.holdout_fraction)))
         rows, memo, sample, seconds_tok = [], {}, None, 0.0
         for e, tok_dir, tokenizer, win in loaded:
-            key = (str(Path(e.store.path).resolve()), str(Path(tok_dir).resolve()), e.horizon, e.frames, tuple(win.starts.tolist()))
+            key = (
+                str(Path(e.store.path).resolve()),
+                str(Path(tok_dir).resolve()),
+                e.horizon,
+                e.frames,
+                tuple(win.starts.tolist()),
+            )
             if key not in memo:  # models on the same store, tokenizer and windows share the perturbed tokens
                 t0 = time.perf_counter()
                 memo[key] = clip_tokens(e, tokenizer, win.starts, perturbations, a.seed, a.batch_size)
@@ -325,20 +437,31 @@ def main(argv=None) -> int:
     table = robustness.markdown_table(rows)
     command = "fvla analyze robustness " + shlex.join(argv)
     save_perturbations_png(out / "perturbations.png", sample, perturbations)
-    atomic_write_json(out / "robustness.json", {
-        "command": command, "perturbations": perturbations, "seed": a.seed, "rows": rows,
-        "paper_table_14": robustness.PAPER_TABLE_14, "seconds_tokenize": round(seconds_tok, 3),
-        "seconds_total": round(time.perf_counter() - t_start, 3),
-        "note": "embedding_mse: mean (M_f clean - M_f perturbed)^2; origin/noise_action_mse: masked MSE of the clean/perturbed "
-                "prediction against the demonstration (normalised units, valid chunk steps); action_bias: noise - origin "
-                "action MSE (what the paper's Table 14 numbers are); prediction_shift_mse: MSE perturbed vs clean prediction; "
-                "embedding_mse_relative: embedding_mse / embedding_spread (the MSE between two windows' clean M_f). The "
-                "paper's columns are LAPA-style, Villa-X-style and FutureVLA, not the gating ablations."})
-    text = (f"# Robustness to visual perturbations (paper Tab. 14)\n\n`{command}`\n\n"
-            + "Perturbations: " + "; ".join(f"{n} ({', '.join(f'{k} {v:g}' for k, v in s.items())})" for n, s in perturbations.items())
-            + f"; seed {a.seed}. Action MSEs in normalised action units; Action Bias = Noise - Origin Action MSE (± its standard "
-            "error over windows). The paper's rows compare latent-action baselines with FutureVLA (strengths unstated), "
-            "not these ablations.\n\n" + table + "\n")
+    atomic_write_json(
+        out / "robustness.json",
+        {
+            "command": command,
+            "perturbations": perturbations,
+            "seed": a.seed,
+            "rows": rows,
+            "paper_table_14": robustness.PAPER_TABLE_14,
+            "seconds_tokenize": round(seconds_tok, 3),
+            "seconds_total": round(time.perf_counter() - t_start, 3),
+            "note": "embedding_mse: mean (M_f clean - M_f perturbed)^2; origin/noise_action_mse: masked MSE of the clean/perturbed "
+            "prediction against the demonstration (normalised units, valid chunk steps); action_bias: noise - origin "
+            "action MSE (what the paper's Table 14 numbers are); prediction_shift_mse: MSE perturbed vs clean prediction; "
+            "embedding_mse_relative: embedding_mse / embedding_spread (the MSE between two windows' clean M_f). The "
+            "paper's columns are LAPA-style, Villa-X-style and FutureVLA, not the gating ablations.",
+        },
+    )
+    text = (
+        f"# Robustness to visual perturbations (paper Tab. 14)\n\n`{command}`\n\n"
+        + "Perturbations: "
+        + "; ".join(f"{n} ({', '.join(f'{k} {v:g}' for k, v in s.items())})" for n, s in perturbations.items())
+        + f"; seed {a.seed}. Action MSEs in normalised action units; Action Bias = Noise - Origin Action MSE (± its standard "
+        "error over windows). The paper's rows compare latent-action baselines with FutureVLA (strengths unstated), "
+        "not these ablations.\n\n" + table + "\n"
+    )
     atomic_write_text(out / "robustness.md", text)
     print(table)
     print(f"wrote {out / 'robustness.json'}, {out / 'robustness.md'} and {out / 'perturbations.png'}")

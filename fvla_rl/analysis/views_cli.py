@@ -54,18 +54,22 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
         length, other_len = int(ep.batch_size[0]), int(other.batch_size[0])
         for t in range(0, length - execute + 1, stride):
             u = min(t, other_len - 1)
-            target = ep[keys.ACTION][t:t + execute]
-            inputs = {"own": (ep[keys.PIXELS][t], ep[keys.PROPRIO][t]),
-                      "swapped_views": (other[keys.PIXELS][u], ep[keys.PROPRIO][t]),
-                      "swapped_proprio": (ep[keys.PIXELS][t], other[keys.PROPRIO][u])}
+            target = ep[keys.ACTION][t : t + execute]
+            inputs = {
+                "own": (ep[keys.PIXELS][t], ep[keys.PROPRIO][t]),
+                "swapped_views": (other[keys.PIXELS][u], ep[keys.PROPRIO][t]),
+                "swapped_proprio": (ep[keys.PIXELS][t], other[keys.PROPRIO][u]),
+            }
             for variant, (pixels, proprio) in inputs.items():
                 td = TensorDict({keys.PIXELS: pixels, keys.PROPRIO: proprio}, [])
                 td.set_non_tensor(keys.INSTRUCTION, instruction)
                 chunk = policy(td)["vla_action", "chunk"]  # the env-facing output: the first `execute` steps
                 errors[variant].append(float((chunk - target).abs().mean()))
     if not errors["own"]:
-        raise AnalysisError(f"no held-out episode of {store.path} has another of its task to swap with: views cannot be "
-                            "compared (train with a larger holdout_fraction, or pass more episodes)")
+        raise AnalysisError(
+            f"no held-out episode of {store.path} has another of its task to swap with: views cannot be "
+            "compared (train with a larger holdout_fraction, or pass more episodes)"
+        )
     out = {v: sum(x) / len(x) for v, x in errors.items()}
     out["windows"] = len(errors["own"])
     out["views_ratio"] = out["swapped_views"] / out["own"]
@@ -79,9 +83,16 @@ def parse_args(argv):
     p.add_argument("--store", help="the episode store (default: the one each policy's run trained on)")
     p.add_argument("--labels", help="comma-separated names, one per policy (default: the directories)")
     p.add_argument("--stride", type=int, default=4, help="window starts every N frames (default 4)")
-    p.add_argument("--execute", type=int, default=8, help="predicted actions compared per window, evaluate's execute_steps (default 8)")
+    p.add_argument(
+        "--execute",
+        type=int,
+        default=8,
+        help="predicted actions compared per window, evaluate's execute_steps (default 8)",
+    )
     p.add_argument("--seed", type=int, default=0, help="the flow head's sampling seed")
-    p.add_argument("--holdout-fraction", type=float, help="held-out episodes by split_episodes instead of the run's split.json")
+    p.add_argument(
+        "--holdout-fraction", type=float, help="held-out episodes by split_episodes instead of the run's split.json"
+    )
     p.add_argument("--out", help="directory for views.json")
     args = p.parse_args(argv)
     if args.stride < 1 or args.execute < 1:
@@ -106,20 +117,36 @@ def main(argv=None) -> int:
                 raise AnalysisError(f"{d} is not inside a training run that records its store: pass --store STORE")
             store = EpisodeStore.open(store_path)
             episodes, source = held_out_episodes(store, run, args.holdout_fraction)
-            policy = FutureVLAPolicy.from_pretrained(d, execute_steps=args.execute, generator=torch.Generator().manual_seed(args.seed))
-            rows[label] = {"policy": str(d), "store": str(store_path), "split": source,
-                           **view_reliance(policy, store, episodes, args.stride, args.execute)}
+            policy = FutureVLAPolicy.from_pretrained(
+                d, execute_steps=args.execute, generator=torch.Generator().manual_seed(args.seed)
+            )
+            rows[label] = {
+                "policy": str(d),
+                "store": str(store_path),
+                "split": source,
+                **view_reliance(policy, store, episodes, args.stride, args.execute),
+            }
             r = rows[label]
-            print(f"{label}: L1 own {r['own']:.4f}, swapped views {r['swapped_views']:.4f} (x{r['views_ratio']:.2f}), "
-                  f"swapped proprio {r['swapped_proprio']:.4f} (x{r['proprio_ratio']:.2f}); {r['windows']} windows", flush=True)
+            print(
+                f"{label}: L1 own {r['own']:.4f}, swapped views {r['swapped_views']:.4f} (x{r['views_ratio']:.2f}), "
+                f"swapped proprio {r['swapped_proprio']:.4f} (x{r['proprio_ratio']:.2f}); {r['windows']} windows",
+                flush=True,
+            )
     except (AnalysisError, CheckpointError, StoreError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "views.json", {"command": "fvla analyze views " + " ".join(map(shlex.quote, argv or sys.argv[1:])),
-                                               "stride": args.stride, "execute": args.execute, "policies": rows})
+        atomic_write_json(
+            out / "views.json",
+            {
+                "command": "fvla analyze views " + " ".join(map(shlex.quote, argv or sys.argv[1:])),
+                "stride": args.stride,
+                "execute": args.execute,
+                "policies": rows,
+            },
+        )
         print(f"wrote {out / 'views.json'}")
     return 0
 

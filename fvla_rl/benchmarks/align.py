@@ -38,7 +38,12 @@ def main(argv=None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer windows, steps and rounds (under a minute)")
-    p.add_argument("--windows", type=int, default=500, help="windows in the latent cache (the pipeline's store holds ~330 at cache_stride 4)")
+    p.add_argument(
+        "--windows",
+        type=int,
+        default=500,
+        help="windows in the latent cache (the pipeline's store holds ~330 at cache_stride 4)",
+    )
     p.add_argument("--batch", type=int, default=16, help="align batch size (conf/align.yaml: 16)")
     p.add_argument("--steps", type=int, default=10, help="steps per variant per round")
     p.add_argument("--rounds", type=int, default=3)
@@ -58,10 +63,21 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         latents = LatentCache(Path(tmp) / "latents", "bench")
         n_t = lay.num_target_tokens
-        latents.write(((torch.arange(i, min(i + 64, args.windows)),
-                         {keys.CLIP_TOKENS: torch.randn(min(64, args.windows - i), lay.num_tokens, presets.TOKEN_DIM, generator=g),
-                          keys.RECON_TARGET: torch.randn(min(64, args.windows - i), n_t, presets.TOKEN_DIM, generator=g)})
-                        for i in range(0, args.windows, 64)), info={"stride": 4})
+        latents.write(
+            (
+                (
+                    torch.arange(i, min(i + 64, args.windows)),
+                    {
+                        keys.CLIP_TOKENS: torch.randn(
+                            min(64, args.windows - i), lay.num_tokens, presets.TOKEN_DIM, generator=g
+                        ),
+                        keys.RECON_TARGET: torch.randn(min(64, args.windows - i), n_t, presets.TOKEN_DIM, generator=g),
+                    },
+                )
+                for i in range(0, args.windows, 64)
+            ),
+            info={"stride": 4},
+        )
         c0, w0 = time.process_time(), time.perf_counter()
         tcache, _ = build_teacher_cache(teacher, latents, getattr(torch, args.dtype), batch_size=64)
         build_s, build_wall = time.process_time() - c0, time.perf_counter() - w0
@@ -69,9 +85,18 @@ def main(argv=None) -> None:
 
         steps = args.steps * args.rounds + 1  # + 1 warm-up step per variant
         ids = [torch.randint(args.windows, (b,), generator=g) for _ in range(steps)]
-        base = [TensorDict({keys.PIXELS: torch.randint(0, 256, (b, 2, 3, r, r), dtype=torch.uint8, generator=g),
-                            keys.ACTION_CHUNK: torch.randn(b, 16, 7, generator=g), keys.ACTION_MASK: torch.ones(b, 16, dtype=torch.bool),
-                            keys.INSTRUCTION: ["pick up the red cube and lift it"] * b}, batch_size=[b]) for _ in range(steps)]
+        base = [
+            TensorDict(
+                {
+                    keys.PIXELS: torch.randint(0, 256, (b, 2, 3, r, r), dtype=torch.uint8, generator=g),
+                    keys.ACTION_CHUNK: torch.randn(b, 16, 7, generator=g),
+                    keys.ACTION_MASK: torch.ones(b, 16, dtype=torch.bool),
+                    keys.INSTRUCTION: ["pick up the red cube and lift it"] * b,
+                },
+                batch_size=[b],
+            )
+            for _ in range(steps)
+        ]
 
         def variant(cache, teacher_graph):
             torch.manual_seed(0)
@@ -107,17 +132,34 @@ def main(argv=None) -> None:
 
     (a, a_wall), (c, c_wall) = ([statistics.median(t) for t in times[v]] for v in (loop, cached))
     saved = a - c
-    print(f"preset cpu: batch {b}, {r}x{r} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens} tokens, M_f "
-          f"[{pre.student.adapter.num_queries}, {pre.jvpm.encoder.width}] {args.dtype}, {args.windows} windows, threads={torch.get_num_threads()}, "
-          f"{args.rounds} rounds x {args.steps} steps, |align_mse loop - cached| at step 1 = {mse:.2e}")
-    print_table("align step, teacher in the loop vs cached M_f (CPU time; wall time on a loaded machine in brackets)", [
-        ("step with the teacher in the loop", a * 1e3, f"ms CPU ({a_wall * 1e3:,.0f} ms wall, {1 / a_wall:.2f} steps/s)"),
-        ("step with cached teacher embeddings", c * 1e3, f"ms CPU ({c_wall * 1e3:,.0f} ms wall, {1 / c_wall:.2f} steps/s)"),
-        ("teacher forward + latent read, one batch", t_teacher * 1e3, "ms CPU"),
-        ("teacher cache build, all windows", build_s, f"s CPU ({build_wall:.1f} s wall)"),
-        ("teacher cache size per window", per_window / 1024, "KiB"),
-    ])
-    even = f"break-even after {build_s / saved:,.0f} steps" if saved > 0 else "no break-even (the cached step is not faster)"
+    print(
+        f"preset cpu: batch {b}, {r}x{r} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens} tokens, M_f "
+        f"[{pre.student.adapter.num_queries}, {pre.jvpm.encoder.width}] {args.dtype}, {args.windows} windows, threads={torch.get_num_threads()}, "
+        f"{args.rounds} rounds x {args.steps} steps, |align_mse loop - cached| at step 1 = {mse:.2e}"
+    )
+    print_table(
+        "align step, teacher in the loop vs cached M_f (CPU time; wall time on a loaded machine in brackets)",
+        [
+            (
+                "step with the teacher in the loop",
+                a * 1e3,
+                f"ms CPU ({a_wall * 1e3:,.0f} ms wall, {1 / a_wall:.2f} steps/s)",
+            ),
+            (
+                "step with cached teacher embeddings",
+                c * 1e3,
+                f"ms CPU ({c_wall * 1e3:,.0f} ms wall, {1 / c_wall:.2f} steps/s)",
+            ),
+            ("teacher forward + latent read, one batch", t_teacher * 1e3, "ms CPU"),
+            ("teacher cache build, all windows", build_s, f"s CPU ({build_wall:.1f} s wall)"),
+            ("teacher cache size per window", per_window / 1024, "KiB"),
+        ],
+    )
+    even = (
+        f"break-even after {build_s / saved:,.0f} steps"
+        if saved > 0
+        else "no break-even (the cached step is not faster)"
+    )
     print(f"ratio teacher_in_loop / cached = {a / c:.2f}x; build {build_s:.1f} s = {even}")
 
 

@@ -34,18 +34,24 @@ def build_store(path: Path, episodes: int, length: int, resolution: int):
     from fvla_rl import keys
     from fvla_rl.data.store import EpisodeStore, StoreMeta
 
-    store = EpisodeStore.create(path, StoreMeta(resolution=resolution, control_mode="pd_ee_delta_pose",
-                                                max_frames=episodes * length))
+    store = EpisodeStore.create(
+        path, StoreMeta(resolution=resolution, control_mode="pd_ee_delta_pose", max_frames=episodes * length)
+    )
     g = torch.Generator().manual_seed(0)
     for i in range(episodes):
         done = torch.zeros(length, 1, dtype=torch.bool)
         done[-1] = True
-        ep = TensorDict({
-            keys.PIXELS: torch.randint(0, 255, (length, 2, 3, resolution, resolution), dtype=torch.uint8, generator=g),
-            keys.PROPRIO: torch.randn(length, 18, generator=g),
-            keys.ACTION: torch.randn(length, 7, generator=g),
-            keys.NEXT: TensorDict({keys.DONE: done, keys.SUCCESS: done.clone()}, [length]),
-        }, [length])
+        ep = TensorDict(
+            {
+                keys.PIXELS: torch.randint(
+                    0, 255, (length, 2, 3, resolution, resolution), dtype=torch.uint8, generator=g
+                ),
+                keys.PROPRIO: torch.randn(length, 18, generator=g),
+                keys.ACTION: torch.randn(length, 7, generator=g),
+                keys.NEXT: TensorDict({keys.DONE: done, keys.SUCCESS: done.clone()}, [length]),
+            },
+            [length],
+        )
         store.append_episode(ep, task="PickCube-v1", seed=i)
     return EpisodeStore.open(path)
 
@@ -129,12 +135,15 @@ def main(argv=None) -> None:
         write_h5(store, h5)
         h5_rounds = max(1, a.rounds // 5)
         h5_wps = h5_windows_per_s(h5, a.batch, a.horizon, 16, h5_rounds, [length] * a.episodes)
-    print_table(f"clip sampling, [{a.batch}, {a.horizon}] windows of two {a.resolution}x{a.resolution} views", [
-        ("ClipSampler (uniform starts + memmap store)", sampler_wps, "windows/s"),
-        ("raw storage gather, same frames (index_select)", raw_wps, "windows/s"),
-        ("raw storage gather, same frames (advanced indexing)", fancy_wps, "windows/s"),
-        ("h5py from ManiSkill .h5 (gzip-5)", h5_wps, "windows/s"),
-    ])
+    print_table(
+        f"clip sampling, [{a.batch}, {a.horizon}] windows of two {a.resolution}x{a.resolution} views",
+        [
+            ("ClipSampler (uniform starts + memmap store)", sampler_wps, "windows/s"),
+            ("raw storage gather, same frames (index_select)", raw_wps, "windows/s"),
+            ("raw storage gather, same frames (advanced indexing)", fancy_wps, "windows/s"),
+            ("h5py from ManiSkill .h5 (gzip-5)", h5_wps, "windows/s"),
+        ],
+    )
     print(f"ratio sampler/raw = {sampler_wps / raw_wps:.2f} (target >= 0.8), sampler/h5py = {sampler_wps / h5_wps:.1f}")
 
 

@@ -57,8 +57,14 @@ def pool_throughput(task: str, resolution: int, episodes: int, max_steps: int) -
                 jobs = [(task, i, random_policy, None, max_steps) for i in range(episodes)]
                 t0, frames = time.perf_counter(), 0
                 for res in pool.run(jobs, "rollout", parallel=parallel):
-                    store.append_episode(res.episode, task=res.task, seed=res.seed, worker=res.worker, source="random",
-                                       privileged_layout=res.info["privileged_layout"])
+                    store.append_episode(
+                        res.episode,
+                        task=res.task,
+                        seed=res.seed,
+                        worker=res.worker,
+                        source="random",
+                        privileged_layout=res.info["privileged_layout"],
+                    )
                     frames += res.info["length"]
                 fps.append(frames / (time.perf_counter() - t0))
         return fps[0], fps[1]
@@ -80,12 +86,17 @@ def main(argv=None) -> None:
         a.episodes, a.steps = 4, 15
     raw = raw_loop(a.task, a.resolution, a.episodes * a.steps // 2)
     one, two = pool_throughput(a.task, a.resolution, a.episodes, a.steps)
-    print_table(f"collection, {a.task} {a.resolution}x{a.resolution} two views, random actions", [
-        ("raw env.step loop (1 process)", raw, "frames/s"),
-        ("collect, 1 Ray worker -> store", one, "frames/s"),
-        ("collect, 2 Ray workers -> store", two, "frames/s"),
-    ])
-    print(f"ratio 2w/1w = {two / one:.2f} (target >= 1.7), overhead 1w vs raw = {100 * (1 - one / raw):.1f}% (target <= 10%)")
+    print_table(
+        f"collection, {a.task} {a.resolution}x{a.resolution} two views, random actions",
+        [
+            ("raw env.step loop (1 process)", raw, "frames/s"),
+            ("collect, 1 Ray worker -> store", one, "frames/s"),
+            ("collect, 2 Ray workers -> store", two, "frames/s"),
+        ],
+    )
+    print(
+        f"ratio 2w/1w = {two / one:.2f} (target >= 1.7), overhead 1w vs raw = {100 * (1 - one / raw):.1f}% (target <= 10%)"
+    )
 
 
 if __name__ == "__main__":

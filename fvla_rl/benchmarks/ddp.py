@@ -27,20 +27,44 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _env() -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "FVLA_PYTHON": sys.executable,
-            "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    return {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "FVLA_PYTHON": sys.executable,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
 
 
 def _common(store: str, steps: int, horizon: int) -> list[str]:
     # no checkpoint or validation inside the timed steps (the last step's are after the last log)
-    return [f"store={store}", f"steps={steps}", f"horizon={horizon}", "logger=none", "progress=false", "threads=1", f"checkpoint_every={steps}",
-            f"val_every={steps}", f"log_every={steps // 2}", "val_batches=1", "warmup_steps=1"]
+    return [
+        f"store={store}",
+        f"steps={steps}",
+        f"horizon={horizon}",
+        "logger=none",
+        "progress=false",
+        "threads=1",
+        f"checkpoint_every={steps}",
+        f"val_every={steps}",
+        f"log_every={steps // 2}",
+        "val_batches=1",
+        "warmup_steps=1",
+    ]
 
 
 def ddp_samples_per_s(store: str, nproc: int, batch: int, steps: int, horizon: int, root: Path) -> float:
     """Global samples/s over the second half of the run (past start-up), ``batch`` windows per process."""
-    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), "pretrain", *_common(store, steps, horizon), f"batch_size={batch * nproc}",
-           f"run_root={root}", f"name=n{nproc}", f"hydra.run.dir={root}/hydra{nproc}"]
+    cmd = [
+        "bash",
+        str(REPO / "launchers" / "train.sh"),
+        str(nproc),
+        "pretrain",
+        *_common(store, steps, horizon),
+        f"batch_size={batch * nproc}",
+        f"run_root={root}",
+        f"name=n{nproc}",
+        f"hydra.run.dir={root}/hydra{nproc}",
+    ]
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     if out.returncode:
         raise RuntimeError(out.stderr[-3000:])
@@ -84,10 +108,24 @@ def _model_numel(store: str, horizon: int) -> int:
 
 
 def sweep_seconds(store: str, steps: int, horizon: int, launcher: str, root: Path) -> float:
-    extra = (["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.remote.num_cpus=1"]
-             if launcher == "ray" else [])
-    cmd = [sys.executable, "-m", "fvla_rl.stages.pretrain", "-m", *_common(store, steps, horizon), "batch_size=16", "recon_weight=0.5,1.5",
-           f"run_root={root}", "name=trial_${hydra:job.num}", f"hydra.sweep.dir={root}/hydra", *extra]
+    extra = (
+        ["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.remote.num_cpus=1"]
+        if launcher == "ray"
+        else []
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "fvla_rl.stages.pretrain",
+        "-m",
+        *_common(store, steps, horizon),
+        "batch_size=16",
+        "recon_weight=0.5,1.5",
+        f"run_root={root}",
+        "name=trial_${hydra:job.num}",
+        f"hydra.sweep.dir={root}/hydra",
+        *extra,
+    ]
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
     if out.returncode:
@@ -115,24 +153,41 @@ def main(argv=None) -> None:
         one = ddp_samples_per_s(a.store, 1, a.batch, steps, a.horizon, root)
         two = ddp_samples_per_s(a.store, 2, a.batch, steps, a.horizon, root)
         numel = _model_numel(a.store, a.horizon)
-        ar = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m",
-                             "fvla_rl.benchmarks.ddp", "--allreduce", str(numel)], env=_env(), capture_output=True, text=True)
+        ar = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "torch.distributed.run",
+                "--standalone",
+                "--nproc-per-node=2",
+                "-m",
+                "fvla_rl.benchmarks.ddp",
+                "--allreduce",
+                str(numel),
+            ],
+            env=_env(),
+            capture_output=True,
+            text=True,
+        )
         if ar.returncode:
             raise RuntimeError(ar.stderr[-3000:])
         allreduce = json.loads(ar.stdout.strip().splitlines()[-1])["allreduce_s"]
         step_two = 2 * a.batch / two  # seconds per 2-process step
         seq = sweep_seconds(a.store, steps, a.horizon, "basic", root / "basic")
         par = sweep_seconds(a.store, steps, a.horizon, "ray", root / "ray")
-    print_table(f"DDP and sweeps ({steps} steps, {a.batch} windows per process, cpu preset, one thread each; load {os.getloadavg()[0]:.1f})", [
-        ("pretrain, 1 process", one, "samples/s"),
-        ("pretrain, 2 processes (DDP, gloo)", two, "samples/s"),
-        ("ratio 2 / 1 (goal >= 1.6)", two / one, "x"),
-        ("gloo all-reduce of the gradients", allreduce * 1e3, f"ms ({numel / 1e6:.2f} M floats)"),
-        ("all-reduce share of a 2-process step", 100 * allreduce / step_two, "%"),
-        ("sweep of 2 trials, basic launcher (sequential)", seq, "s"),
-        ("sweep of 2 trials, Ray launcher (parallel)", par, "s"),
-        ("wall-clock ratio sequential / Ray", seq / par, "x"),
-    ])
+    print_table(
+        f"DDP and sweeps ({steps} steps, {a.batch} windows per process, cpu preset, one thread each; load {os.getloadavg()[0]:.1f})",
+        [
+            ("pretrain, 1 process", one, "samples/s"),
+            ("pretrain, 2 processes (DDP, gloo)", two, "samples/s"),
+            ("ratio 2 / 1 (goal >= 1.6)", two / one, "x"),
+            ("gloo all-reduce of the gradients", allreduce * 1e3, f"ms ({numel / 1e6:.2f} M floats)"),
+            ("all-reduce share of a 2-process step", 100 * allreduce / step_two, "%"),
+            ("sweep of 2 trials, basic launcher (sequential)", seq, "s"),
+            ("sweep of 2 trials, Ray launcher (parallel)", par, "s"),
+            ("wall-clock ratio sequential / Ray", seq / par, "x"),
+        ],
+    )
 
 
 if __name__ == "__main__":

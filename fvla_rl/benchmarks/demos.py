@@ -70,8 +70,9 @@ def compare_planning(task: str, seeds: list[int], resolution: int) -> str:
     rec = DemoRecorder(task, resolution=resolution, control_mode="pd_joint_pos")
     sep = [rec.record(s) for s in seeds]
     rec.close()
-    env = make_gym_env(task, resolution=resolution, control_mode="pd_joint_pos", obs_mode="rgb",
-                       max_episode_steps=100_000)
+    env = make_gym_env(
+        task, resolution=resolution, control_mode="pd_joint_pos", obs_mode="rgb", max_episode_steps=100_000
+    )
     solve, direct = solution_for(task), []
     for s in seeds:
         t0 = time.perf_counter()
@@ -88,8 +89,10 @@ def compare_planning(task: str, seeds: list[int], resolution: int) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| task | seeds | planner ok | converted ok | mean length (frames) | mean plan length "
-            "| plan s/ep | total s/ep | env build s | failed seeds |")
+    head = (
+        "| task | seeds | planner ok | converted ok | mean length (frames) | mean plan length "
+        "| plan s/ep | total s/ep | env build s | failed seeds |"
+    )
     lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
@@ -118,10 +121,12 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for task in tasks:
         rows.append(bench_task(task, seeds, res, args.control_mode))
-        print(f"done {rows[-1]['task']}: kept {rows[-1]['kept']}/{rows[-1]['n']} "
-              f"({time.perf_counter() - t0:.0f} s elapsed)", flush=True)
-    print(f"\n{args.control_mode}, {res}x{res}, seeds {seeds[0]}-{seeds[-1]}, "
-          f"wall {time.perf_counter() - t0:.0f} s\n")
+        print(
+            f"done {rows[-1]['task']}: kept {rows[-1]['kept']}/{rows[-1]['n']} "
+            f"({time.perf_counter() - t0:.0f} s elapsed)",
+            flush=True,
+        )
+    print(f"\n{args.control_mode}, {res}x{res}, seeds {seeds[0]}-{seeds[-1]}, wall {time.perf_counter() - t0:.0f} s\n")
     print(table(rows))
     if args.compare_planning:
         print("\n" + compare_planning(tasks[0], seeds, res))

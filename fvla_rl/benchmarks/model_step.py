@@ -27,7 +27,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer repeats")
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch default); 1 is fastest on a shared 2-core machine")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (0: torch default); 1 is fastest on a shared 2-core machine",
+    )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -43,7 +48,9 @@ def main(argv=None) -> None:
     g = torch.Generator().manual_seed(0)
     td = TensorDict(
         {
-            keys.CLIP_PIXELS: torch.randint(0, 256, (b, pre.tokenizer.clip_frames, 2, 3, r, r), dtype=torch.uint8, generator=g),
+            keys.CLIP_PIXELS: torch.randint(
+                0, 256, (b, pre.tokenizer.clip_frames, 2, 3, r, r), dtype=torch.uint8, generator=g
+            ),
             keys.ACTION_CHUNK: torch.randn(b, 16, 7, generator=g),
             keys.ACTION_MASK: torch.ones(b, 16, dtype=torch.bool),
         },
@@ -54,7 +61,9 @@ def main(argv=None) -> None:
     loss_vae = PretrainLoss(graphs.make_pretrain_representation(enc, dec, tokenizer=tok), head, recon_weight=1.0)
 
     t_cached = time_call(lambda: bare_step(loss_cached, opt, cached), reps)
-    t_vae = time_call(lambda: bare_step(loss_vae, opt, td.exclude(keys.CLIP_TOKENS, keys.RECON_TARGET)), max(1, reps // 3))
+    t_vae = time_call(
+        lambda: bare_step(loss_vae, opt, td.exclude(keys.CLIP_TOKENS, keys.RECON_TARGET)), max(1, reps // 3)
+    )
 
     student = presets.build_student(pre)
     teacher = graphs.make_teacher_graph(Teacher(enc, target_tokens=pre.student.adapter.num_queries))
@@ -80,7 +89,9 @@ def main(argv=None) -> None:
     rb = sb.select(keys.PIXELS, keys.ACTION_CHUNK, keys.ACTION_MASK).clone()
     rb[keys.PROPRIO] = torch.randn(b, 18, generator=g)
     t_ref = time_call(lambda: bare_step(ref_loss, ropt, rb), reps)
-    print(f"preset cpu: batch {b}, {pre.resolution}x{pre.resolution} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens}, N_t={lay.num_target_tokens}, threads={torch.get_num_threads()}")
+    print(
+        f"preset cpu: batch {b}, {pre.resolution}x{pre.resolution} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens}, N_t={lay.num_target_tokens}, threads={torch.get_num_threads()}"
+    )
     print(f"pretrain step from cached tokens   : {t_cached * 1e3:8.1f} ms")
     print(f"pretrain step with VAE in the loop : {t_vae * 1e3:8.1f} ms")
     print(f"student align step (tiny Qwen3-VL) : {t_student * 1e3:8.1f} ms")

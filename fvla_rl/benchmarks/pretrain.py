@@ -48,8 +48,16 @@ PHASES = ("sampling", "forward", STEP, "grad clip", "metrics", "logging", "valid
 
 
 # the phase each span of the training loop (fvla_rl.runs.train.fit and train_step) is counted as
-PHASE_OF_SPAN = {"sampling": "sampling", "forward": "forward", "train_step": STEP, "grad_clip": "grad clip",
-                 "step_metrics": "metrics", "log": "logging", "validation": "validation", "checkpoint": "checkpoint"}
+PHASE_OF_SPAN = {
+    "sampling": "sampling",
+    "forward": "forward",
+    "train_step": STEP,
+    "grad_clip": "grad clip",
+    "step_metrics": "metrics",
+    "log": "logging",
+    "validation": "validation",
+    "checkpoint": "checkpoint",
+}
 
 
 class LoopTimer(SpanRecorder):
@@ -100,8 +108,18 @@ def build_bench_store(path: Path, episodes: int, length: int, resolution: int, h
     from fvla_rl.stages.tokenizer import TokenizerStageConfig, tokenizer_stage
 
     build_store(path, episodes, length, resolution).close()
-    tokenizer_stage(TokenizerStageConfig(store=str(path), horizon=horizon, steps=0, eval_clips=1, probe=False, plots=False,
-                                         progress=False, threads=torch.get_num_threads()))
+    tokenizer_stage(
+        TokenizerStageConfig(
+            store=str(path),
+            horizon=horizon,
+            steps=0,
+            eval_clips=1,
+            probe=False,
+            plots=False,
+            progress=False,
+            threads=torch.get_num_threads(),
+        )
+    )
 
 
 def synthetic_batch(preset, batch: int, device: torch.device):
@@ -113,10 +131,15 @@ def synthetic_batch(preset, batch: int, device: torch.device):
 
     lay, head = preset.layout, preset.jvpm.head
     g = torch.Generator().manual_seed(0)
-    td = TensorDict({keys.CLIP_TOKENS: torch.randn(batch, lay.num_tokens, TOKEN_DIM, generator=g),
-                     keys.RECON_TARGET: torch.randn(batch, lay.num_target_tokens, TOKEN_DIM, generator=g),
-                     keys.ACTION_CHUNK: torch.randn(batch, head.horizon, head.action_dim, generator=g),
-                     keys.ACTION_MASK: torch.ones(batch, head.horizon, dtype=torch.bool)}, batch_size=[batch])
+    td = TensorDict(
+        {
+            keys.CLIP_TOKENS: torch.randn(batch, lay.num_tokens, TOKEN_DIM, generator=g),
+            keys.RECON_TARGET: torch.randn(batch, lay.num_target_tokens, TOKEN_DIM, generator=g),
+            keys.ACTION_CHUNK: torch.randn(batch, head.horizon, head.action_dim, generator=g),
+            keys.ACTION_MASK: torch.ones(batch, head.horizon, dtype=torch.bool),
+        },
+        batch_size=[batch],
+    )
     if head.proprio_dim:
         td[keys.PROPRIO] = torch.randn(batch, head.proprio_dim, generator=g)
     return td.to(device)
@@ -142,9 +165,21 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="a smoke run: a small store, 20 stage steps, few repeats")
     p.add_argument("--model", choices=["cpu", "paper"], default="cpu", help="paper: bare step + MFU only (no stage)")
-    p.add_argument("--batch", type=int, default=None, help="clips per step (default: 8 for cpu, as `fvla bench model`; 256 for paper)")
-    p.add_argument("--steps", type=int, default=None, help="stage steps (default 300, the stage's default; 20 with --quick)")
-    p.add_argument("--episodes", type=int, default=None, help="synthetic store episodes (default 12 of 60 frames; 4 of 20 with --quick)")
+    p.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help="clips per step (default: 8 for cpu, as `fvla bench model`; 256 for paper)",
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help="stage steps (default 300, the stage's default; 20 with --quick)"
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="synthetic store episodes (default 12 of 60 frames; 4 of 20 with --quick)",
+    )
     p.add_argument("--logger", default="wandb", help="the stage's logger: wandb (offline, the default) | csv | none")
     p.add_argument("--device", default="auto", help="auto (CUDA when present) | cpu | cuda")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU (0: torch default)")
@@ -155,10 +190,12 @@ def main(argv=None) -> None:
     batch = args.batch or (256 if args.model == "paper" else 8)
     steps = args.steps or (20 if args.quick else 300)
     run_stage = args.model == "cpu" and not args.no_stage
-    print(f"preset {args.model}: batch {batch}, {preset.resolution}x{preset.resolution} x {preset.tokenizer.clip_frames} frames, "
-          f"N={preset.layout.num_tokens}, N_t={preset.layout.num_target_tokens}, device {device}"
-          + (" (bf16 autocast)" if device.type == "cuda" else f", threads={torch.get_num_threads()}")
-          + f"; load average {load_average()}")
+    print(
+        f"preset {args.model}: batch {batch}, {preset.resolution}x{preset.resolution} x {preset.tokenizer.clip_frames} frames, "
+        f"N={preset.layout.num_tokens}, N_t={preset.layout.num_target_tokens}, device {device}"
+        + (" (bf16 autocast)" if device.type == "cuda" else f", threads={torch.get_num_threads()}")
+        + f"; load average {load_average()}"
+    )
 
     width = preset.jvpm.encoder.width
     m, k, n = batch * preset.layout.num_tokens, width, int(preset.jvpm.encoder.mlp_ratio * width)
@@ -168,8 +205,11 @@ def main(argv=None) -> None:
 
     def reference() -> tuple[float, float, float]:
         """(bare step seconds, similar-size matmul FLOP/s, 2048^3 matmul FLOP/s), measured together."""
-        return (time_call(lambda: bare_step(loss_fn, opt, sample, device), reps, warmup=2, device=device),
-                matmul_flops_per_s(m, k, n, device, mm_s), matmul_flops_per_s(2048, 2048, 2048, device, mm_s))
+        return (
+            time_call(lambda: bare_step(loss_fn, opt, sample, device), reps, warmup=2, device=device),
+            matmul_flops_per_s(m, k, n, device, mm_s),
+            matmul_flops_per_s(2048, 2048, 2048, device, mm_s),
+        )
 
     # The reference is measured before and after the stage and averaged: on a shared machine the load drifts
     # over the minutes the stage runs, and both figures are printed so that the drift shows.
@@ -183,11 +223,26 @@ def main(argv=None) -> None:
         with tempfile.TemporaryDirectory(prefix="fvla_bench_pretrain_") as tmp:
             t = time.perf_counter()
             store = Path(tmp) / "store"
-            build_bench_store(store, args.episodes or (4 if args.quick else 12), 20 if args.quick else 60, preset.resolution,
-                              horizon=17)
+            build_bench_store(
+                store,
+                args.episodes or (4 if args.quick else 12),
+                20 if args.quick else 60,
+                preset.resolution,
+                horizon=17,
+            )
             print(f"bench store, tokenizer and latent cache: {time.perf_counter() - t:.1f} s")
-            cfg = PretrainConfig(store=str(store), run_root=tmp, name="bench", model=args.model, batch_size=batch, steps=steps,
-                                 logger=args.logger, progress=False, threads=args.threads, device=args.device)
+            cfg = PretrainConfig(
+                store=str(store),
+                run_root=tmp,
+                name="bench",
+                model=args.model,
+                batch_size=batch,
+                steps=steps,
+                logger=args.logger,
+                progress=False,
+                threads=args.threads,
+                device=args.device,
+            )
             t = time.perf_counter()
             with LoopTimer() as timer:
                 res = pretrain(cfg)
@@ -195,11 +250,19 @@ def main(argv=None) -> None:
         loop_s, per = timer.loop()
         stage_sps = steps * batch / loop_s
         stage_logged = res.final["time/samples_per_s"]
-        for key in (keys.CLIP_TOKENS, keys.RECON_TARGET, keys.ACTION_CHUNK):  # the bare step's batch is the stage's in shape
+        for key in (
+            keys.CLIP_TOKENS,
+            keys.RECON_TARGET,
+            keys.ACTION_CHUNK,
+        ):  # the bare step's batch is the stage's in shape
             if timer.first_batch[key].shape != sample[key].shape:
-                raise RuntimeError(f"the stage's batch has {key} {tuple(timer.first_batch[key].shape)}, the bare step's "
-                                   f"{tuple(sample[key].shape)}: the bench store's geometry no longer matches the preset")
-        print(f"stage: {steps} steps in {loop_s:.1f} s of loop ({end_to_end:.1f} s end to end, with setup and the model save)")
+                raise RuntimeError(
+                    f"the stage's batch has {key} {tuple(timer.first_batch[key].shape)}, the bare step's "
+                    f"{tuple(sample[key].shape)}: the bench store's geometry no longer matches the preset"
+                )
+        print(
+            f"stage: {steps} steps in {loop_s:.1f} s of loop ({end_to_end:.1f} s end to end, with setup and the model save)"
+        )
     after = reference() if run_stage else before
     t_bare, mm, big = ((x + y) / 2 for x, y in zip(before, after))
     flops = count_flops(lambda: bare_step(loss_fn, opt, sample, device))
@@ -227,8 +290,10 @@ def main(argv=None) -> None:
     mfu = f"MFU = {100 * achieved / mm:.1f}% of a similar-size matmul ({100 * achieved / big:.1f}% of 2048^3)"
     if run_stage:
         stage_achieved = flops / (batch / stage_sps)
-        print(f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% vs the bare step, {100 * inside:.1f}% from its own "
-              f"phases (target <= 10%), {mfu}; the stage's MFU = {100 * stage_achieved / mm:.1f}%")
+        print(
+            f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% vs the bare step, {100 * inside:.1f}% from its own "
+            f"phases (target <= 10%), {mfu}; the stage's MFU = {100 * stage_achieved / mm:.1f}%"
+        )
     else:
         print(mfu)
 

@@ -43,10 +43,13 @@ def main(argv=None) -> None:
         a.steps = 20
     stock = steps_per_second(False, a.task, a.resolution, a.steps)
     lite = steps_per_second(True, a.task, a.resolution, a.steps)
-    print_table(f"rendering, {a.task} {a.resolution}x{a.resolution} two views", [
-        ("stock wrist camera (425k-triangle mesh)", stock, "steps/s"),
-        ("lite wrist camera (collision box)", lite, "steps/s"),
-    ])
+    print_table(
+        f"rendering, {a.task} {a.resolution}x{a.resolution} two views",
+        [
+            ("stock wrist camera (425k-triangle mesh)", stock, "steps/s"),
+            ("lite wrist camera (collision box)", lite, "steps/s"),
+        ],
+    )
     print(f"speed-up lite/stock = {lite / stock:.2f} (target >= 2)")
 
 

@@ -36,12 +36,22 @@ def collectors_alone(cfg, batches: int) -> float:
     from fvla_rl.stages.rl import RL_SEED, load_actor
 
     task = canonical_task(cfg.task)
-    kw = dict(execute_steps=cfg.execute_steps, gamma=cfg.gamma, reward_mode=cfg.reward, resolution=cfg.resolution,
-              max_episode_steps=cfg.max_steps)
+    kw = dict(
+        execute_steps=cfg.execute_steps,
+        gamma=cfg.gamma,
+        reward_mode=cfg.reward,
+        resolution=cfg.resolution,
+        max_episode_steps=cfg.max_steps,
+    )
     env_fns = [functools.partial(make_chunk_env, task, seed=RL_SEED + w, **kw) for w in range(cfg.workers)]
-    collector = make_ray_collector(env_fns, policy_factory=functools.partial(load_actor, cfg, task),
-                                   frames_per_batch=cfg.frames_per_batch, total_frames=cfg.frames_per_batch * (batches + 1),
-                                   track_policy_version=True, trust_policy=True)
+    collector = make_ray_collector(
+        env_fns,
+        policy_factory=functools.partial(load_actor, cfg, task),
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=cfg.frames_per_batch * (batches + 1),
+        track_policy_version=True,
+        trust_policy=True,
+    )
     try:
         collector.update_policy_weights_(TensorDict.from_module(load_actor(cfg, task)).data)  # as the stage does, once
         it = iter(collector)
@@ -66,21 +76,38 @@ def main(argv=None) -> None:
     p.add_argument("--policy", default=None, help="a policy model directory (default: an untrained cpu-preset student)")
     p.add_argument("--task", default="PushCube")
     p.add_argument("--iterations", type=int, default=None, help="timed iterations (default 6; 2 with --quick)")
-    p.add_argument("--frames-per-batch", type=int, default=None, help="chunks per iteration (default 32; 8 with --quick)")
+    p.add_argument(
+        "--frames-per-batch", type=int, default=None, help="chunks per iteration (default 32; 8 with --quick)"
+    )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--resolution", type=int, default=64)
     args = p.parse_args(argv)
     iterations = args.iterations or (2 if args.quick else 6)
     frames = args.frames_per_batch or (8 if args.quick else 32)
-    print(f"rl {args.task}: {args.workers} Ray workers, {frames} chunks of {args.execute_steps} env steps per iteration, "
-          f"{iterations} timed iterations, {args.resolution}x{args.resolution}; load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"rl {args.task}: {args.workers} Ray workers, {frames} chunks of {args.execute_steps} env steps per iteration, "
+        f"{iterations} timed iterations, {args.resolution}x{args.resolution}; load average {os.getloadavg()[0]:.2f}"
+    )
     with tempfile.TemporaryDirectory(prefix="fvla_bench_rl_") as tmp:
         policy = args.policy or str(save_untrained_policy(Path(tmp) / "policy"))
-        cfg = RLConfig(policy=policy, store=None, task=args.task, resolution=args.resolution, workers=args.workers,
-                       frames_per_batch=frames, execute_steps=args.execute_steps, iterations=iterations + 1,
-                       max_steps=16 if args.quick else None, eval_episodes=0, checkpoint_every=10**6, critic_warmup=1,
-                       run_root=tmp, logger="none", progress=False)
+        cfg = RLConfig(
+            policy=policy,
+            store=None,
+            task=args.task,
+            resolution=args.resolution,
+            workers=args.workers,
+            frames_per_batch=frames,
+            execute_steps=args.execute_steps,
+            iterations=iterations + 1,
+            max_steps=16 if args.quick else None,
+            eval_episodes=0,
+            checkpoint_every=10**6,
+            critic_warmup=1,
+            run_root=tmp,
+            logger="none",
+            progress=False,
+        )
         init_ray(num_cpus=args.workers)
         try:
             alone = collectors_alone(cfg, iterations)
@@ -92,7 +119,9 @@ def main(argv=None) -> None:
     timed = [r for r in rows if "time/collect_s" in r and r["step"] > 1]
     phases = {name: sum(r[f"time/{name}_s"] for r in timed) / len(timed) for name in ("collect", "learn", "sync")}
     wall = sum(phases.values())
-    ppo = sum(r["time/env_frames_per_s"] * (r["time/collect_s"] + r["time/learn_s"] + r["time/sync_s"]) for r in timed) / (wall * len(timed))
+    ppo = sum(
+        r["time/env_frames_per_s"] * (r["time/collect_s"] + r["time/learn_s"] + r["time/sync_s"]) for r in timed
+    ) / (wall * len(timed))
     print(f"\n| per PPO iteration ({len(timed)} timed) | seconds | share |\n| --- | ---: | ---: |")
     for name, sec in phases.items():
         print(f"| {name} | {sec:.2f} | {sec / wall:.0%} |")

@@ -56,8 +56,13 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def summarize(episodes: list[dict]) -> dict:
     n, s = len(episodes), sum(e["success"] for e in episodes)
     lo, hi = wilson_interval(s, n)
-    return {"episodes": n, "successes": s, "success_rate": s / n if n else 0.0, "ci95": [lo, hi],
-            "mean_length": sum(e["length"] for e in episodes) / n if n else 0.0}
+    return {
+        "episodes": n,
+        "successes": s,
+        "success_rate": s / n if n else 0.0,
+        "ci95": [lo, hi],
+        "mean_length": sum(e["length"] for e in episodes) / n if n else 0.0,
+    }
 
 
 def format_results(results: dict) -> str:
@@ -65,8 +70,10 @@ def format_results(results: dict) -> str:
     for task, r in list(results["tasks"].items()) + [("overall", results["overall"])]:
         lo, hi = r["ci95"]
         limit = r.get("max_steps", "")
-        lines.append(f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}{r['episodes']:>10}{r['mean_length']:>10.1f}"
-                     f"{limit:>7}")
+        lines.append(
+            f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}{r['episodes']:>10}{r['mean_length']:>10.1f}"
+            f"{limit:>7}"
+        )
     return "\n".join(lines)
 
 
@@ -85,8 +92,12 @@ def format_table(rows: dict[str, dict]) -> str:
     lines = []
     for name, r in rows.items():
         limits = sorted({v for v in (r.get("max_steps") or {}).values()})
-        lines.append(f"{name:<24}" + "".join(f"{cell(r['tasks'].get(t)):>26}" for t in tasks) + f"{cell(r['overall']):>26}  "
-                     + ("/".join(map(str, limits)) or "?"))
+        lines.append(
+            f"{name:<24}"
+            + "".join(f"{cell(r['tasks'].get(t)):>26}" for t in tasks)
+            + f"{cell(r['overall']):>26}  "
+            + ("/".join(map(str, limits)) or "?")
+        )
     return "\n".join(head + lines)
 
 
@@ -131,8 +142,9 @@ def store_render(store, allow_mismatch: bool = False, override: str = "allow_ren
                 f"on a machine with CUDA, collect a store here (`fvla collect`), or pass {override} to evaluate "
                 f"with {here} anyway."
             )
-        log.warning("rendering with %s although the store at %s was rendered with %s (%s)", here, store.path, backend,
-                    override)
+        log.warning(
+            "rendering with %s although the store at %s was rendered with %s (%s)", here, store.path, backend, override
+        )
         backend = here
     return {"lite_wrist_camera": lite, "render_backend": backend}
 
@@ -157,9 +169,18 @@ class PolicyEvaluator:
     """Episodes of a policy directory on the fixed ``seeds`` (``{task: [seed, ...]}``), one worker pool for
     every call (``workers=0``: one worker in this process). Use as a context manager or call ``close()``."""
 
-    def __init__(self, seeds: dict[str, list[int]], resolution: int, workers: int, execute_steps: int,
-                 max_steps: int | None = None, ray_address: str | None = None, normalizer_store: str | None = None,
-                 lite_wrist_camera: bool | None = None, render_backend: str | None = None):
+    def __init__(
+        self,
+        seeds: dict[str, list[int]],
+        resolution: int,
+        workers: int,
+        execute_steps: int,
+        max_steps: int | None = None,
+        ray_address: str | None = None,
+        normalizer_store: str | None = None,
+        lite_wrist_camera: bool | None = None,
+        render_backend: str | None = None,
+    ):
         """``normalizer_store``: for a policy trained on a mixture, act with this store's statistics on every task
         (default: the store that holds the task). ``lite_wrist_camera``, ``render_backend``: the training store's
         render settings (:func:`store_render`); None: this machine's defaults."""
@@ -177,8 +198,14 @@ class PolicyEvaluator:
         self._pool_args = (workers, dict(resolution=resolution, **self.render), ray_address)
         self._pool = None
 
-    def __call__(self, policy_dir: str | Path, videos_per_task: int = 0, on_video=None, progress: bool = False,
-                 desc: str = "evaluate") -> dict:
+    def __call__(
+        self,
+        policy_dir: str | Path,
+        videos_per_task: int = 0,
+        on_video=None,
+        progress: bool = False,
+        desc: str = "evaluate",
+    ) -> dict:
         """Evaluate ``policy_dir``; ``on_video(task, seed, frames)`` receives the frames of the first
         ``videos_per_task`` episodes of each task. ``policy_dir = "demonstrator"`` scores the motion planner instead (the
         ceiling row of a table): a seed succeeds when its demonstration, re-executed in the policies' control mode,
@@ -199,21 +226,33 @@ class PolicyEvaluator:
         if demonstrator:
             jobs, method = [(t, seed, False) for t, seed, _ in order], "demo"  # no frames: rendering changes no physics
         else:
-            jobs, method = [(t, seed, policy, self.execute_steps, self.limits[t], k < videos_per_task, self.normalizer_store)
-                            for t, seed, k in order], "evaluate"
+            jobs, method = (
+                [
+                    (t, seed, policy, self.execute_steps, self.limits[t], k < videos_per_task, self.normalizer_store)
+                    for t, seed, k in order
+                ],
+                "evaluate",
+            )
         per_task: dict[str, list[dict]] = {t: [] for t in self.seeds}
         rng, threads = rng_state(), torch.get_num_threads()
         t0 = time.perf_counter()
         try:
-            torch.set_num_threads(1)  # what every Ray worker runs with (EpisodeWorker), so workers=0 gives the same episodes
+            torch.set_num_threads(
+                1
+            )  # what every Ray worker runs with (EpisodeWorker), so workers=0 gives the same episodes
             if self._pool is None:
                 from fvla_rl.collectors.pool import WorkerPool
 
                 self._pool = WorkerPool(*self._pool_args)
-            with tqdm(total=len(jobs), desc=desc, unit="ep", disable=not progress, dynamic_ncols=True, leave=False) as bar:
+            with tqdm(
+                total=len(jobs), desc=desc, unit="ep", disable=not progress, dynamic_ncols=True, leave=False
+            ) as bar:
                 for res in self._pool.run(jobs, method):
-                    per_task[res.task].append(demo_run(res, self.limits[res.task]) if demonstrator else
-                                              {"seed": res.seed, **{k: res.info[k] for k in ("success", "length", "ret")}})
+                    per_task[res.task].append(
+                        demo_run(res, self.limits[res.task])
+                        if demonstrator
+                        else {"seed": res.seed, **{k: res.info[k] for k in ("success", "length", "ret")}}
+                    )
                     if not demonstrator and res.episode is not None and on_video is not None:
                         on_video(res.task, res.seed, res.episode)
                     bar.update(1)
@@ -224,11 +263,13 @@ class PolicyEvaluator:
             torch.set_num_threads(threads)
         for eps in per_task.values():
             eps.sort(key=lambda e: e["seed"])
-        return {"seconds": round(time.perf_counter() - t0, 1),
-                "max_steps": dict(self.limits),  # every result says the limit it was measured at
-                "render": dict(self.render),  # and the rendering it saw
-                "tasks": {t: {**summarize(eps), "max_steps": self.limits[t], "runs": eps} for t, eps in per_task.items()},
-                "overall": summarize([e for eps in per_task.values() for e in eps])}
+        return {
+            "seconds": round(time.perf_counter() - t0, 1),
+            "max_steps": dict(self.limits),  # every result says the limit it was measured at
+            "render": dict(self.render),  # and the rendering it saw
+            "tasks": {t: {**summarize(eps), "max_steps": self.limits[t], "runs": eps} for t, eps in per_task.items()},
+            "overall": summarize([e for eps in per_task.values() for e in eps]),
+        }
 
     def close(self) -> None:
         if self._pool is not None:

@@ -20,8 +20,7 @@ log = logging.getLogger(__name__)
 class WorkerPool:
     """``num_workers`` Ray actors (``num_workers=0``: one worker in this process, no Ray)."""
 
-    def __init__(self, num_workers: int, worker_kwargs: dict, ray_address: str | None = None,
-                 max_restarts: int = 10):
+    def __init__(self, num_workers: int, worker_kwargs: dict, ray_address: str | None = None, max_restarts: int = 10):
         self.num_workers, self.worker_kwargs, self.max_restarts = num_workers, worker_kwargs, max_restarts
         self.restarts = 0
         if num_workers == 0:
@@ -35,8 +34,9 @@ class WorkerPool:
     def _spawn(self, idx: int):
         return self._cls.remote(idx, **self.worker_kwargs)
 
-    def run(self, jobs: Iterable[tuple], method: str, stop=lambda job: False,
-            parallel: int | None = None) -> Iterator[EpisodeResult]:
+    def run(
+        self, jobs: Iterable[tuple], method: str, stop=lambda job: False, parallel: int | None = None
+    ) -> Iterator[EpisodeResult]:
         """Run ``getattr(worker, method)(*job)`` for every job; yield results in completion order.
 
         ``stop(job)`` is asked before a job is dispatched; True skips it (e.g. its task is complete).

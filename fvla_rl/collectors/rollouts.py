@@ -22,10 +22,18 @@ def maniskill_env_fns(task: str, workers: int, make=None, **env_kwargs) -> list[
     return [functools.partial(make, task, **env_kwargs) for _ in range(workers)]
 
 
-def make_ray_collector(env_fns: list[Callable], policy=None, *, policy_factory: Callable | list[Callable] | None = None,
-                       frames_per_batch: int, total_frames: int = -1,
-                       sync: bool = True, ray_address: str | None = None, track_policy_version: bool = False,
-                       trust_policy: bool | None = None):
+def make_ray_collector(
+    env_fns: list[Callable],
+    policy=None,
+    *,
+    policy_factory: Callable | list[Callable] | None = None,
+    frames_per_batch: int,
+    total_frames: int = -1,
+    sync: bool = True,
+    ray_address: str | None = None,
+    track_policy_version: bool = False,
+    trust_policy: bool | None = None,
+):
     """A ``torchrl.collectors.distributed.RayCollector``: one Ray actor (1 CPU) per env constructor of ``env_fns``.
 
     ``frames_per_batch`` counts env steps of the envs (macro-steps for a chunk env) over all workers; with

@@ -40,11 +40,21 @@ class EpisodeWorker:
             default; collect and evaluation pass the store's render settings, so every worker renders alike).
     """
 
-    def __init__(self, worker_id: int, resolution: int = 128, control_mode: str = "pd_ee_delta_pose",
-                 lite_wrist_camera: bool | None = None, render_backend: str | None = None):
+    def __init__(
+        self,
+        worker_id: int,
+        resolution: int = 128,
+        control_mode: str = "pd_ee_delta_pose",
+        lite_wrist_camera: bool | None = None,
+        render_backend: str | None = None,
+    ):
         self.worker_id = worker_id
-        self.env_kwargs = dict(resolution=resolution, control_mode=control_mode, lite_wrist_camera=lite_wrist_camera,
-                               render_backend=render_backend)
+        self.env_kwargs = dict(
+            resolution=resolution,
+            control_mode=control_mode,
+            lite_wrist_camera=lite_wrist_camera,
+            render_backend=render_backend,
+        )
         self._recorders: dict = {}
         self._envs: dict = {}
         self._policies: dict = {}  # (model directory, execute_steps) -> a loaded policy (evaluation)
@@ -63,14 +73,26 @@ class EpisodeWorker:
         if rec is None:
             rec = self._recorders[task, frames] = DemoRecorder(task, **self.env_kwargs, frames=frames)
         res = rec.record(seed)
-        info = dict(planner_success=res.planner_success, converted_success=res.converted_success,
-                    length=res.length, plan_seconds=res.plan_seconds, total_seconds=res.total_seconds,
-                    control_freq=rec.control_freq, privileged_layout=state_layout(rec.task))
+        info = dict(
+            planner_success=res.planner_success,
+            converted_success=res.converted_success,
+            length=res.length,
+            plan_seconds=res.plan_seconds,
+            total_seconds=res.total_seconds,
+            control_freq=rec.control_freq,
+            privileged_layout=state_layout(rec.task),
+        )
         ok = res.episode is not None if frames else res.converted_success
         return EpisodeResult(task, seed, self.worker_id, res.episode, ok, info, time.perf_counter() - t0)
 
-    def rollout(self, task: str, seed: int, policy_factory: Callable, policy_state: dict | None = None,
-                max_steps: int | None = None) -> EpisodeResult:
+    def rollout(
+        self,
+        task: str,
+        seed: int,
+        policy_factory: Callable,
+        policy_state: dict | None = None,
+        max_steps: int | None = None,
+    ) -> EpisodeResult:
         """Roll out a policy (a TensorDict module built by ``policy_factory()``) for one episode.
 
         ``policy_state`` (a state dict) is loaded into the policy first, so a driver can broadcast new
@@ -87,15 +109,29 @@ class EpisodeWorker:
             policy.load_state_dict(policy_state)
         steps = env.max_episode_steps
         with torch.no_grad():
-            traj = env.rollout(steps, policy=policy, break_when_any_done=True, auto_reset=False, tensordict=seeded_reset(env, seed))
+            traj = env.rollout(
+                steps, policy=policy, break_when_any_done=True, auto_reset=False, tensordict=seeded_reset(env, seed)
+            )
         episode = _rollout_to_rows(traj)
         success = bool(episode[keys.NEXT, keys.SUCCESS].any())
-        info = dict(length=episode.batch_size[0], success=success,
-                    ret=float(episode[keys.NEXT, keys.REWARD].sum()), privileged_layout=state_layout(env.task))
+        info = dict(
+            length=episode.batch_size[0],
+            success=success,
+            ret=float(episode[keys.NEXT, keys.REWARD].sum()),
+            privileged_layout=state_layout(env.task),
+        )
         return EpisodeResult(task, seed, self.worker_id, episode, True, info, time.perf_counter() - t0)
 
-    def evaluate(self, task: str, seed: int, policy_dir: str, execute_steps: int, max_steps: int | None = None,
-                 video: bool = False, normalizer_store: str | None = None) -> EpisodeResult:
+    def evaluate(
+        self,
+        task: str,
+        seed: int,
+        policy_dir: str,
+        execute_steps: int,
+        max_steps: int | None = None,
+        video: bool = False,
+        normalizer_store: str | None = None,
+    ) -> EpisodeResult:
         """One closed-loop episode of the policy saved in ``policy_dir`` (:class:`FutureVLAPolicy`): every
         ``execute_steps`` env steps the policy replans, and TorchRL's ``MultiAction`` runs the k steps of the
         chunk as one macro-step. ``seed`` seeds the scene and the flow head's noise, so a job is reproducible.
@@ -122,19 +158,32 @@ class EpisodeWorker:
         key = (policy_dir, execute_steps, read_config(policy_dir)["weights"], task, normalizer_store)
         policy = self._policies.get(key)
         if policy is None:
-            for stale in [k for k in self._policies if k[:2] == key[:2] and k[2] != key[2]]:  # align's eval_every rewrites one directory per eval
+            for stale in [
+                k for k in self._policies if k[:2] == key[:2] and k[2] != key[2]
+            ]:  # align's eval_every rewrites one directory per eval
                 del self._policies[stale]
-            policy = self._policies[key] = FutureVLAPolicy.from_pretrained(policy_dir, execute_steps, generator=torch.Generator(),
-                                                                           task=task, normalizer_store=normalizer_store)
+            policy = self._policies[key] = FutureVLAPolicy.from_pretrained(
+                policy_dir, execute_steps, generator=torch.Generator(), task=task, normalizer_store=normalizer_store
+            )
         policy.generator.manual_seed(seed)
         steps = env.max_episode_steps
         with torch.no_grad():
-            traj = env.rollout(-(-steps // execute_steps), policy=policy, break_when_any_done=True, auto_reset=False,
-                               tensordict=seeded_reset(env, seed))
+            traj = env.rollout(
+                -(-steps // execute_steps),
+                policy=policy,
+                break_when_any_done=True,
+                auto_reset=False,
+                tensordict=seeded_reset(env, seed),
+            )
         length = int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])
         success = bool(traj[keys.NEXT, keys.SUCCESS].any())
-        info = dict(length=length, success=success, ret=float(traj[keys.NEXT, keys.REWARD].sum()), replans=traj.batch_size[0],
-                    max_steps=steps)
+        info = dict(
+            length=length,
+            success=success,
+            ret=float(traj[keys.NEXT, keys.REWARD].sum()),
+            replans=traj.batch_size[0],
+            max_steps=steps,
+        )
         frames = torch.cat([traj[keys.PIXELS], traj[keys.NEXT, keys.PIXELS][-1:]]) if video else None
         return EpisodeResult(task, seed, self.worker_id, frames, True, info, time.perf_counter() - t0)
 

@@ -133,7 +133,9 @@ def window_starts(store: EpisodeStore, episodes: Sequence[int] | None = None, st
     return torch.cat(rows) if rows else torch.zeros(0, dtype=torch.int64)
 
 
-def gather_frames(frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor, ends: torch.Tensor) -> torch.Tensor:
+def gather_frames(
+    frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor, ends: torch.Tensor
+) -> torch.Tensor:
     """``frames[min(starts[:, None] + offsets, ends[:, None] - 1)]`` as ``[B, len(offsets), ...]``, fast on uint8 memmaps.
 
     ``ends [B]`` is each window's episode end (exclusive): frames past it repeat the last frame.
@@ -210,7 +212,9 @@ class ClipSampler:
 
     def sample_starts(self, n: int | None = None) -> torch.Tensor:
         """Storage rows ``[n]`` (default ``[B]``) of window starts, uniform over the frames of the selected episodes."""
-        return self.starts[torch.randint(self.starts.numel(), (self.batch_size if n is None else n,), generator=self._generator)]
+        return self.starts[
+            torch.randint(self.starts.numel(), (self.batch_size if n is None else n,), generator=self._generator)
+        ]
 
     def gather(self, starts: torch.Tensor) -> TensorDict:
         """The clip batch of the windows starting at storage rows ``starts`` ``[B]``."""

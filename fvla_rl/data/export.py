@@ -8,13 +8,16 @@ from fvla_rl import keys
 from fvla_rl.data.store import EpisodeStore, as_numpy_video
 
 
-def export_episode_mp4(store: EpisodeStore, index: int, path: str | Path, fps: float | None = None,
-                       scale: int = 1) -> Path:
+def export_episode_mp4(
+    store: EpisodeStore, index: int, path: str | Path, fps: float | None = None, scale: int = 1
+) -> Path:
     """Write episode ``index`` of ``store`` to ``path`` (mp4v codec); returns the path."""
 
     if not 0 <= index < len(store):
         raise IndexError(f"episode {index} does not exist: the store has {len(store)} episodes (0..{len(store) - 1}).")
-    return write_mp4(as_numpy_video(store.episode(index)[keys.PIXELS]), path, fps or store.meta.control_freq or 20.0, scale)
+    return write_mp4(
+        as_numpy_video(store.episode(index)[keys.PIXELS]), path, fps or store.meta.control_freq or 20.0, scale
+    )
 
 
 def write_mp4(video, path: str | Path, fps: float = 20.0, scale: int = 1) -> Path:

@@ -87,7 +87,9 @@ class WindowCache:
             return True
 
     def damaged(self, why: str) -> CacheError:
-        return CacheError(f"the {self.KIND} at {self.path} is damaged ({why}): delete it (`rm -r {self.path}`) and {self.REBUILD}.")
+        return CacheError(
+            f"the {self.KIND} at {self.path} is damaged ({why}): delete it (`rm -r {self.path}`) and {self.REBUILD}."
+        )
 
     @property
     def meta(self) -> dict:
@@ -107,7 +109,9 @@ class WindowCache:
                 if "bytes" in f and path.stat().st_size != f["bytes"]:
                     raise self.damaged(f"{f['file']} has {path.stat().st_size} bytes, meta.json records {f['bytes']}")
             if sum(s["rows"] for s in shards) != windows:
-                raise self.damaged(f"its shards hold {sum(s['rows'] for s in shards)} rows, meta.json records {windows} windows")
+                raise self.damaged(
+                    f"its shards hold {sum(s['rows'] for s in shards)} rows, meta.json records {windows} windows"
+                )
             self._meta = meta
         return self._meta
 
@@ -118,8 +122,13 @@ class WindowCache:
     def __len__(self) -> int:
         return len(self.index)
 
-    def write(self, batches: Iterable[tuple[torch.Tensor, dict[str, torch.Tensor]]], shard_size: int = 4096,
-               info: dict | None = None, total: int | None = None) -> int:
+    def write(
+        self,
+        batches: Iterable[tuple[torch.Tensor, dict[str, torch.Tensor]]],
+        shard_size: int = 4096,
+        info: dict | None = None,
+        total: int | None = None,
+    ) -> int:
         """Write ``(window_ids [B], {key: [B, ...]})`` batches as this cache (replacing any old one); returns the window count.
 
         ``total`` (the number of windows to come, when known) lets the first batch check the free disk space.
@@ -135,14 +144,18 @@ class WindowCache:
             shard = {k: torch.cat(v).to(self.dtype).contiguous() for k, v in buf.items()}
             name = f"shard-{len(shards):05d}.pt"
             atomic_write(tmp / name, lambda f: torch.save(shard, f))
-            shards.append({"file": name, "rows": next(iter(shard.values())).shape[0], "bytes": (tmp / name).stat().st_size})
+            shards.append(
+                {"file": name, "rows": next(iter(shard.values())).shape[0], "bytes": (tmp / name).stat().st_size}
+            )
             buf.clear()
 
         for ids, tensors in batches:
             if not shapes:
                 shapes = {k: list(v.shape[1:]) for k, v in tensors.items()}
                 if total is not None:
-                    _check_free_space(tmp, total * sum(math.prod(s) for s in shapes.values()) * self.dtype.itemsize, self)
+                    _check_free_space(
+                        tmp, total * sum(math.prod(s) for s in shapes.values()) * self.dtype.itemsize, self
+                    )
             for k, v in tensors.items():
                 buf.setdefault(k, []).append(v.detach().cpu())
             all_ids.append(torch.as_tensor(ids, dtype=torch.int64).reshape(-1))
@@ -155,8 +168,14 @@ class WindowCache:
         if ids.unique().numel() != ids.numel():
             raise ValueError(f"window ids passed to {type(self).__name__} must be unique")
         atomic_write(tmp / "ids.pt", lambda f: torch.save(ids, f))
-        meta = {"fingerprint": self.fingerprint, "dtype": str(self.dtype).removeprefix("torch."), "shards": shards,
-                "shapes": shapes, "windows": int(ids.numel()), "info": info or {}}
+        meta = {
+            "fingerprint": self.fingerprint,
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "shards": shards,
+            "shapes": shapes,
+            "windows": int(ids.numel()),
+            "info": info or {},
+        }
         atomic_write_json(tmp / "meta.json", meta)
         shutil.rmtree(self.path, ignore_errors=True)
         tmp.rename(self.path)  # the commit point: a cache is either complete or absent
@@ -190,7 +209,9 @@ class WindowCache:
                 t = shard.get(key) if isinstance(shard, dict) else None
                 want = [meta["shards"][s]["rows"], *shape]
                 if t is None or list(t.shape) != want:
-                    raise self.damaged(f"{self._files[s]}: {key} is {None if t is None else list(t.shape)}, meta.json records {want}")
+                    raise self.damaged(
+                        f"{self._files[s]}: {key} is {None if t is None else list(t.shape)}, meta.json records {want}"
+                    )
             self._shards[s] = shard
         return self._shards[s]
 
@@ -212,7 +233,10 @@ class WindowCache:
         except KeyError as e:
             stride = f" (built with cache_stride={self.info['stride']})" if "stride" in self.info else ""
             raise KeyError(f"window id {e.args[0]} is not in the {self.KIND} {self.path}{stride}") from None
-        out = {key: torch.stack([self._shard(s)[key][r] for s, r in locs]).float() for key in (fields or self.meta["shapes"])}
+        out = {
+            key: torch.stack([self._shard(s)[key][r] for s, r in locs]).float()
+            for key in (fields or self.meta["shapes"])
+        }
         return TensorDict(out, batch_size=[len(locs)])
 
     def ids(self) -> torch.Tensor:
@@ -223,8 +247,10 @@ class WindowCache:
 def _check_free_space(path: Path, needed: int, cache: WindowCache) -> None:
     free = shutil.disk_usage(path).free
     if free < needed * 1.05:
-        raise CacheError(f"disk full: the {cache.KIND} {cache.path} needs {needed / 2**20:.1f} MiB, {free / 2**20:.1f} MiB are free "
-                         f"at {path}; free some space and rerun.")
+        raise CacheError(
+            f"disk full: the {cache.KIND} {cache.path} needs {needed / 2**20:.1f} MiB, {free / 2**20:.1f} MiB are free "
+            f"at {path}; free some space and rerun."
+        )
 
 
 class LatentCache(WindowCache):
@@ -234,8 +260,14 @@ class LatentCache(WindowCache):
     KIND = "latent cache"
     REBUILD = "rebuild it with `fvla tokenizer`"
 
-    def build(self, batches: Iterable[tuple[torch.Tensor, torch.Tensor]], tokenizer, shard_size: int = 4096,
-              info: dict | None = None, total: int | None = None) -> int:
+    def build(
+        self,
+        batches: Iterable[tuple[torch.Tensor, torch.Tensor]],
+        tokenizer,
+        shard_size: int = 4096,
+        info: dict | None = None,
+        total: int | None = None,
+    ) -> int:
         """Tokenize ``(window_ids [B], clip_pixels [B, T, V, 3, R, R] uint8)`` batches and write the cache.
 
         Returns the number of windows written. The cache's fingerprint must be the tokenizer's, optionally
@@ -243,7 +275,9 @@ class LatentCache(WindowCache):
         is kept in ``meta.json``.
         """
         if not self.fingerprint.startswith(tokenizer.fingerprint()):
-            raise ValueError("the tokenizer's fingerprint differs from this cache's: open LatentCache(root, tokenizer.fingerprint())")
+            raise ValueError(
+                "the tokenizer's fingerprint differs from this cache's: open LatentCache(root, tokenizer.fingerprint())"
+            )
 
         def tokenized():
             for ids, clip_pixels in batches:
@@ -263,9 +297,17 @@ def rebuild_command(store: EpisodeStore, stride: int) -> str:
     return f"fvla tokenizer store={store.path} cache_stride={stride}"
 
 
-def build_store_cache(store: EpisodeStore, sampler: ClipSampler, tokenizer, stride: int = 1, batch_size: int = 32,
-                      root: str | Path | None = None, dtype: torch.dtype = torch.float16, info: dict | None = None,
-                      progress: bool = False) -> tuple[LatentCache, bool]:
+def build_store_cache(
+    store: EpisodeStore,
+    sampler: ClipSampler,
+    tokenizer,
+    stride: int = 1,
+    batch_size: int = 32,
+    root: str | Path | None = None,
+    dtype: torch.dtype = torch.float16,
+    info: dict | None = None,
+    progress: bool = False,
+) -> tuple[LatentCache, bool]:
     """Tokenize the windows ``window_starts(store, stride=stride)`` into ``<store>/latents/latents-<fingerprint>``.
 
     Pixels come from ``sampler.gather`` (a pixel-returning :class:`~fvla_rl.data.clips.ClipSampler`; its
@@ -275,7 +317,11 @@ def build_store_cache(store: EpisodeStore, sampler: ClipSampler, tokenizer, stri
     ``info`` is stored in ``meta.json`` with ``stride`` and ``store_frames`` (and the tokenizer's
     ``weights_fingerprint`` when it has one, for :func:`prune_replaced_caches`).
     """
-    cache = LatentCache(Path(root) if root is not None else Path(store.path) / "latents", cache_fingerprint(tokenizer, sampler.offsets), dtype)
+    cache = LatentCache(
+        Path(root) if root is not None else Path(store.path) / "latents",
+        cache_fingerprint(tokenizer, sampler.offsets),
+        dtype,
+    )
     rows = window_starts(store, stride=stride)
     if cache.exists:
         try:
@@ -285,17 +331,30 @@ def build_store_cache(store: EpisodeStore, sampler: ClipSampler, tokenizer, stri
         else:
             if not missing and have == dtype:
                 return cache, False
-            why = (f"it holds {have} tokens, {dtype} were asked for" if not missing else
-                   f"it was built with cache_stride={cache.info.get('stride')} over {cache.info.get('store_frames')} "
-                   f"frames and lacks {len(missing)} of the {rows.numel()} windows of stride {stride}")
+            why = (
+                f"it holds {have} tokens, {dtype} were asked for"
+                if not missing
+                else f"it was built with cache_stride={cache.info.get('stride')} over {cache.info.get('store_frames')} "
+                f"frames and lacks {len(missing)} of the {rows.numel()} windows of stride {stride}"
+            )
         log.warning("rebuilding the latent cache %s: %s", cache.path, why)
-    info = {"stride": stride, "store_frames": store.num_frames, **({"weights_fingerprint": tokenizer.weights_fingerprint()}
-            if hasattr(tokenizer, "weights_fingerprint") else {}), **(info or {})}
+    info = {
+        "stride": stride,
+        "store_frames": store.num_frames,
+        **(
+            {"weights_fingerprint": tokenizer.weights_fingerprint()}
+            if hasattr(tokenizer, "weights_fingerprint")
+            else {}
+        ),
+        **(info or {}),
+    }
 
     def batches():
         from tqdm.auto import tqdm
 
-        with tqdm(total=rows.numel(), desc="latent cache", unit="clip", disable=not progress, dynamic_ncols=True) as bar:
+        with tqdm(
+            total=rows.numel(), desc="latent cache", unit="clip", disable=not progress, dynamic_ncols=True
+        ) as bar:
             for i in range(0, rows.numel(), batch_size):
                 ids = rows[i : i + batch_size]
                 yield ids, sampler.gather(ids)[keys.CLIP_PIXELS]
@@ -322,8 +381,11 @@ def prune_replaced_caches(cache: LatentCache) -> list[Path]:
             other = json.loads((p / "meta.json").read_text()).get("info", {})
         except (OSError, json.JSONDecodeError):
             continue
-        if p != cache.path and other.get("tokenizer_dir") == mine["tokenizer_dir"] and \
-                other.get("weights_fingerprint") not in (None, mine["weights_fingerprint"]):
+        if (
+            p != cache.path
+            and other.get("tokenizer_dir") == mine["tokenizer_dir"]
+            and other.get("weights_fingerprint") not in (None, mine["weights_fingerprint"])
+        ):
             shutil.rmtree(p, ignore_errors=True)
             removed.append(p)
     return removed
@@ -343,7 +405,9 @@ class CachedClipSampler:
         built = cache.info.get("stride")
         stride = stride if stride is not None else built
         if stride is None:
-            raise ValueError(f"the latent cache {cache.path} does not record its stride: pass stride= (the cache_stride it was built with).")
+            raise ValueError(
+                f"the latent cache {cache.path} does not record its stride: pass stride= (the cache_stride it was built with)."
+            )
         self.sampler, self.cache, self.stride = sampler, cache, int(stride)
         self._episode_start = torch.zeros(max(e.id for e in store.meta.episodes) + 1, dtype=torch.int64)
         for e in store.meta.episodes:
@@ -373,26 +437,44 @@ class CachedClipSampler:
             yield self.sample()
 
 
-def store_latent_cache(store: EpisodeStore, tokenizer, horizon: int, frames: int | None,
-                       tokenizer_dir: str | None = None) -> LatentCache:
+def store_latent_cache(
+    store: EpisodeStore, tokenizer, horizon: int, frames: int | None, tokenizer_dir: str | None = None
+) -> LatentCache:
     """The store's latent cache of ``tokenizer`` for this frame strategy; refuses, with the command that builds it, when
     absent. ``tokenizer_dir``: where ``tokenizer`` was loaded from; when it is not the store's own fitted one (another
     store's, in a mixture), the command caches this store with it instead of fitting a new one."""
     root = Path(store.path) / "latents"
     cache = LatentCache(root, cache_fingerprint(tokenizer, frame_offsets(horizon, frames)))
     if not cache.exists:
-        own = tokenizer_dir is None or Path(tokenizer_dir).resolve() == (Path(store.path) / "tokenizer" / "compact").resolve()
+        own = (
+            tokenizer_dir is None
+            or Path(tokenizer_dir).resolve() == (Path(store.path) / "tokenizer" / "compact").resolve()
+        )
         # preset=wan2.2 is the stage's "load pretrained_path, fit nothing" path; it loads a fitted compact VAE too
         reuse = "" if own else f" preset=wan2.2 pretrained_path={tokenizer_dir}"
-        raise FileNotFoundError(f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
-                                f"with `fvla tokenizer store={store.path}{reuse} horizon={horizon}"
-                                + (f" frames={frames}" if frames else "") + "`, or train with tokens=pixels (VAE in the loop).")
+        raise FileNotFoundError(
+            f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}) under {root}: build it "
+            f"with `fvla tokenizer store={store.path}{reuse} horizon={horizon}"
+            + (f" frames={frames}" if frames else "")
+            + "`, or train with tokens=pixels (VAE in the loop)."
+        )
     return cache
 
 
-def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, horizon: int, frames: int | None,
-                     tokens: str = "cache", generator: torch.Generator | None = None, pixels: bool = False,
-                     cache: WindowCache | None = None, tokenizer_dir: str | None = None, stride: int | None = None):
+def make_clip_source(
+    store: EpisodeStore,
+    tokenizer,
+    episodes,
+    batch_size: int,
+    horizon: int,
+    frames: int | None,
+    tokens: str = "cache",
+    generator: torch.Generator | None = None,
+    pixels: bool = False,
+    cache: WindowCache | None = None,
+    tokenizer_dir: str | None = None,
+    stride: int | None = None,
+):
     """Clip batches of ``episodes`` for a training stage: ``tokens="cache"`` reads ``clip_tokens`` /
     ``recon_target`` from the store's latent cache of ``tokenizer`` (refusing, with the command that builds
     it, when there is none), or what ``cache`` holds instead (e.g. a
@@ -405,8 +487,17 @@ def make_clip_source(store: EpisodeStore, tokenizer, episodes, batch_size: int, 
     if tokens == "cache":
         cache = cache if cache is not None else store_latent_cache(store, tokenizer, horizon, frames, tokenizer_dir)
         stride = stride or cache.info.get("stride") or 1
-    sampler = ClipSampler(store, batch_size=batch_size, horizon=horizon, frames=frames, pixels=pixels or tokens == "pixels",
-                          generator=generator, episodes=episodes, stride=stride or 1, clip_pixels=tokens == "pixels")
+    sampler = ClipSampler(
+        store,
+        batch_size=batch_size,
+        horizon=horizon,
+        frames=frames,
+        pixels=pixels or tokens == "pixels",
+        generator=generator,
+        episodes=episodes,
+        stride=stride or 1,
+        clip_pixels=tokens == "pixels",
+    )
     if tokens in ("pixels", "none"):
         return sampler
     return CachedClipSampler(sampler, cache, store, stride)

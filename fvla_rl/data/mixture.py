@@ -48,8 +48,10 @@ class StoreSpec:
 
     def __post_init__(self):
         if not (isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight > 0):
-            raise ValueError(f"the weight of store {self.path} must be a positive number, got {self.weight!r}: weights are "
-                             "relative sampling rates (0.7 and 0.3, or 7 and 3, mix the same way); drop a store instead of weighting it 0.")
+            raise ValueError(
+                f"the weight of store {self.path} must be a positive number, got {self.weight!r}: weights are "
+                "relative sampling rates (0.7 and 0.3, or 7 and 3, mix the same way); drop a store instead of weighting it 0."
+            )
 
 
 def store_specs(store: str, stores: list) -> list[StoreSpec]:
@@ -65,24 +67,33 @@ def store_specs(store: str, stores: list) -> list[StoreSpec]:
 def geometry(store: EpisodeStore) -> dict:
     """What a mixture's stores must share: frame resolution, number of camera views, action dim."""
     schema = store.meta.row_schema
-    return {"resolution": store.meta.resolution, "views": int(schema[keys.PIXELS][0][0]) if keys.PIXELS in schema else len(store.meta.views),
-            "action_dim": int(schema[keys.ACTION][0][-1]) if keys.ACTION in schema else None}
+    return {
+        "resolution": store.meta.resolution,
+        "views": int(schema[keys.PIXELS][0][0]) if keys.PIXELS in schema else len(store.meta.views),
+        "action_dim": int(schema[keys.ACTION][0][-1]) if keys.ACTION in schema else None,
+    }
 
 
 def check_compatible(stores: list[EpisodeStore]) -> None:
     """Refuse stores one model cannot train on together, saying what differs and what to do."""
     first = geometry(stores[0])
-    fixes = {"resolution": "re-import or re-collect one of them at the other's resolution (`fvla import-lerobot ... --resolution R`, "
-                           "`fvla collect ... resolution=R`)",
-             "views": "give every store two views (an import duplicates a single camera into both)",
-             "action_dim": "mix only stores whose actions have the same dimension (the action head predicts one A)"}
+    fixes = {
+        "resolution": "re-import or re-collect one of them at the other's resolution (`fvla import-lerobot ... --resolution R`, "
+        "`fvla collect ... resolution=R`)",
+        "views": "give every store two views (an import duplicates a single camera into both)",
+        "action_dim": "mix only stores whose actions have the same dimension (the action head predicts one A)",
+    }
     for s in stores[1:]:
         g = geometry(s)
         bad = [k for k in first if g[k] != first[k]]
         if bad:
-            raise StoreError(f"the stores {stores[0].path} and {s.path} cannot be mixed: "
-                             + "; ".join(f"{k} {first[k]} vs {g[k]}" for k in bad) + ". To fix: "
-                             + "; ".join(fixes[k] for k in bad) + ".")
+            raise StoreError(
+                f"the stores {stores[0].path} and {s.path} cannot be mixed: "
+                + "; ".join(f"{k} {first[k]} vs {g[k]}" for k in bad)
+                + ". To fix: "
+                + "; ".join(fixes[k] for k in bad)
+                + "."
+            )
 
 
 class MixtureSource:
@@ -93,8 +104,15 @@ class MixtureSource:
     last call (what the stages log).
     """
 
-    def __init__(self, sources: list, weights: list[float], batch_size: int, generator: torch.Generator | None,
-                 names: list[str], drop: tuple = ()):
+    def __init__(
+        self,
+        sources: list,
+        weights: list[float],
+        batch_size: int,
+        generator: torch.Generator | None,
+        names: list[str],
+        drop: tuple = (),
+    ):
         if len(sources) != len(weights) or len(sources) != len(names):
             raise ValueError("MixtureSource needs one weight and one name per source")
         w = torch.as_tensor(weights, dtype=torch.float64)
@@ -152,19 +170,43 @@ class StoreMixture:
     def tasks(self, i: int) -> list[str]:
         return list(self.stores[i].meta.tasks)
 
-    def clip_source(self, tokenizer, split: str, batch_size: int, horizon: int, frames: int | None, tokens: str,
-                    generator: torch.Generator | None, pixels: bool = False, tokenizer_dir: str | None = None,
-                    caches: list | None = None, stride: int | None = None):
+    def clip_source(
+        self,
+        tokenizer,
+        split: str,
+        batch_size: int,
+        horizon: int,
+        frames: int | None,
+        tokens: str,
+        generator: torch.Generator | None,
+        pixels: bool = False,
+        tokenizer_dir: str | None = None,
+        caches: list | None = None,
+        stride: int | None = None,
+    ):
         """Clip batches of the ``split`` ("train" or "held_out": the held-out episodes, or the training ones of a
         store that holds none out) of every store: :func:`~fvla_rl.data.latents.make_clip_source` per store,
         mixed by weight when there are several (one ``generator`` for every draw). ``caches``: per store, what to read
         instead of its latent cache (e.g. its teacher-embedding cache)."""
         if split not in ("train", "held_out"):
             raise ValueError(f"split must be 'train' or 'held_out', got {split!r}")
-        sources = [make_clip_source(s, tokenizer, train if split == "train" else (held or train), batch_size, horizon, frames,
-                                    tokens, generator, pixels, cache=None if caches is None else caches[i], tokenizer_dir=tokenizer_dir,
-                                    stride=stride)
-                   for i, (s, (train, held)) in enumerate(zip(self.stores, self.splits))]
+        sources = [
+            make_clip_source(
+                s,
+                tokenizer,
+                train if split == "train" else (held or train),
+                batch_size,
+                horizon,
+                frames,
+                tokens,
+                generator,
+                pixels,
+                cache=None if caches is None else caches[i],
+                tokenizer_dir=tokenizer_dir,
+                stride=stride,
+            )
+            for i, (s, (train, held)) in enumerate(zip(self.stores, self.splits))
+        ]
         if not self.is_mixture:
             return sources[0]
         return MixtureSource(sources, self.weights, batch_size, generator, self.names, self.unshared)
@@ -174,7 +216,9 @@ class StoreMixture:
         shapes = {}
         for s in self.stores:
             schema = s.meta.row_schema
-            shapes.setdefault(keys.PROPRIO, set()).add(tuple(schema[keys.PROPRIO][0]) if keys.PROPRIO in schema else None)
+            shapes.setdefault(keys.PROPRIO, set()).add(
+                tuple(schema[keys.PROPRIO][0]) if keys.PROPRIO in schema else None
+            )
         out = tuple(k for k, v in shapes.items() if len(v) > 1)
         if out:
             log.warning("the stores' %s differ (%s): mixture batches carry none", out, shapes)
@@ -185,8 +229,12 @@ class StoreMixture:
         if not self.is_mixture:
             train, held = self.splits[0]
             return {"train_episodes": train, "held_out_episodes": held}
-        return {"stores": [{"name": n, "path": str(s.path), "weight": w, "train_episodes": tr, "held_out_episodes": he}
-                           for n, s, w, (tr, he) in zip(self.names, self.stores, self.weights, self.splits)]}
+        return {
+            "stores": [
+                {"name": n, "path": str(s.path), "weight": w, "train_episodes": tr, "held_out_episodes": he}
+                for n, s, w, (tr, he) in zip(self.names, self.stores, self.weights, self.splits)
+            ]
+        }
 
 
 def store_names(stores: list[EpisodeStore]) -> list[str]:

@@ -288,9 +288,7 @@ class EpisodeStore:
         _refuse_file(path)
         meta_file = path / META
         if not meta_file.exists():
-            hint = (
-                f"the directory exists but has no {META}" if path.exists() else "the directory does not exist"
-            )
+            hint = f"the directory exists but has no {META}" if path.exists() else "the directory does not exist"
             raise StoreError(
                 f"no episode store at {path} ({hint}). Create one with `fvla collect store={path}` "
                 "or import a dataset with `fvla import-lerobot`."
@@ -319,7 +317,12 @@ class EpisodeStore:
         self.close()
 
     def _check_compatible(self, meta: StoreMeta) -> None:
-        if not self.meta.episodes and not self.meta.failed_seeds and not self.meta.refused_seeds and not self.meta.num_frames:
+        if (
+            not self.meta.episodes
+            and not self.meta.failed_seeds
+            and not self.meta.refused_seeds
+            and not self.meta.num_frames
+        ):
             for name in ("resolution", "control_mode", "max_frames", "views"):
                 setattr(self.meta, name, getattr(meta, name))
             self.meta.row_schema = {}
@@ -396,8 +399,9 @@ class EpisodeStore:
                 continue
             with open(c.file, "r+b" if self.writable else "rb") as f:
                 # ACCESS_COPY: a reader's mapping is private, so nothing it does reaches the file
-                mm = mmap.mmap(f.fileno(), rows * c.row_bytes,
-                               access=mmap.ACCESS_WRITE if self.writable else mmap.ACCESS_COPY)
+                mm = mmap.mmap(
+                    f.fileno(), rows * c.row_bytes, access=mmap.ACCESS_WRITE if self.writable else mmap.ACCESS_COPY
+                )
             self._mmaps[_key_name(c.key)] = mm
             data[c.key] = torch.frombuffer(mm, dtype=c.dtype).view(rows, *c.shape)
         return TensorDict(data, batch_size=[rows])
@@ -475,14 +479,19 @@ class EpisodeStore:
                 self.meta.row_schema = schema
                 self._attach_frames()  # creates the frame files of a store's first episode
             elif schema != self.meta.row_schema:
-                diff = {k: (self.meta.row_schema.get(k), schema.get(k)) for k in set(schema) | set(self.meta.row_schema)
-                        if self.meta.row_schema.get(k) != schema.get(k)}
+                diff = {
+                    k: (self.meta.row_schema.get(k), schema.get(k))
+                    for k in set(schema) | set(self.meta.row_schema)
+                    if self.meta.row_schema.get(k) != schema.get(k)
+                }
                 raise StoreError(f"episode layout differs from the store's (key: (store, episode)): {diff}")
             self._record_privileged_layout(rows, task, privileged_layout)
             self._reserve(start, length)
             self._frames[start : start + length] = rows
             self._flush(start, length)
-            success = bool(rows[keys.NEXT, keys.SUCCESS].any()) if (keys.NEXT, keys.SUCCESS) in rows.keys(True) else False
+            success = (
+                bool(rows[keys.NEXT, keys.SUCCESS].any()) if (keys.NEXT, keys.SUCCESS) in rows.keys(True) else False
+            )
             rec = EpisodeRecord(ep_id, task, start, length, seed, worker, source, success)
             self.meta.episodes.append(rec)
             self.meta.num_frames = start + length
@@ -526,14 +535,18 @@ class EpisodeStore:
     def _record_privileged_layout(self, rows, task: str, layout: dict[str, list[int]] | None) -> None:
         if keys.PRIVILEGED_STATE not in rows.keys():
             if layout is not None:
-                raise StoreError(f"a privileged_layout was given for {task} but the episode has no {keys.PRIVILEGED_STATE!r}.")
+                raise StoreError(
+                    f"a privileged_layout was given for {task} but the episode has no {keys.PRIVILEGED_STATE!r}."
+                )
             return
         dim = int(rows[keys.PRIVILEGED_STATE].shape[-1])
         known = (self.meta.privileged_state or {}).get("tasks", {}).get(task)
         layout = layout or known
         if layout is None:
-            raise StoreError(f"the episode of {task} has {keys.PRIVILEGED_STATE!r} but no privileged_layout was given: "
-                             "pass privileged_layout=fvla_rl.envs.privileged.state_layout(task).")
+            raise StoreError(
+                f"the episode of {task} has {keys.PRIVILEGED_STATE!r} but no privileged_layout was given: "
+                "pass privileged_layout=fvla_rl.envs.privileged.state_layout(task)."
+            )
         layout = {k: [int(a), int(b)] for k, (a, b) in layout.items()}
         if known is not None and known != layout:
             raise StoreError(f"the privileged_layout of {task} differs from the store's: {layout} vs {known}.")
@@ -666,8 +679,11 @@ class EpisodeStore:
         for t in per_task.values():
             t["sources"] = sorted(t["sources"])
             t["mean_length"] = t["frames"] / max(t["episodes"], 1)
-        disk = sum(f.stat().st_blocks * 512 for f in (self.path / FRAMES).rglob("*") if f.is_file()) if (
-            self.path / FRAMES).exists() else 0
+        disk = (
+            sum(f.stat().st_blocks * 512 for f in (self.path / FRAMES).rglob("*") if f.is_file())
+            if (self.path / FRAMES).exists()
+            else 0
+        )
         return {
             "path": str(self.path),
             "episodes": len(self.meta.episodes),
@@ -698,7 +714,9 @@ def _read_meta(meta_file: Path) -> StoreMeta:
             "restore meta.json from a backup, or re-collect into a new store."
         ) from exc
     if meta.format_version != FORMAT_VERSION:
-        raise StoreError(f"{meta_file.parent} has store format {meta.format_version}, this fvla_rl reads {FORMAT_VERSION}.")
+        raise StoreError(
+            f"{meta_file.parent} has store format {meta.format_version}, this fvla_rl reads {FORMAT_VERSION}."
+        )
     end = 0
     for e in meta.episodes:
         if e.start != end or e.length <= 0:
@@ -742,8 +760,12 @@ def format_summary(summary: dict) -> str:
         + (f" @ {summary['control_freq']:g} Hz" if summary.get("control_freq") else "")
         + f", {summary['disk_bytes'] / 2**20:.1f} MiB on disk (capacity {summary['max_frames']} frames)",
         "render: "
-        + (f"{summary['render']['render_backend']}, lite wrist camera "
-           f"{'on' if summary['render']['lite_wrist_camera'] else 'off'}" if summary.get("render") else "not recorded"),
+        + (
+            f"{summary['render']['render_backend']}, lite wrist camera "
+            f"{'on' if summary['render']['lite_wrist_camera'] else 'off'}"
+            if summary.get("render")
+            else "not recorded"
+        ),
         f"{'task':<22}{'episodes':>9}{'frames':>9}{'mean len':>10}{'success':>9}  source",
     ]
     for task, t in sorted(summary["tasks"].items()):

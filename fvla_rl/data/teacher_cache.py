@@ -56,7 +56,9 @@ def latents_digest(latents: LatentCache) -> str:
 
 def teacher_cache_fingerprint(teacher, latents: LatentCache) -> str:
     """The teacher's fingerprint (weights, config, target_tokens) + the latent cache's fingerprint and meta digest."""
-    return hashlib.sha256(json.dumps([teacher.fingerprint(), latents.fingerprint, latents_digest(latents)]).encode()).hexdigest()[:20]
+    return hashlib.sha256(
+        json.dumps([teacher.fingerprint(), latents.fingerprint, latents_digest(latents)]).encode()
+    ).hexdigest()[:20]
 
 
 def teacher_cache_root(latents: LatentCache) -> Path:
@@ -68,8 +70,14 @@ def open_teacher_cache(teacher, latents: LatentCache, dtype: torch.dtype = torch
     return TeacherCache(teacher_cache_root(latents), teacher_cache_fingerprint(teacher, latents), dtype)
 
 
-def build_teacher_cache(teacher: Callable[[torch.Tensor], torch.Tensor], latents: LatentCache, dtype: torch.dtype = torch.float16,
-                        batch_size: int = 64, device: str | torch.device = "cpu", progress: bool = False) -> tuple[TeacherCache, bool]:
+def build_teacher_cache(
+    teacher: Callable[[torch.Tensor], torch.Tensor],
+    latents: LatentCache,
+    dtype: torch.dtype = torch.float16,
+    batch_size: int = 64,
+    device: str | torch.device = "cpu",
+    progress: bool = False,
+) -> tuple[TeacherCache, bool]:
     """M_f of every window of ``latents`` into ``<store>/teacher_cache/<fingerprint>/``; returns ``(cache, built)``.
 
     ``teacher``: ``clip_tokens [B, N, C] -> [B, N_a, D]`` with a ``fingerprint()`` (the frozen
@@ -90,14 +98,23 @@ def build_teacher_cache(teacher: Callable[[torch.Tensor], torch.Tensor], latents
                 why = str(e)
             log.warning("rebuilding the teacher-embedding cache %s: %s", cache.path, why)
         ids = latents.ids()
-        info = {"stride": latents.info.get("stride"), "store_frames": latents.info.get("store_frames"),
-                "teacher": teacher.fingerprint(), "latents": latents.fingerprint, "latents_meta": latents_digest(latents)}
+        info = {
+            "stride": latents.info.get("stride"),
+            "store_frames": latents.info.get("store_frames"),
+            "teacher": teacher.fingerprint(),
+            "latents": latents.fingerprint,
+            "latents_meta": latents_digest(latents),
+        }
 
         def embedded():
             from tqdm.auto import tqdm
 
-            with tqdm(total=ids.numel(), desc="teacher cache", unit="clip", disable=not progress, dynamic_ncols=True) as bar, \
-                    torch.no_grad():
+            with (
+                tqdm(
+                    total=ids.numel(), desc="teacher cache", unit="clip", disable=not progress, dynamic_ncols=True
+                ) as bar,
+                torch.no_grad(),
+            ):
                 for i in range(0, ids.numel(), batch_size):
                     chunk = ids[i : i + batch_size]
                     tokens = latents.get(chunk, [keys.CLIP_TOKENS])[keys.CLIP_TOKENS].to(device)

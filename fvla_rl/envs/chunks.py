@@ -51,10 +51,21 @@ def _chunk_discount_cls():
     return ChunkDiscount
 
 
-def make_chunk_env(task: str, *, execute_steps: int, gamma: float, reward_mode: str = "normalized_dense",
-                   resolution: int = 64, control_mode: str = "pd_ee_delta_pose", lite_wrist_camera: bool | None = None,
-                   max_episode_steps: int | None = None, seed: int | None = None, num_envs: int = 1, device: str | None = None,
-                   render_backend: str | None = None):
+def make_chunk_env(
+    task: str,
+    *,
+    execute_steps: int,
+    gamma: float,
+    reward_mode: str = "normalized_dense",
+    resolution: int = 64,
+    control_mode: str = "pd_ee_delta_pose",
+    lite_wrist_camera: bool | None = None,
+    max_episode_steps: int | None = None,
+    seed: int | None = None,
+    num_envs: int = 1,
+    device: str | None = None,
+    render_backend: str | None = None,
+):
     """The macro-step TorchRL env of ``task`` (module docstring); ``.task`` and ``.max_episode_steps`` as make_env's.
 
     ``seed``: reset once with it, which seeds ManiSkill's own episode RNG, so the scenes of the resets that follow
@@ -63,15 +74,25 @@ def make_chunk_env(task: str, *, execute_steps: int, gamma: float, reward_mode: 
     from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
 
     if reward_mode not in REWARD_MODES:
-        raise ValueError(f"reward_mode must be one of {REWARD_MODES} (sparse: 1 on success; normalized_dense: "
-                         f"ManiSkill's shaped reward in [0, 1] per step), got {reward_mode!r}")
+        raise ValueError(
+            f"reward_mode must be one of {REWARD_MODES} (sparse: 1 on success; normalized_dense: "
+            f"ManiSkill's shaped reward in [0, 1] per step), got {reward_mode!r}"
+        )
     if execute_steps < 1:
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
-    env = make_env(task, resolution=resolution, control_mode=control_mode, lite_wrist_camera=lite_wrist_camera,
-                   max_episode_steps=max_episode_steps, reward_mode=reward_mode, num_envs=num_envs, device=device,
-                   render_backend=render_backend)
+    env = make_env(
+        task,
+        resolution=resolution,
+        control_mode=control_mode,
+        lite_wrist_camera=lite_wrist_camera,
+        max_episode_steps=max_episode_steps,
+        reward_mode=reward_mode,
+        num_envs=num_envs,
+        device=device,
+        render_backend=render_backend,
+    )
     task_name, limit = env.task, env.max_episode_steps
     env.append_transform(StepCounter(step_count_key=keys.STEP_COUNT))
     env.append_transform(RewardSum(in_keys=[keys.REWARD], out_keys=[keys.EPISODE_REWARD]))
@@ -92,6 +113,8 @@ def executed_steps(batch, execute_steps: int) -> torch.Tensor:
     done = batch.get((keys.NEXT, keys.DONE)).squeeze(-1)
     bad = (~done & (n != execute_steps)) | (n < 1) | (n > execute_steps)
     if bad.any():
-        raise RuntimeError(f"macro-steps ran {n[bad].unique().tolist()} env steps, expected {execute_steps} "
-                           "(fewer only when the episode ended): was the env built by make_chunk_env with this execute_steps?")
+        raise RuntimeError(
+            f"macro-steps ran {n[bad].unique().tolist()} env steps, expected {execute_steps} "
+            "(fewer only when the episode ended): was the env built by make_chunk_env with this execute_steps?"
+        )
     return n

@@ -166,8 +166,10 @@ def demo_refusal(episode, min_demo_steps: int) -> str | None:
     """
     length = int(episode.batch_size[0])
     if length < min_demo_steps:
-        return (f"succeeded after {length} step(s), fewer than min_demo_steps={min_demo_steps}: the scene was solved "
-                "at or near reset, so the episode shows nothing to imitate")
+        return (
+            f"succeeded after {length} step(s), fewer than min_demo_steps={min_demo_steps}: the scene was solved "
+            "at or near reset, so the episode shows nothing to imitate"
+        )
     return None
 
 
@@ -420,5 +422,12 @@ class DemoRecorder:
         )
 
 
-__all__ = ["DemoRecorder", "DemoResult", "SUPPORTED_DEMO_TASKS", "demo_refusal", "supported_task", "solution_for",
-           "PROPRIO_DIM"]
+__all__ = [
+    "DemoRecorder",
+    "DemoResult",
+    "SUPPORTED_DEMO_TASKS",
+    "demo_refusal",
+    "supported_task",
+    "solution_for",
+    "PROPRIO_DIM",
+]

@@ -48,7 +48,11 @@ from fvla_rl.envs import privileged
 # camera; ManiSkill's own RGB baselines read it this way), zeros where the task gives none in its visual obs modes
 # (PushCube's target is drawn in the scene). A store collected before the goal was appended holds the first 18 and its
 # policies read those (fvla_rl.models.policy.read_observation).
-PROPRIO_FIELDS = {"qpos": [0, 9], "qvel": [9, 18], "goal_pos": [18, 21]}  # recorded in the store (StoreMeta.proprio_fields)
+PROPRIO_FIELDS = {
+    "qpos": [0, 9],
+    "qvel": [9, 18],
+    "goal_pos": [18, 21],
+}  # recorded in the store (StoreMeta.proprio_fields)
 PROPRIO_DIM = PROPRIO_FIELDS["goal_pos"][1]
 GOAL_DIM = PROPRIO_DIM - PROPRIO_FIELDS["goal_pos"][0]
 GOAL_FIELDS = ("goal_pos",)  # what the task asks for, not the robot's state: proprio_dropout keeps them
@@ -202,10 +206,14 @@ def render_settings(lite_wrist_camera: bool | None = None, render_backend: str |
     ``sapien_cpu`` can be asked for anywhere; ``sapien_cuda`` needs CUDA (a ``ValueError`` that says so)."""
     backend = render_backend or default_render_backend()
     if backend not in RENDER_BACKENDS:
-        raise ValueError(f"render_backend={backend!r}: expected one of {RENDER_BACKENDS} (SAPIEN on the CPU / on a GPU).")
+        raise ValueError(
+            f"render_backend={backend!r}: expected one of {RENDER_BACKENDS} (SAPIEN on the CPU / on a GPU)."
+        )
     if backend == "sapien_cuda" and software_rendering():
-        raise ValueError("render_backend=sapien_cuda renders on a CUDA GPU and this machine has none: use "
-                         "render_backend=sapien_cpu, or run on a machine with CUDA.")
+        raise ValueError(
+            "render_backend=sapien_cuda renders on a CUDA GPU and this machine has none: use "
+            "render_backend=sapien_cpu, or run on a machine with CUDA."
+        )
     lite = software_rendering() if lite_wrist_camera is None else bool(lite_wrist_camera)
     return {"lite_wrist_camera": lite, "render_backend": backend}
 
@@ -267,8 +275,9 @@ def _say_what_is_used(backend: str) -> None:
     ms_logger.addFilter(_drop_known_harmless)
     logging.getLogger(__name__).info(
         "ManiSkill: robot panda_wristcam (Panda with a wrist camera) on every task, also where a task does "
-        "not list it; rendering %s", "in software (sapien_cpu: lavapipe on the CPU)" if backend == "sapien_cpu"
-        else "on the GPU (sapien_cuda)")
+        "not list it; rendering %s",
+        "in software (sapien_cpu: lavapipe on the CPU)" if backend == "sapien_cpu" else "on the GPU (sapien_cuda)",
+    )
 
 
 def make_gym_env(
@@ -328,9 +337,7 @@ def two_views(obs: dict, xp) -> tuple:
     """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., PROPRIO_DIM] float32: qpos, qvel, goal)."""
     views = [obs["sensor_data"][cam]["rgb"] for cam in keys.VIEWS]
     stack = xp.stack(views, axis=-4) if xp is np else xp.stack(views, dim=-4)
-    pixels = stack.swapaxes(-1, -3).swapaxes(-1, -2) if xp is np else stack.permute(
-        *range(stack.ndim - 3), -1, -3, -2
-    )
+    pixels = stack.swapaxes(-1, -3).swapaxes(-1, -2) if xp is np else stack.permute(*range(stack.ndim - 3), -1, -3, -2)
     qpos, qvel = obs["agent"]["qpos"], obs["agent"]["qvel"]
     goal = (obs.get("extra") or {}).get("goal_pos")
     if xp is np:
@@ -362,13 +369,19 @@ def _obs_wrapper_cls():
             # the scene holds the state of the frame being observed (obs comes right after reset/step)
             if self._np:
                 pixels, proprio = two_views(obs, np)
-                return {keys.PIXELS: np.ascontiguousarray(pixels), keys.PROPRIO: proprio,
-                        keys.PRIVILEGED_STATE: privileged.read_state_np(self.env.unwrapped, self.task)}
+                return {
+                    keys.PIXELS: np.ascontiguousarray(pixels),
+                    keys.PROPRIO: proprio,
+                    keys.PRIVILEGED_STATE: privileged.read_state_np(self.env.unwrapped, self.task),
+                }
             import torch
 
             pixels, proprio = two_views(obs, torch)
-            return {keys.PIXELS: pixels.contiguous(), keys.PROPRIO: proprio,
-                    keys.PRIVILEGED_STATE: privileged.read_state(self.env.unwrapped, self.task)}
+            return {
+                keys.PIXELS: pixels.contiguous(),
+                keys.PROPRIO: proprio,
+                keys.PRIVILEGED_STATE: privileged.read_state(self.env.unwrapped, self.task),
+            }
 
     return TwoViewObservation
 
@@ -482,9 +495,7 @@ def _wrapper_classes():
         def transform_observation_spec(self, observation_spec):
             from torchrl.data import NonTensor
 
-            observation_spec[keys.INSTRUCTION] = NonTensor(
-                shape=observation_spec.shape, example_data=self.instruction
-            )
+            observation_spec[keys.INSTRUCTION] = NonTensor(shape=observation_spec.shape, example_data=self.instruction)
             return observation_spec
 
     return _ManiSkillCPUWrapper, _ManiSkillGPUWrapper, InstructionTransform

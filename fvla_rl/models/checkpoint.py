@@ -33,7 +33,9 @@ class CheckpointError(RuntimeError):
     """A model directory that is missing, of another kind, or does not fit the module built from its config."""
 
 
-def save_model(directory: str | os.PathLike, kind: str, config: dict, module: nn.Module, extra: dict | None = None) -> Path:
+def save_model(
+    directory: str | os.PathLike, kind: str, config: dict, module: nn.Module, extra: dict | None = None
+) -> Path:
     """Write ``module``'s weights and the JSON ``config`` it is rebuilt from into ``directory``."""
     from safetensors.torch import save_model as st_save
 
@@ -54,8 +56,10 @@ def save_model(directory: str | os.PathLike, kind: str, config: dict, module: nn
         Path(tmp).unlink(missing_ok=True)
         raise
     fsync_dir(d)
-    atomic_write_json(d / CONFIG, {"format": FORMAT, "version": VERSION, "kind": kind, "config": config,
-                                   "weights": name, "extra": extra or {}})
+    atomic_write_json(
+        d / CONFIG,
+        {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "weights": name, "extra": extra or {}},
+    )
     for old in d.glob("model-*.safetensors"):
         if old.name != name:
             old.unlink(missing_ok=True)
@@ -68,21 +72,33 @@ def read_config(directory: str | os.PathLike, kind: str | tuple[str, ...] | None
     path = d / CONFIG
     if not path.exists():
         hint = " (it is a file: pass the model directory)" if d.is_file() else ""
-        raise CheckpointError(f"no fvla_rl model at {d}: expected {path}{hint}. Point to a directory written by "
-                              "a training stage or by save_pretrained().")
+        raise CheckpointError(
+            f"no fvla_rl model at {d}: expected {path}{hint}. Point to a directory written by "
+            "a training stage or by save_pretrained()."
+        )
     try:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e}); the model directory is damaged: restore it or retrain.") from None
+        raise CheckpointError(
+            f"{path} is not valid JSON ({e}); the model directory is damaged: restore it or retrain."
+        ) from None
     if raw.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an fvla_rl model config (format {raw.get('format')!r}, expected {FORMAT!r}).")
+        raise CheckpointError(
+            f"{path} is not an fvla_rl model config (format {raw.get('format')!r}, expected {FORMAT!r})."
+        )
     if raw.get("version", 0) > VERSION:
-        raise CheckpointError(f"{path} has format version {raw['version']}; this fvla_rl reads up to {VERSION}: upgrade fvla_rl.")
+        raise CheckpointError(
+            f"{path} has format version {raw['version']}; this fvla_rl reads up to {VERSION}: upgrade fvla_rl."
+        )
     kinds = (kind,) if isinstance(kind, str) else kind
     if kinds is not None and raw.get("kind") not in kinds:
-        raise CheckpointError(f"{d} holds a {raw.get('kind')!r} model, expected a {' or '.join(map(repr, kinds))} model.")
+        raise CheckpointError(
+            f"{d} holds a {raw.get('kind')!r} model, expected a {' or '.join(map(repr, kinds))} model."
+        )
     if not (d / raw.get("weights", "")).is_file():
-        raise CheckpointError(f"{d / raw.get('weights', '?')} named by {path} is missing: the model directory is incomplete.")
+        raise CheckpointError(
+            f"{d / raw.get('weights', '?')} named by {path} is missing: the model directory is incomplete."
+        )
     return raw
 
 
@@ -97,17 +113,25 @@ def load_weights(module: nn.Module, directory: str | os.PathLike, device: str = 
     own = module.state_dict()
     with safe_open(str(path), framework="pt") as f:
         stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-    wrong = [f"{k}: stored {stored[k]}, model {tuple(own[k].shape)}" for k in stored if k in own and tuple(own[k].shape) != stored[k]]
+    wrong = [
+        f"{k}: stored {stored[k]}, model {tuple(own[k].shape)}"
+        for k in stored
+        if k in own and tuple(own[k].shape) != stored[k]
+    ]
     if wrong:
-        raise CheckpointError(f"{path} does not fit the model built from {d / CONFIG} ({len(wrong)} tensors of another "
-                              f"shape, e.g. {wrong[0]}): the checkpoint was written by another model shape; use its own "
-                              "config.json unchanged or retrain.")
+        raise CheckpointError(
+            f"{path} does not fit the model built from {d / CONFIG} ({len(wrong)} tensors of another "
+            f"shape, e.g. {wrong[0]}): the checkpoint was written by another model shape; use its own "
+            "config.json unchanged or retrain."
+        )
     missing, unexpected = st_load(module, str(path), strict=False, device=device)
     # safetensors drops one of each pair of tied tensors on save; the module re-ties them itself
     missing = [k for k in missing if k not in _tied_names(module)]
     if missing or unexpected:
-        raise CheckpointError(f"{path} does not match the model built from {d / CONFIG}: missing {missing[:3]}"
-                              f"{'...' if len(missing) > 3 else ''}, unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''}.")
+        raise CheckpointError(
+            f"{path} does not match the model built from {d / CONFIG}: missing {missing[:3]}"
+            f"{'...' if len(missing) > 3 else ''}, unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''}."
+        )
     return module
 
 

@@ -64,7 +64,9 @@ class TokenLayout:
     spatial_w: int
 
     @classmethod
-    def from_clip(cls, frames: int, resolution: int, views: int = 2, spatial_factor: int = 16, temporal_factor: int = 4) -> "TokenLayout":
+    def from_clip(
+        cls, frames: int, resolution: int, views: int = 2, spatial_factor: int = 16, temporal_factor: int = 4
+    ) -> "TokenLayout":
         if (frames - 1) % temporal_factor:
             raise ValueError(f"clip length must be {temporal_factor}N+1 frames for the causal VAE, got {frames}")
         if resolution % spatial_factor:
@@ -175,7 +177,9 @@ class JointVisuomotorEncoder(nn.Module):
         pos = (self.pos_view + self.pos_time + self.pos_space).reshape(1, self.num_tokens, -1)
         return self.encoder(self.proj(clip_tokens) + pos)
 
-    def streams(self, visual_tokens: torch.Tensor | None, motor_tokens: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+    def streams(
+        self, visual_tokens: torch.Tensor | None, motor_tokens: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
         """The two streams after the split: ``(V_n, M_n) -> (V_f, M_f)``, each ``[B, N/2, D]``."""
         v_f = self.visual_stream(visual_tokens) if self.has_visual_stream else None
         kv = v_f.detach() if v_f is not None and self.config.detach_visual_kv else v_f

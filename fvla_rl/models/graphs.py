@@ -79,7 +79,9 @@ def make_head_module(head: ActionHead, cond_key: str, cond_mask_key: str | None 
     return TensorDictModule(_HeadCall(head, cond_mask_key is not None), in_keys=in_keys, out_keys=[keys.ACTION_PRED])
 
 
-def make_pretrain_representation(encoder: JointVisuomotorEncoder, decoder: ReconstructionDecoder | None, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
+def make_pretrain_representation(
+    encoder: JointVisuomotorEncoder, decoder: ReconstructionDecoder | None, tokenizer: VideoTokenizer | None = None
+) -> TensorDictSequential:
     """(tokenizer ->) gated encoder -> reconstruction decoder. Without a tokenizer, reads cached ``clip_tokens``."""
     mods = [make_tokenizer_module(tokenizer)] if tokenizer is not None else []
     mods.append(make_encoder_module(encoder))
@@ -92,7 +94,10 @@ def make_pretrain_representation(encoder: JointVisuomotorEncoder, decoder: Recon
 
 def make_pretrain_graph(model: JVPModel, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
     """Full pretraining graph: representation -> action head on M_f (``joint_embedding``)."""
-    return TensorDictSequential(make_pretrain_representation(model.encoder, model.decoder, tokenizer), make_head_module(model.head, keys.JOINT_EMBEDDING))
+    return TensorDictSequential(
+        make_pretrain_representation(model.encoder, model.decoder, tokenizer),
+        make_head_module(model.head, keys.JOINT_EMBEDDING),
+    )
 
 
 def make_teacher_graph(teacher: Teacher, tokenizer: VideoTokenizer | None = None) -> TensorDictSequential:
@@ -117,7 +122,9 @@ def make_backbone_module(student: StudentVLA) -> TensorDictModule:
 
 
 def make_adapter_module(student: StudentVLA) -> TensorDictModule:
-    return TensorDictModule(student.adapter, in_keys=[keys.VLM_STATES, keys.VLM_MASK], out_keys=[keys.ADAPTED_EMBEDDING])
+    return TensorDictModule(
+        student.adapter, in_keys=[keys.VLM_STATES, keys.VLM_MASK], out_keys=[keys.ADAPTED_EMBEDDING]
+    )
 
 
 def make_student_head_module(student: StudentVLA) -> TensorDictModule:
@@ -136,4 +143,6 @@ def make_student_graph(student: StudentVLA) -> TensorDictSequential:
 
 def make_rollout_policy(student: StudentVLA) -> TensorDictSequential:
     """Current observation -> action chunk ``action_pred [B, H, A]`` (no adapter, no future frames)."""
-    return TensorDictSequential(make_backbone_module(student), make_student_head_module(student), selected_out_keys=[keys.ACTION_PRED])
+    return TensorDictSequential(
+        make_backbone_module(student), make_student_head_module(student), selected_out_keys=[keys.ACTION_PRED]
+    )

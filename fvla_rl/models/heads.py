@@ -145,7 +145,9 @@ class OFTHead(nn.Module):
         q = self.queries.unsqueeze(0).expand(ctx.shape[0], -1, -1)
         return q + self.pool(q, ctx, cond_valid)
 
-    def forward(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.out(self.blocks(self.features(cond, cond_valid, proprio)))
 
     def loss(self, cond, actions, action_mask=None, cond_valid=None, proprio=None) -> torch.Tensor:
@@ -177,7 +179,9 @@ class DiTBlock(nn.Module):
         self.self_attn = nn.MultiheadAttention(width, heads, batch_first=True)
         self.cross = CrossAttention(width, heads)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False)
-        self.mlp = nn.Sequential(nn.Linear(width, int(width * mlp_ratio)), nn.GELU(), nn.Linear(int(width * mlp_ratio), width))
+        self.mlp = nn.Sequential(
+            nn.Linear(width, int(width * mlp_ratio)), nn.GELU(), nn.Linear(int(width * mlp_ratio), width)
+        )
         self.ada = nn.Linear(width, 6 * width)
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
@@ -256,7 +260,9 @@ class FlowMatchingHead(nn.Module):
             x = block(x, t_emb, ctx, ctx_valid)
         return self.out(x)
 
-    def loss(self, cond, actions, action_mask=None, cond_valid=None, proprio=None, noise=None, tau=None, generator=None) -> torch.Tensor:
+    def loss(
+        self, cond, actions, action_mask=None, cond_valid=None, proprio=None, noise=None, tau=None, generator=None
+    ) -> torch.Tensor:
         """Masked MSE between v_theta(X^tau) and X - eps (eq. 4 with our time direction)."""
         b = actions.shape[0]
         if noise is None:
@@ -269,18 +275,28 @@ class FlowMatchingHead(nn.Module):
         return masked_mean((self.velocity(x_tau, tau, cond, cond_valid, proprio) - target).pow(2), action_mask)
 
     @torch.no_grad()
-    def sample(self, cond, cond_valid=None, proprio=None, noise=None, steps: int | None = None, generator=None) -> torch.Tensor:
+    def sample(
+        self, cond, cond_valid=None, proprio=None, noise=None, steps: int | None = None, generator=None
+    ) -> torch.Tensor:
         """Euler integration of dX/dtau = v from tau=0 (X = noise) to tau=1: ``-> [B, H, A]``."""
         steps = steps or self.num_inference_steps
         b = cond.shape[0]
-        x = noise if noise is not None else torch.randn(b, self.horizon, self.action_dim, generator=generator, device=cond.device, dtype=cond.dtype)
+        x = (
+            noise
+            if noise is not None
+            else torch.randn(
+                b, self.horizon, self.action_dim, generator=generator, device=cond.device, dtype=cond.dtype
+            )
+        )
         dt = 1.0 / steps
         for k in range(steps):
             tau = torch.full((b,), k * dt, device=x.device, dtype=x.dtype)
             x = x + dt * self.velocity(x, tau, cond, cond_valid, proprio)
         return x
 
-    def forward(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.sample(cond, cond_valid, proprio)
 
 

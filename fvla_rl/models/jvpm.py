@@ -47,14 +47,19 @@ class JVPModel(nn.Module):
 
     KIND = "jvpm"
 
-    def __init__(self, config: JVPMConfig, layout: TokenLayout, token_dim: int = 48, device: str | torch.device | None = None):
+    def __init__(
+        self, config: JVPMConfig, layout: TokenLayout, token_dim: int = 48, device: str | torch.device | None = None
+    ):
         super().__init__()
         self.config, self.layout, self.token_dim = config, layout, token_dim
         with torch.device(device or "cpu"):
             self.encoder = JointVisuomotorEncoder(config.encoder, layout, token_dim)
             width = config.encoder.width
-            self.decoder = (ReconstructionDecoder(config.decoder, width, token_dim, layout.num_target_tokens)
-                            if self.encoder.has_visual_stream else None)
+            self.decoder = (
+                ReconstructionDecoder(config.decoder, width, token_dim, layout.num_target_tokens)
+                if self.encoder.has_visual_stream
+                else None
+            )
             self.head = build_action_head(config.head, width)
 
     def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> Path:

@@ -12,11 +12,20 @@ from torch import nn
 
 def _layer_kwargs(width: int, heads: int, mlp_ratio: float, dropout: float) -> dict:
     """The one configuration of every torch Transformer layer here: pre-norm, GELU, batch-first."""
-    return dict(d_model=width, nhead=heads, dim_feedforward=int(width * mlp_ratio), dropout=dropout,
-                activation="gelu", batch_first=True, norm_first=True)
+    return dict(
+        d_model=width,
+        nhead=heads,
+        dim_feedforward=int(width * mlp_ratio),
+        dropout=dropout,
+        activation="gelu",
+        batch_first=True,
+        norm_first=True,
+    )
 
 
-def transformer_layer(width: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0) -> nn.TransformerEncoderLayer:
+def transformer_layer(
+    width: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0
+) -> nn.TransformerEncoderLayer:
     """One pre-norm self-attention + MLP layer, ``[B, N, D] -> [B, N, D]``."""
     return nn.TransformerEncoderLayer(**_layer_kwargs(width, heads, mlp_ratio, dropout))
 
@@ -53,7 +62,9 @@ class CrossAttention(nn.Module):
         self.norm_kv = nn.LayerNorm(kv_dim)
         self.attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True, kdim=kv_dim, vdim=kv_dim)
 
-    def forward(self, queries: torch.Tensor, context: torch.Tensor, context_valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, queries: torch.Tensor, context: torch.Tensor, context_valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``context_valid [B, Nk]`` bool, True at real tokens (fvla_rl's mask convention)."""
         kv = self.norm_kv(context)
         pad = None if context_valid is None else ~context_valid.bool()
@@ -74,7 +85,9 @@ class CrossAttentionStack(nn.Module):
         )
         self.norm = nn.LayerNorm(width)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor, context_valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor, context_valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
         pad = None if context_valid is None else ~context_valid.bool()
         for layer in self.layers:
             x = layer(x, context, memory_key_padding_mask=pad)

@@ -46,11 +46,14 @@ class Normalizer(nn.Module):
         if proprio_mean is not None:
             std = torch.as_tensor(proprio_std, dtype=torch.float32)
             std = torch.where(std < MIN_SCALE, torch.ones_like(std), std)
-            self.proprio = ActionScaling.from_stats(mean=torch.as_tensor(proprio_mean, dtype=torch.float32), std=std,
-                                                    in_keys_inv=[], in_keys=[keys.PROPRIO])
+            self.proprio = ActionScaling.from_stats(
+                mean=torch.as_tensor(proprio_mean, dtype=torch.float32), std=std, in_keys_inv=[], in_keys=[keys.PROPRIO]
+            )
 
     @classmethod
-    def from_stats(cls, mode: NormMode, action: dict, proprio: dict | None = None, dataset_id: str = "store", **meta) -> "Normalizer":
+    def from_stats(
+        cls, mode: NormMode, action: dict, proprio: dict | None = None, dataset_id: str = "store", **meta
+    ) -> "Normalizer":
         """Build from plain statistics: ``action`` has ``low``/``high`` (quantile) or ``mean``/``std`` (mean_std)."""
         from torchrl.data.vla import RobotDatasetMetadata
 
@@ -66,7 +69,9 @@ class Normalizer(nn.Module):
         else:
             raise ValueError(f"normalisation mode must be 'quantile' or 'mean_std', got {mode!r}")
         dim = int(next(iter(stats.values())).numel())
-        metadata = RobotDatasetMetadata(dataset_id, action_dim=dim, state_key=keys.PROPRIO, action_key=keys.ACTION, **stats, **meta)
+        metadata = RobotDatasetMetadata(
+            dataset_id, action_dim=dim, state_key=keys.PROPRIO, action_key=keys.ACTION, **stats, **meta
+        )
         p = proprio or {}
         return cls(metadata, p.get("mean"), p.get("std"))
 
@@ -88,8 +93,10 @@ class Normalizer(nn.Module):
     def proprio_mean(self, td: TensorDictBase) -> torch.Tensor:
         """``[B, P]``: the proprio that normalises to 0 for each sample of ``td`` (what a dropped proprio becomes)."""
         if self.proprio is None:
-            raise ValueError("this normaliser has no proprio statistics, so no proprio mean: it was built from a store "
-                             "without proprio (train with proprio_dropout=0, or proprio=false)")
+            raise ValueError(
+                "this normaliser has no proprio statistics, so no proprio mean: it was built from a store "
+                "without proprio (train with proprio_dropout=0, or proprio=false)"
+            )
         proprio = td.get(keys.PROPRIO)
         return self.proprio.loc.to(proprio).expand_as(proprio)
 
@@ -139,8 +146,10 @@ class StoreNormalizers(nn.Module):
     def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
         """A mixture clip batch for the losses: each sample's chunk (and proprio) by its store's statistics, in place."""
         if keys.STORE_INDEX not in td.keys():
-            raise KeyError(f"the batch has no {keys.STORE_INDEX!r}: a StoreNormalizers normalises mixture batches "
-                           "(fvla_rl.data.mixture.MixtureSource); a one-store batch takes that store's Normalizer")
+            raise KeyError(
+                f"the batch has no {keys.STORE_INDEX!r}: a StoreNormalizers normalises mixture batches "
+                "(fvla_rl.data.mixture.MixtureSource); a one-store batch takes that store's Normalizer"
+            )
         chunk, mask = td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK, None)
         has_proprio = keys.PROPRIO in td.keys()
         proprio = td.get(keys.PROPRIO) if has_proprio else None
@@ -178,19 +187,29 @@ class StoreNormalizers(nn.Module):
         holders = [i for i, t in enumerate(self.tasks) if task in t]
         if not holders:
             listed = "; ".join(f"{n} (weight {w:.2f}): {t}" for n, w, t in zip(self.names, self.weights, self.tasks))
-            raise ValueError(f"task {task!r} is in none of the stores this policy was trained on ({listed}): say whose "
-                             "action statistics to act with, e.g. evaluate normalizer_store=" + self.names[0])
+            raise ValueError(
+                f"task {task!r} is in none of the stores this policy was trained on ({listed}): say whose "
+                "action statistics to act with, e.g. evaluate normalizer_store=" + self.names[0]
+            )
         return self.normalizers[max(holders, key=lambda i: (self.weights[i], -i))]
 
     def to_dict(self) -> dict:
-        return {"stores": [{"name": n, "weight": w, "tasks": t, "normalizer": norm.to_dict()}
-                           for n, w, t, norm in zip(self.names, self.weights, self.tasks, self.normalizers)]}
+        return {
+            "stores": [
+                {"name": n, "weight": w, "tasks": t, "normalizer": norm.to_dict()}
+                for n, w, t, norm in zip(self.names, self.weights, self.tasks, self.normalizers)
+            ]
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "StoreNormalizers":
         s = d["stores"]
-        return cls([Normalizer.from_dict(x["normalizer"]) for x in s], [x["name"] for x in s], [x["weight"] for x in s],
-                    [x["tasks"] for x in s])
+        return cls(
+            [Normalizer.from_dict(x["normalizer"]) for x in s],
+            [x["name"] for x in s],
+            [x["weight"] for x in s],
+            [x["tasks"] for x in s],
+        )
 
 
 def normalizer_extra(normalizer: Normalizer | StoreNormalizers) -> dict:

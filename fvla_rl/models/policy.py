@@ -40,42 +40,81 @@ POLICY_KINDS = tuple(POLICY_MODELS)
 
 
 class FutureVLAPolicy(VLAWrapperBase):
-    def __init__(self, student: StudentVLA | ReferencePolicyNet, normalizer: Normalizer | StoreNormalizers, execute_steps: int | None = None,
-                 generator: torch.Generator | None = None, task: str | None = None, normalizer_store: str | None = None):
+    def __init__(
+        self,
+        student: StudentVLA | ReferencePolicyNet,
+        normalizer: Normalizer | StoreNormalizers,
+        execute_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        task: str | None = None,
+        normalizer_store: str | None = None,
+    ):
         head = student.head if isinstance(student, StudentVLA) else student  # what sizes the chunk
         k = head.horizon if execute_steps is None else int(execute_steps)
         if not 1 <= k <= head.horizon:
             raise ValueError(f"execute_steps must be in 1..{head.horizon} (the chunk length), got {execute_steps}")
-        super().__init__(model=student, action_dim=head.action_dim, chunk_size=k, image_key=keys.PIXELS,
-                         wrist_image_key=None, state_key=keys.PROPRIO, instruction_key=keys.INSTRUCTION,
-                         use_state=head.proprio_dim > 0, return_vla_action_container=False)
+        super().__init__(
+            model=student,
+            action_dim=head.action_dim,
+            chunk_size=k,
+            image_key=keys.PIXELS,
+            wrist_image_key=None,
+            state_key=keys.PROPRIO,
+            instruction_key=keys.INSTRUCTION,
+            use_state=head.proprio_dim > 0,
+            return_vla_action_container=False,
+        )
         self.proprio_dim = head.proprio_dim
         self.normalizers, self.generator = normalizer, generator  # what save() writes (every store's statistics)
         # the statistics it acts with; a mixture's policy needs the task to choose them (None: it cannot act)
-        self.normalizer = normalizer if isinstance(normalizer, Normalizer) else (
-            normalizer.for_task(task, normalizer_store) if task is not None or normalizer_store is not None else None)
+        self.normalizer = (
+            normalizer
+            if isinstance(normalizer, Normalizer)
+            else (
+                normalizer.for_task(task, normalizer_store)
+                if task is not None or normalizer_store is not None
+                else None
+            )
+        )
 
     def save(self, directory) -> None:
         """The student and this policy's normaliser statistics, in one model directory."""
         self.model.save_pretrained(directory, extra=normalizer_extra(self.normalizers))
 
     @classmethod
-    def from_pretrained(cls, directory, execute_steps: int | None = None, generator: torch.Generator | None = None,
-                        task: str | None = None, normalizer_store: str | None = None) -> "FutureVLAPolicy":
+    def from_pretrained(
+        cls,
+        directory,
+        execute_steps: int | None = None,
+        generator: torch.Generator | None = None,
+        task: str | None = None,
+        normalizer_store: str | None = None,
+    ) -> "FutureVLAPolicy":
         """``task``: the task it will act on, which picks a mixture's statistics (ignored for one store). The directory
         holds a student or a reference policy (:data:`POLICY_KINDS`)."""
         raw = read_config(directory, POLICY_KINDS)
         normalizer = normalizer_from_extra(raw.get("extra", {}))
         if normalizer is None:
-            raise CheckpointError(f"{directory} has no normaliser statistics (config.json extra.normalizer): it was not "
-                                  "saved by a training stage or FutureVLAPolicy.save; a policy cannot act in env units without them.")
-        return cls(POLICY_MODELS[raw["kind"]].from_pretrained(directory), normalizer, execute_steps, generator, task, normalizer_store)
+            raise CheckpointError(
+                f"{directory} has no normaliser statistics (config.json extra.normalizer): it was not "
+                "saved by a training stage or FutureVLAPolicy.save; a policy cannot act in env units without them."
+            )
+        return cls(
+            POLICY_MODELS[raw["kind"]].from_pretrained(directory),
+            normalizer,
+            execute_steps,
+            generator,
+            task,
+            normalizer_store,
+        )
 
     @torch.no_grad()
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
         if self.normalizer is None:
-            raise ValueError(f"this policy was trained on a mixture of stores {self.normalizers.names}: build it with task=... "
-                             "(FutureVLAPolicy.from_pretrained(dir, task=TASK)) so that it acts with that task's store statistics")
+            raise ValueError(
+                f"this policy was trained on a mixture of stores {self.normalizers.names}: build it with task=... "
+                "(FutureVLAPolicy.from_pretrained(dir, task=TASK)) so that it acts with that task's store statistics"
+            )
         student = self.model
         pixels, instructions, proprio, unbatched = read_observation(tensordict, self.proprio_dim)
         if proprio is not None:
@@ -103,12 +142,16 @@ def read_observation(td: TensorDictBase, proprio_dim: int) -> tuple[torch.Tensor
     reads the qpos and qvel it was trained on. A shorter one is an error."""
     pixels = td.get(keys.PIXELS)
     if pixels is None or pixels.ndim not in (4, 5):
-        raise ValueError(f"expected {keys.PIXELS!r} [V, 3, R, R] or [B, V, 3, R, R] in the observation, got "
-                         f"{None if pixels is None else tuple(pixels.shape)}")
+        raise ValueError(
+            f"expected {keys.PIXELS!r} [V, 3, R, R] or [B, V, 3, R, R] in the observation, got "
+            f"{None if pixels is None else tuple(pixels.shape)}"
+        )
     unbatched = pixels.ndim == 4
     instruction = td.get(keys.INSTRUCTION, None)
     if instruction is None:
-        raise KeyError(f"the observation has no {keys.INSTRUCTION!r}: the env needs the instruction transform of fvla_rl.envs.maniskill")
+        raise KeyError(
+            f"the observation has no {keys.INSTRUCTION!r}: the env needs the instruction transform of fvla_rl.envs.maniskill"
+        )
     # NonTensorData / NonTensorStack -> the text (str() of a NonTensorData is its repr, not the text)
     instruction = instruction.tolist() if hasattr(instruction, "tolist") else instruction
     if unbatched:
@@ -122,13 +165,17 @@ def read_observation(td: TensorDictBase, proprio_dim: int) -> tuple[torch.Tensor
         if proprio is None:
             raise KeyError(f"this policy's head reads proprio: the observation needs {keys.PROPRIO!r}")
         if proprio.shape[-1] < proprio_dim:
-            raise ValueError(f"this policy reads {proprio_dim}-d proprio but the observation's {keys.PROPRIO!r} has "
-                             f"{proprio.shape[-1]}: evaluate it on the kind of env its store was collected from")
+            raise ValueError(
+                f"this policy reads {proprio_dim}-d proprio but the observation's {keys.PROPRIO!r} has "
+                f"{proprio.shape[-1]}: evaluate it on the kind of env its store was collected from"
+            )
         proprio = (proprio.unsqueeze(0) if unbatched else proprio)[..., :proprio_dim].float()
     return pixels, instructions, proprio, unbatched
 
 
-def head_conditioning(student: StudentVLA, pixels: torch.Tensor, instructions) -> tuple[torch.Tensor, torch.Tensor | None, dict]:
+def head_conditioning(
+    student: StudentVLA, pixels: torch.Tensor, instructions
+) -> tuple[torch.Tensor, torch.Tensor | None, dict]:
     """One backbone pass -> ``(cond, cond_valid, outputs)``: what the student's head reads (action-query states for
     OFT, last-layer states and their mask for flow; :func:`~fvla_rl.models.graphs.student_head_keys`) and every
     backbone output by key (``vlm_output`` / ``vlm_mask`` feed the RL value head)."""

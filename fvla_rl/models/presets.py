@@ -78,7 +78,9 @@ class ModelSizes:
 
     def resolved(self, key: str):
         """The value of ``key`` (``backbone.<k>`` for the backbone's): this node's, else the named preset's."""
-        node, base = (self.backbone, PRESETS[self.name].backbone) if key.startswith("backbone.") else (self, PRESETS[self.name])
+        node, base = (
+            (self.backbone, PRESETS[self.name].backbone) if key.startswith("backbone.") else (self, PRESETS[self.name])
+        )
         key = key.removeprefix("backbone.")
         value = getattr(node, key)
         return getattr(base, key) if value is None else value
@@ -91,13 +93,17 @@ class ModelSizes:
             if self.resolved(key) <= 0:
                 raise ValueError(f"model.{key} must be positive, got {self.resolved(key)}")
         if self.resolved("width") % self.resolved("heads") or self.resolved("head_width") % self.resolved("heads"):
-            raise ValueError(f"model.width ({self.resolved('width')}) and model.head_width ({self.resolved('head_width')}) "
-                             f"must be multiples of model.heads ({self.resolved('heads')})")
+            raise ValueError(
+                f"model.width ({self.resolved('width')}) and model.head_width ({self.resolved('head_width')}) "
+                f"must be multiples of model.heads ({self.resolved('heads')})"
+            )
         b, preset = self.backbone, PRESETS[self.name].backbone
         given = [k for k in TINY_SIZES if getattr(b, k) is not None and getattr(b, k) != getattr(preset, k)]
         if self.resolved("backbone.preset") != "tiny" and given:
-            raise ValueError(f"model.backbone.{given[0]} sizes the tiny backbone; the pretrained "
-                             f"{self.resolved('backbone.preset')} keeps its own (drop it, or set model.backbone.preset=tiny)")
+            raise ValueError(
+                f"model.backbone.{given[0]} sizes the tiny backbone; the pretrained "
+                f"{self.resolved('backbone.preset')} keeps its own (drop it, or set model.backbone.preset=tiny)"
+            )
         top = {f.name: self.resolved(f.name) for f in fields(self) if f.name not in ("name", "backbone")}
         back = {f.name: self.resolved(f"backbone.{f.name}") for f in fields(BackboneSizes)}
         return ModelSizes(self.name, **top, backbone=BackboneSizes(**back))
@@ -118,7 +124,9 @@ def size_overrides(sizes: "ModelSizes | str | dict") -> list[str]:
     them on to pretrain and align): one per value that differs from the preset's."""
     s = model_sizes(sizes)
     base = PRESETS[s.name].filled()
-    keys = [f.name for f in fields(s) if f.name not in ("name", "backbone")] + [f"backbone.{f.name}" for f in fields(BackboneSizes)]
+    keys = [f.name for f in fields(s) if f.name not in ("name", "backbone")] + [
+        f"backbone.{f.name}" for f in fields(BackboneSizes)
+    ]
     out = []
     for key in keys:
         value = s.resolved(key)
@@ -131,14 +139,37 @@ def size_overrides(sizes: "ModelSizes | str | dict") -> list[str]:
 # that gives F_r: those paper values are ours.
 PRESETS = {
     "cpu": ModelSizes(
-        "cpu", width=64, heads=4, mlp_ratio=2.0, head_width=64, flow_depth=2, adapter_width=64, adapter_layers=1,
+        "cpu",
+        width=64,
+        heads=4,
+        mlp_ratio=2.0,
+        head_width=64,
+        flow_depth=2,
+        adapter_width=64,
+        adapter_layers=1,
         # patch 8: each 64x64 view reaches the language model as 16 tokens (4 with patch 16, too coarse to place a
         # 4-pixel cube); a 64-wide vision tower (docs/results.md "Levers")
-        backbone=BackboneSizes("tiny", align_layer=1, hidden_size=64, layers=2, patch_size=8, vision_hidden=64,
-                               vision_depth=2, vision_stem="patch", dtype="float32"),
+        backbone=BackboneSizes(
+            "tiny",
+            align_layer=1,
+            hidden_size=64,
+            layers=2,
+            patch_size=8,
+            vision_hidden=64,
+            vision_depth=2,
+            vision_stem="patch",
+            dtype="float32",
+        ),
     ),
     "paper": ModelSizes(
-        "paper", width=1024, heads=16, mlp_ratio=4.0, head_width=1024, flow_depth=8, adapter_width=1024, adapter_layers=2,
+        "paper",
+        width=1024,
+        heads=16,
+        mlp_ratio=4.0,
+        head_width=1024,
+        flow_depth=8,
+        adapter_width=1024,
+        adapter_layers=2,
         backbone=BackboneSizes("qwen3-vl-4b", align_layer=18, dtype="bfloat16"),
     ),
 }
@@ -164,8 +195,11 @@ class ModelPreset:
 
     def with_head(self, kind: str) -> "ModelPreset":
         """The same preset with action heads of ``kind`` ("oft" / "flow") in the pretrain model and the student."""
-        return replace(self, jvpm=replace(self.jvpm, head=_head(kind, self.jvpm.head)),
-                       student=replace(self.student, head=_head(kind, self.student.head, student=True)))
+        return replace(
+            self,
+            jvpm=replace(self.jvpm, head=_head(kind, self.jvpm.head)),
+            student=replace(self.student, head=_head(kind, self.student.head, student=True)),
+        )
 
 
 def _head(kind: str, like: HeadConfig, student: bool = False) -> HeadConfig:
@@ -183,15 +217,29 @@ def build_preset(sizes: "ModelSizes | str", head: str = "flow") -> ModelPreset:
     resolution, tokenizer, queries = _SCALE[s.name]
     tiny = b.preset == "tiny"
     readout = (tiny and head == "oft") if b.image_readout is None else b.image_readout
-    backbone = BackboneConfig(preset=b.preset, image_size=resolution, align_layer=b.align_layer, dtype=b.dtype,
-                              image_readout=readout,
-                              **{f"tiny_{k}": getattr(b, k) for k in TINY_SIZES if tiny and getattr(b, k) is not None})
-    flow = head_config("flow", width=s.head_width, depth=s.flow_depth, heads=s.heads, horizon=CHUNK, action_dim=ACTION_DIM)
-    jvpm = JVPMConfig(encoder=GatedEncoderConfig(width=s.width, heads=s.heads, mlp_ratio=s.mlp_ratio),
-                      decoder=ReconstructionConfig(heads=s.heads, mlp_ratio=s.mlp_ratio), head=flow)
-    student = StudentConfig(backbone=backbone, head=flow,
-                            adapter=AdapterConfig(width=s.adapter_width, out_dim=s.width, num_queries=queries,
-                                                  layers=s.adapter_layers, heads=s.heads))
+    backbone = BackboneConfig(
+        preset=b.preset,
+        image_size=resolution,
+        align_layer=b.align_layer,
+        dtype=b.dtype,
+        image_readout=readout,
+        **{f"tiny_{k}": getattr(b, k) for k in TINY_SIZES if tiny and getattr(b, k) is not None},
+    )
+    flow = head_config(
+        "flow", width=s.head_width, depth=s.flow_depth, heads=s.heads, horizon=CHUNK, action_dim=ACTION_DIM
+    )
+    jvpm = JVPMConfig(
+        encoder=GatedEncoderConfig(width=s.width, heads=s.heads, mlp_ratio=s.mlp_ratio),
+        decoder=ReconstructionConfig(heads=s.heads, mlp_ratio=s.mlp_ratio),
+        head=flow,
+    )
+    student = StudentConfig(
+        backbone=backbone,
+        head=flow,
+        adapter=AdapterConfig(
+            width=s.adapter_width, out_dim=s.width, num_queries=queries, layers=s.adapter_layers, heads=s.heads
+        ),
+    )
     pre = ModelPreset(s.name, resolution, TokenizerConfig(preset=tokenizer, clip_frames=17), jvpm, student)
     return pre if head == "flow" else pre.with_head(head)
 
@@ -235,7 +283,9 @@ def parameter_counts(name: str) -> dict[str, int]:
         "  of which vision tower": count_parameters(student.backbone.vlm.model.visual),
         "student adapter (on F_r)": count_parameters(student.adapter),
         "student flow head (on the last layer)": count_parameters(student.head),
-        "student OFT head (on action queries) + its queries": count_parameters(student_oft.head) + count_parameters(student_oft.backbone) - count_parameters(student_oft.backbone.vlm),
+        "student OFT head (on action queries) + its queries": count_parameters(student_oft.head)
+        + count_parameters(student_oft.backbone)
+        - count_parameters(student_oft.backbone.vlm),
     }
 
 

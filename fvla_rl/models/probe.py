@@ -89,19 +89,30 @@ class ProbeResult:
     r2_train: dict[str, float] = field(default_factory=dict)
 
 
-def ridge_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, y_test: torch.Tensor,
-                targets: dict[str, slice] | None = None, groups: torch.Tensor | None = None,
-                alphas=ALPHAS, folds: int = 4) -> ProbeResult:
+def ridge_probe(
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    x_test: torch.Tensor,
+    y_test: torch.Tensor,
+    targets: dict[str, slice] | None = None,
+    groups: torch.Tensor | None = None,
+    alphas=ALPHAS,
+    folds: int = 4,
+) -> ProbeResult:
     """Fit a ridge probe on the training samples and score it on the held-out ones, per target.
 
     ``targets`` names column groups of ``y`` (default: one target per column, ``y0``, ``y1``, ...);
     ``groups [N_train]`` (e.g. episode ids) makes the alpha search leave whole groups out.
     """
     if x_train.ndim != 2 or y_train.ndim != 2 or len(x_train) != len(y_train) or len(x_test) != len(y_test):
-        raise ValueError(f"expected x [N, D] and y [N, K] with matching N, got {tuple(x_train.shape)}, "
-                         f"{tuple(y_train.shape)}, {tuple(x_test.shape)}, {tuple(y_test.shape)}.")
+        raise ValueError(
+            f"expected x [N, D] and y [N, K] with matching N, got {tuple(x_train.shape)}, "
+            f"{tuple(y_train.shape)}, {tuple(x_test.shape)}, {tuple(y_test.shape)}."
+        )
     if len(x_train) < 2 or len(x_test) < 1:
-        raise ValueError(f"a probe needs >= 2 training and >= 1 held-out samples, got {len(x_train)} and {len(x_test)}.")
+        raise ValueError(
+            f"a probe needs >= 2 training and >= 1 held-out samples, got {len(x_train)} and {len(x_test)}."
+        )
     targets = targets or {f"y{i}": slice(i, i + 1) for i in range(y_train.shape[1])}
     alpha = select_alpha(x_train, y_train, groups, alphas, folds)
     model = fit_ridge(x_train, y_train, (alpha,))[0]

@@ -41,7 +41,18 @@ class ReferenceConfig:
     def __post_init__(self):
         if not self.channels or min(self.channels) < 1:
             raise ValueError(f"channels must list at least one positive conv width, got {self.channels}")
-        if min(self.view_features, self.width, self.layers, self.horizon, self.action_dim, self.num_views, self.resolution) < 1:
+        if (
+            min(
+                self.view_features,
+                self.width,
+                self.layers,
+                self.horizon,
+                self.action_dim,
+                self.num_views,
+                self.resolution,
+            )
+            < 1
+        ):
             raise ValueError("view_features, width, layers, horizon, action_dim, num_views and resolution must be >= 1")
         if self.proprio_dim < 0:
             raise ValueError(f"proprio_dim must be >= 0, got {self.proprio_dim}")

@@ -78,8 +78,10 @@ def executed_mask(executed: torch.Tensor | None, batch: int, k: int, device) -> 
         return torch.ones(batch, k, device=device)
     n = executed.reshape(-1).to(device)
     if n.shape[0] != batch or (n < 1).any() or (n > k).any():
-        raise ValueError(f"executed steps must be [B] = [{batch}] in 1..{k} (execute_steps), got shape "
-                         f"{tuple(executed.shape)} and values {n.unique().tolist()}")
+        raise ValueError(
+            f"executed steps must be [B] = [{batch}] in 1..{k} (execute_steps), got shape "
+            f"{tuple(executed.shape)} and values {n.unique().tolist()}"
+        )
     return (torch.arange(k, device=device) < n.unsqueeze(-1)).float()
 
 
@@ -110,14 +112,25 @@ class FlowChainDistribution(Distribution):
     support = constraints.real
     has_rsample = False
 
-    def __init__(self, head: FlowMatchingHead, log_sigma: torch.Tensor, execute_steps: int, cond, cond_valid=None,
-                 proprio=None, executed: torch.Tensor | None = None):
+    def __init__(
+        self,
+        head: FlowMatchingHead,
+        log_sigma: torch.Tensor,
+        execute_steps: int,
+        cond,
+        cond_valid=None,
+        proprio=None,
+        executed: torch.Tensor | None = None,
+    ):
         self.head, self.log_sigma = head, log_sigma  # log_sigma [S], already clamped
         self.cond, self.cond_valid, self.proprio = cond, cond_valid, proprio
         self.steps, self.execute_steps = int(log_sigma.shape[0]), int(execute_steps)
         self._dtype = next(head.parameters()).dtype
-        super().__init__(batch_shape=torch.Size([cond.shape[0]]),
-                         event_shape=torch.Size([self.steps + 1, head.horizon, head.action_dim]), validate_args=False)
+        super().__init__(
+            batch_shape=torch.Size([cond.shape[0]]),
+            event_shape=torch.Size([self.steps + 1, head.horizon, head.action_dim]),
+            validate_args=False,
+        )
         self.mask = executed_mask(executed, cond.shape[0], self.execute_steps, cond.device)
 
     def _tau(self, i: int, like: torch.Tensor) -> torch.Tensor:
@@ -136,14 +149,16 @@ class FlowChainDistribution(Distribution):
 
     def _next(self, executed_part: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """x_{i+1}: the executed steps as drawn (or stored), the others the transition's mean (no noise there)."""
-        return torch.cat([executed_part, mean[:, self.execute_steps:]], 1)
+        return torch.cat([executed_part, mean[:, self.execute_steps :]], 1)
 
     def step_log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """``value [B, S+1, H, A] -> [B, k]``: per executed chunk step, the mean over the S denoising steps of the
         transition log-densities summed over A. Reads x_0 and the executed steps of x_1..x_S; recomputes the rest."""
         if tuple(value.shape) != (*self.batch_shape, *self.event_shape):
-            raise ValueError(f"a flow chain sample is [B, S+1, H, A] = {(*self.batch_shape, *self.event_shape)}, got "
-                             f"{tuple(value.shape)}: store the whole chain (RLActor writes it to {keys.ACTION_SAMPLE!r})")
+            raise ValueError(
+                f"a flow chain sample is [B, S+1, H, A] = {(*self.batch_shape, *self.event_shape)}, got "
+                f"{tuple(value.shape)}: store the whole chain (RLActor writes it to {keys.ACTION_SAMPLE!r})"
+            )
         value, k = value.float(), self.execute_steps
         x, total = value[:, 0], value.new_zeros(value.shape[0], k)
         for i in range(self.steps):
@@ -160,8 +175,11 @@ class FlowChainDistribution(Distribution):
         per_entry = 0.5 + _HALF_LOG_2PI + self.log_sigma.float().mean()
         return self.event_shape[2] * per_entry * self.mask.sum(-1)
 
-    def sample_with_log_prob(self, generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
-                             ) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample_with_log_prob(
+        self,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """A chain ``[B, S+1, H, A]`` and its :meth:`step_log_prob` ``[B, k]`` (accumulated while sampling, no
         recompute). ``noise``: x_0 ``[B, H, A]`` (default: drawn from ``generator``)."""
         b, (_, h, a), k = self.batch_shape[0], self.event_shape, self.execute_steps
@@ -205,7 +223,9 @@ class StochasticHead(nn.Module):
     noise scale of every denoising step (flow), both in normalised action units.
     """
 
-    def __init__(self, head: ActionHead, execute_steps: int, init_std: float = 0.1, min_std: float = 1e-3, max_std: float = 1.0):
+    def __init__(
+        self, head: ActionHead, execute_steps: int, init_std: float = 0.1, min_std: float = 1e-3, max_std: float = 1.0
+    ):
         super().__init__()
         if not isinstance(head, (OFTHead, FlowMatchingHead)):
             raise TypeError(f"StochasticHead wraps an OFTHead or a FlowMatchingHead, got {type(head).__name__}")
@@ -237,19 +257,31 @@ class StochasticHead(nn.Module):
         """The mean std (OFT) or per-step sigma (flow) that acts, for logging."""
         return float(self._log_scale().detach().exp().mean())
 
-    def dist(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None,
-             executed: torch.Tensor | None = None) -> Distribution:
+    def dist(
+        self,
+        cond: torch.Tensor,
+        cond_valid: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
+        executed: torch.Tensor | None = None,
+    ) -> Distribution:
         """The action distribution, batch shape ``[B]``: OFT :class:`ExecutedGaussian` over ``[B, k, A]``;
         flow :class:`FlowChainDistribution` over ``[B, S+1, H, A]``. ``executed [B]``: env steps each sample's
         macro-step ran (1..k; None: all k), the chunk steps its log-probability and entropy score."""
         if self.is_flow:
-            return FlowChainDistribution(self.head, self._log_scale(), self.execute_steps, cond, cond_valid, proprio, executed)
+            return FlowChainDistribution(
+                self.head, self._log_scale(), self.execute_steps, cond, cond_valid, proprio, executed
+            )
         mean = self.head(cond, cond_valid, proprio)[:, : self.execute_steps].float()
         return ExecutedGaussian(mean, self._log_scale().exp().expand_as(mean), executed)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, cond_valid: torch.Tensor | None = None, proprio: torch.Tensor | None = None,
-               generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sample(
+        self,
+        cond: torch.Tensor,
+        cond_valid: torch.Tensor | None = None,
+        proprio: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(sample, log_prob [B], chunk [B, k, A], step_log_prob [B, k])``: ``log_prob`` scores all k executed steps,
         ``step_log_prob`` per chunk step (the learner sums the steps a macro-step ran). Reproducible with ``generator``
         (None: the global RNG)."""
@@ -341,12 +373,20 @@ class RLActor(nn.Module):
     names its weights under both prefixes; ``load_state_dict`` and safetensors' ``save_model`` handle the sharing.
     """
 
-    def __init__(self, student: StudentVLA, normalizer: Normalizer, execute_steps: int, init_std: float = 0.1,
-                 value_hidden: int = 256):
+    def __init__(
+        self,
+        student: StudentVLA,
+        normalizer: Normalizer,
+        execute_steps: int,
+        init_std: float = 0.1,
+        value_hidden: int = 256,
+    ):
         super().__init__()
         if isinstance(normalizer, StoreNormalizers):
-            raise TypeError(f"RLActor acts on one task with one store's statistics; this student has a mixture's "
-                            f"{normalizer.names}: pass normalizer.for_task(TASK) (RLActor.from_policy_dir(dir, k, task=TASK))")
+            raise TypeError(
+                f"RLActor acts on one task with one store's statistics; this student has a mixture's "
+                f"{normalizer.names}: pass normalizer.for_task(TASK) (RLActor.from_policy_dir(dir, k, task=TASK))"
+            )
         self.student, self.normalizer = student, normalizer
         self.stochastic = StochasticHead(student.head, execute_steps, init_std)
         p = next(student.head.parameters())
@@ -358,18 +398,27 @@ class RLActor(nn.Module):
         self.generator: torch.Generator | None = None
         # what TorchRL's losses read from an actor (ClipPPOLoss picks its action / log-prob keys from these)
         self.in_keys = [keys.PIXELS, keys.INSTRUCTION] + ([keys.PROPRIO] if self.use_state else [])
-        self.out_keys = [keys.ACTION_SAMPLE, keys.SAMPLE_LOG_PROB, keys.STEP_LOG_PROB, keys.STATE_VALUE, keys.ACTION_CHUNK]
+        self.out_keys = [
+            keys.ACTION_SAMPLE,
+            keys.SAMPLE_LOG_PROB,
+            keys.STEP_LOG_PROB,
+            keys.STATE_VALUE,
+            keys.ACTION_CHUNK,
+        ]
         self.dist_sample_keys, self.log_prob_keys = [keys.ACTION_SAMPLE], [keys.SAMPLE_LOG_PROB]
 
     @classmethod
-    def from_policy_dir(cls, directory, execute_steps: int, init_std: float = 0.1, task: str | None = None,
-                        value_hidden: int = 256) -> "RLActor":
+    def from_policy_dir(
+        cls, directory, execute_steps: int, init_std: float = 0.1, task: str | None = None, value_hidden: int = 256
+    ) -> "RLActor":
         """From a student model directory with normaliser statistics (as :meth:`FutureVLAPolicy.from_pretrained`;
         a mixture's student needs ``task`` to pick its store's statistics)."""
         policy = FutureVLAPolicy.from_pretrained(directory, task=task)
         if policy.normalizer is None:
-            raise ValueError(f"{directory} was trained on a mixture of stores {policy.normalizers.names}: pass task=... "
-                             "(the task RL fine-tunes on) so that the actor acts with that task's store statistics")
+            raise ValueError(
+                f"{directory} was trained on a mixture of stores {policy.normalizers.names}: pass task=... "
+                "(the task RL fine-tunes on) so that the actor acts with that task's store statistics"
+            )
         return cls(policy.model, policy.normalizer, execute_steps, init_std, value_hidden)
 
     def features(self, pixels: torch.Tensor, instructions, proprio_raw: torch.Tensor | None = None):
@@ -382,8 +431,10 @@ class RLActor(nn.Module):
 
     def _batch(self, td: TensorDictBase):
         if td.batch_dims != 1:
-            raise ValueError(f"get_dist reads a flat batch [B], got batch size {tuple(td.batch_size)}: reshape(-1) the "
-                             "TensorDict first (the distribution's batch shape is [B])")
+            raise ValueError(
+                f"get_dist reads a flat batch [B], got batch size {tuple(td.batch_size)}: reshape(-1) the "
+                "TensorDict first (the distribution's batch shape is [B])"
+            )
         pixels, instructions, proprio, _ = read_observation(td, self.proprio_dim)
         return pixels, instructions, proprio
 
@@ -406,11 +457,18 @@ class RLActor(nn.Module):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         pixels, instructions, proprio, unbatched = read_observation(td, self.proprio_dim)
         cond, cond_valid, proprio, feats, mask = self.features(pixels, instructions, proprio)
-        sample, log_prob, chunk, step_log_prob = self.stochastic.sample(cond, cond_valid, proprio, generator=self.generator)
+        sample, log_prob, chunk, step_log_prob = self.stochastic.sample(
+            cond, cond_valid, proprio, generator=self.generator
+        )
         value = self.value(feats, mask)
         chunk = self.normalizer.denormalize_actions(chunk.float())
-        for key, t in ((keys.ACTION_SAMPLE, sample), (keys.SAMPLE_LOG_PROB, log_prob), (keys.STEP_LOG_PROB, step_log_prob),
-                       (keys.STATE_VALUE, value), (keys.ACTION_CHUNK, chunk)):
+        for key, t in (
+            (keys.ACTION_SAMPLE, sample),
+            (keys.SAMPLE_LOG_PROB, log_prob),
+            (keys.STEP_LOG_PROB, step_log_prob),
+            (keys.STATE_VALUE, value),
+            (keys.ACTION_CHUNK, chunk),
+        ):
             td.set(key, t[0] if unbatched else t)
         return td
 

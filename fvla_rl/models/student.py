@@ -62,29 +62,60 @@ from fvla_rl.models.layers import CrossAttentionStack
 IMAGE_MEAN = (0.5, 0.5, 0.5)
 IMAGE_STD = (0.5, 0.5, 0.5)
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json")
+
+
 def qwen3_vl_4b_config():
     """``Qwen3VLConfig`` of Qwen/Qwen3-VL-4B-Instruct, written from its public ``config.json``."""
     from transformers import Qwen3VLConfig
 
     return Qwen3VLConfig(
         text_config=dict(
-            vocab_size=151936, hidden_size=2560, intermediate_size=9728, num_hidden_layers=36,
-            num_attention_heads=32, num_key_value_heads=8, head_dim=128, hidden_act="silu",
-            max_position_embeddings=262144, rms_norm_eps=1e-6, attention_bias=False,
-            rope_parameters=dict(rope_type="default", rope_theta=5000000.0, mrope_section=[24, 20, 20], mrope_interleaved=True),
+            vocab_size=151936,
+            hidden_size=2560,
+            intermediate_size=9728,
+            num_hidden_layers=36,
+            num_attention_heads=32,
+            num_key_value_heads=8,
+            head_dim=128,
+            hidden_act="silu",
+            max_position_embeddings=262144,
+            rms_norm_eps=1e-6,
+            attention_bias=False,
+            rope_parameters=dict(
+                rope_type="default", rope_theta=5000000.0, mrope_section=[24, 20, 20], mrope_interleaved=True
+            ),
         ),
         vision_config=dict(
-            depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, in_channels=3, patch_size=16,
-            spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=2560, num_position_embeddings=2304,
-            deepstack_visual_indexes=[5, 11, 17], hidden_act="gelu_pytorch_tanh",
+            depth=24,
+            hidden_size=1024,
+            intermediate_size=4096,
+            num_heads=16,
+            in_channels=3,
+            patch_size=16,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            out_hidden_size=2560,
+            num_position_embeddings=2304,
+            deepstack_visual_indexes=[5, 11, 17],
+            hidden_act="gelu_pytorch_tanh",
         ),
-        image_token_id=151655, video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653,
+        image_token_id=151655,
+        video_token_id=151656,
+        vision_start_token_id=151652,
+        vision_end_token_id=151653,
         tie_word_embeddings=True,
     )
 
 
-def tiny_qwen3_vl_config(hidden_size: int = 64, layers: int = 2, vocab_size: int = 512, vision_hidden: int = 32, vision_depth: int = 2,
-                         patch_size: int = 16, grid: int = 8):
+def tiny_qwen3_vl_config(
+    hidden_size: int = 64,
+    layers: int = 2,
+    vocab_size: int = 512,
+    vision_hidden: int = 32,
+    vision_depth: int = 2,
+    patch_size: int = 16,
+    grid: int = 8,
+):
     """A random tiny ``Qwen3VLConfig`` for the CPU (special tokens at the top of the vocabulary); ``grid``: patches per
     side of the learned position-embedding table (interpolated to other sizes, as Qwen3-VL does)."""
     from transformers import Qwen3VLConfig
@@ -93,17 +124,37 @@ def tiny_qwen3_vl_config(hidden_size: int = 64, layers: int = 2, vocab_size: int
     quarter = head_dim // 2
     return Qwen3VLConfig(
         text_config=dict(
-            vocab_size=vocab_size, hidden_size=hidden_size, intermediate_size=2 * hidden_size, num_hidden_layers=layers,
-            num_attention_heads=hidden_size // head_dim, num_key_value_heads=max(1, hidden_size // head_dim // 2), head_dim=head_dim,
+            vocab_size=vocab_size,
+            hidden_size=hidden_size,
+            intermediate_size=2 * hidden_size,
+            num_hidden_layers=layers,
+            num_attention_heads=hidden_size // head_dim,
+            num_key_value_heads=max(1, hidden_size // head_dim // 2),
+            head_dim=head_dim,
             max_position_embeddings=4096,
-            rope_parameters=dict(rope_type="default", rope_theta=10000.0, mrope_section=[quarter - 2 * (quarter // 4), quarter // 4, quarter // 4], mrope_interleaved=True),
+            rope_parameters=dict(
+                rope_type="default",
+                rope_theta=10000.0,
+                mrope_section=[quarter - 2 * (quarter // 4), quarter // 4, quarter // 4],
+                mrope_interleaved=True,
+            ),
         ),
         vision_config=dict(
-            depth=vision_depth, hidden_size=vision_hidden, intermediate_size=2 * vision_hidden, num_heads=2, patch_size=patch_size,
-            spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=hidden_size, num_position_embeddings=grid * grid,
+            depth=vision_depth,
+            hidden_size=vision_hidden,
+            intermediate_size=2 * vision_hidden,
+            num_heads=2,
+            patch_size=patch_size,
+            spatial_merge_size=2,
+            temporal_patch_size=2,
+            out_hidden_size=hidden_size,
+            num_position_embeddings=grid * grid,
             deepstack_visual_indexes=[0],
         ),
-        image_token_id=vocab_size - 4, video_token_id=vocab_size - 3, vision_start_token_id=vocab_size - 2, vision_end_token_id=vocab_size - 1,
+        image_token_id=vocab_size - 4,
+        video_token_id=vocab_size - 3,
+        vision_start_token_id=vocab_size - 2,
+        vision_end_token_id=vocab_size - 1,
         tie_word_embeddings=True,
     )
 
@@ -131,9 +182,13 @@ class _HFTokenizer:
         """Chat-template prompt: one image per view, then the instruction; image placeholders expanded."""
         if getattr(self.tok, "chat_template", None):
             content = [{"type": "image"} for _ in range(num_views)] + [{"type": "text", "text": instruction}]
-            text = self.tok.apply_chat_template([{"role": "user", "content": content}], tokenize=False, add_generation_prompt=True)
+            text = self.tok.apply_chat_template(
+                [{"role": "user", "content": content}], tokenize=False, add_generation_prompt=True
+            )
             if text.count(image_token) != num_views:
-                raise ValueError(f"the chat template rendered {text.count(image_token)} {image_token} placeholders for {num_views} images")
+                raise ValueError(
+                    f"the chat template rendered {text.count(image_token)} {image_token} placeholders for {num_views} images"
+                )
             text = text.replace(image_token, image_token * tokens_per_image)
         else:  # no template shipped: Qwen's own layout written out
             image = "<|vision_start|>" + image_token * tokens_per_image + "<|vision_end|>"
@@ -141,12 +196,16 @@ class _HFTokenizer:
         return self(text)
 
 
-def patchify_images(images: torch.Tensor, patch_size: int = 16, merge_size: int = 2, temporal_patch_size: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+def patchify_images(
+    images: torch.Tensor, patch_size: int = 16, merge_size: int = 2, temporal_patch_size: int = 2
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalised images ``[M, 3, S, S]`` -> (``pixel_values [M * (S/p)^2, 3*tp*p*p]``, ``image_grid_thw [M, 3]``)."""
     m, c, h, w = images.shape
     gh, gw = h // patch_size, w // patch_size
     x = images.unsqueeze(1).expand(m, temporal_patch_size, c, h, w)  # a still image fills the temporal patch
-    x = x.reshape(m, 1, temporal_patch_size, c, gh // merge_size, merge_size, patch_size, gw // merge_size, merge_size, patch_size)
+    x = x.reshape(
+        m, 1, temporal_patch_size, c, gh // merge_size, merge_size, patch_size, gw // merge_size, merge_size, patch_size
+    )
     x = x.permute(0, 1, 4, 7, 5, 8, 3, 2, 6, 9)  # m, t, bh, bw, mh, mw, c, tp, ph, pw
     pixel_values = x.reshape(m * gh * gw, c * temporal_patch_size * patch_size * patch_size)
     grid = torch.tensor([[1, gh, gw]], dtype=torch.int64).expand(m, 3).clone()
@@ -194,7 +253,9 @@ class BackboneConfig:
         if self.tiny_vision_stem not in ("patch", "conv"):
             raise ValueError(f"tiny_vision_stem must be 'patch' or 'conv', got {self.tiny_vision_stem!r}")
         if self.tiny_vision_stem == "conv" and self.preset != "tiny":
-            raise ValueError("tiny_vision_stem='conv' replaces the tiny tower's patch embedding; a pretrained backbone keeps its own")
+            raise ValueError(
+                "tiny_vision_stem='conv' replaces the tiny tower's patch embedding; a pretrained backbone keeps its own"
+            )
 
 
 class ConvPatchStem(nn.Module):
@@ -209,13 +270,24 @@ class ConvPatchStem(nn.Module):
     embeddings, 2x2 merge, DeepStack) is unchanged.
     """
 
-    def __init__(self, hidden: int, patch_size: int, merge_size: int, temporal_patch_size: int, grid: int, in_channels: int = 3):
+    def __init__(
+        self, hidden: int, patch_size: int, merge_size: int, temporal_patch_size: int, grid: int, in_channels: int = 3
+    ):
         super().__init__()
         if patch_size < 2 or patch_size & (patch_size - 1):
-            raise ValueError(f"the conv stem downsamples by stride-2 convs: patch size must be a power of 2 >= 2, got {patch_size}")
+            raise ValueError(
+                f"the conv stem downsamples by stride-2 convs: patch size must be a power of 2 >= 2, got {patch_size}"
+            )
         if grid % merge_size:
             raise ValueError(f"the patch grid {grid} must be a multiple of the merge size {merge_size}")
-        self.p, self.merge, self.tp, self.c, self.grid, self.embed_dim = patch_size, merge_size, temporal_patch_size, in_channels, grid, hidden
+        self.p, self.merge, self.tp, self.c, self.grid, self.embed_dim = (
+            patch_size,
+            merge_size,
+            temporal_patch_size,
+            in_channels,
+            grid,
+            hidden,
+        )
         n = patch_size.bit_length() - 1
         layers, c_in = [], in_channels
         for i in range(n):
@@ -241,7 +313,9 @@ def _load_text_tokenizer(directory: str | Path | None, preset: str):
         return _HFTokenizer(AutoTokenizer.from_pretrained(str(directory)))
     if preset == "tiny":
         return ByteTokenizer()
-    raise FileNotFoundError(f"no tokenizer files in {directory}: download the full Qwen/Qwen3-VL-4B-Instruct repository there")
+    raise FileNotFoundError(
+        f"no tokenizer files in {directory}: download the full Qwen/Qwen3-VL-4B-Instruct repository there"
+    )
 
 
 def _image_stats(directory: str | Path | None) -> tuple[tuple, tuple]:
@@ -262,8 +336,14 @@ class VLMBackbone(nn.Module):
     student checkpoint); ``tokenizer_dir`` overrides where the tokenizer and image-processor config are read.
     """
 
-    def __init__(self, config: BackboneConfig, action_queries: int = 0, device: str | torch.device | None = None,
-                 hf_config: dict | None = None, tokenizer_dir: str | Path | None = None):
+    def __init__(
+        self,
+        config: BackboneConfig,
+        action_queries: int = 0,
+        device: str | torch.device | None = None,
+        hf_config: dict | None = None,
+        tokenizer_dir: str | Path | None = None,
+    ):
         super().__init__()
         from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
@@ -275,14 +355,23 @@ class VLMBackbone(nn.Module):
                 self.vlm = Qwen3VLForConditionalGeneration(Qwen3VLConfig.from_dict(hf_config)).to(torch_dtype)
         elif c.pretrained_path is not None:
             if not Path(c.pretrained_path).is_dir():
-                raise FileNotFoundError(f"pretrained_path {c.pretrained_path} is not a directory: point it at a local "
-                                        "Qwen/Qwen3-VL-4B-Instruct download (config.json, weights, tokenizer files)")
+                raise FileNotFoundError(
+                    f"pretrained_path {c.pretrained_path} is not a directory: point it at a local "
+                    "Qwen/Qwen3-VL-4B-Instruct download (config.json, weights, tokenizer files)"
+                )
             self.vlm = Qwen3VLForConditionalGeneration.from_pretrained(c.pretrained_path, dtype=torch_dtype)
         elif c.preset == "tiny":
             with torch.device(device or "cpu"):
-                self.vlm = Qwen3VLForConditionalGeneration(tiny_qwen3_vl_config(
-                    c.tiny_hidden_size, c.tiny_layers, vision_hidden=c.tiny_vision_hidden, vision_depth=c.tiny_vision_depth,
-                    patch_size=c.tiny_patch_size, grid=c.image_size // c.tiny_patch_size)).to(torch_dtype)
+                self.vlm = Qwen3VLForConditionalGeneration(
+                    tiny_qwen3_vl_config(
+                        c.tiny_hidden_size,
+                        c.tiny_layers,
+                        vision_hidden=c.tiny_vision_hidden,
+                        vision_depth=c.tiny_vision_depth,
+                        patch_size=c.tiny_patch_size,
+                        grid=c.image_size // c.tiny_patch_size,
+                    )
+                ).to(torch_dtype)
         else:
             if str(device) != "meta":
                 raise FileNotFoundError(
@@ -295,9 +384,18 @@ class VLMBackbone(nn.Module):
         if c.tiny_vision_stem == "conv":
             vc = self.vlm.config.vision_config
             with torch.device(device or "cpu"):
-                self.vlm.model.visual.patch_embed = ConvPatchStem(vc.hidden_size, vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size,
-                                                                  c.image_size // vc.patch_size).to(torch_dtype)
-        self.text_tokenizer = None if str(device) == "meta" and source is None and c.preset != "tiny" else _load_text_tokenizer(source, c.preset)
+                self.vlm.model.visual.patch_embed = ConvPatchStem(
+                    vc.hidden_size,
+                    vc.patch_size,
+                    vc.spatial_merge_size,
+                    vc.temporal_patch_size,
+                    c.image_size // vc.patch_size,
+                ).to(torch_dtype)
+        self.text_tokenizer = (
+            None
+            if str(device) == "meta" and source is None and c.preset != "tiny"
+            else _load_text_tokenizer(source, c.preset)
+        )
         text_cfg = self.vlm.config.text_config
         if c.num_layers is not None:
             layers = self.vlm.model.language_model.layers
@@ -310,26 +408,39 @@ class VLMBackbone(nn.Module):
                     text_cfg.layer_types = text_cfg.layer_types[: c.num_layers]
         self.num_layers = len(self.vlm.model.language_model.layers)
         if not -(self.num_layers + 1) <= c.align_layer <= self.num_layers:
-            raise ValueError(f"align_layer {c.align_layer} is outside the backbone's hidden states 0..{self.num_layers} "
-                             f"(or -1..-{self.num_layers + 1})")
+            raise ValueError(
+                f"align_layer {c.align_layer} is outside the backbone's hidden states 0..{self.num_layers} "
+                f"(or -1..-{self.num_layers + 1})"
+            )
         vc = self.vlm.config.vision_config
-        self.patch_size, self.merge_size, self.temporal_patch_size = vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size
+        self.patch_size, self.merge_size, self.temporal_patch_size = (
+            vc.patch_size,
+            vc.spatial_merge_size,
+            vc.temporal_patch_size,
+        )
         if c.image_size % (self.patch_size * self.merge_size):
-            raise ValueError(f"image_size {c.image_size} must be a multiple of patch*merge = {self.patch_size * self.merge_size}")
+            raise ValueError(
+                f"image_size {c.image_size} must be a multiple of patch*merge = {self.patch_size * self.merge_size}"
+            )
         self.image_size = c.image_size
         self.hidden_size = text_cfg.hidden_size
         self.tokens_per_image = (c.image_size // self.patch_size) ** 2 // self.merge_size**2
         self.num_action_queries = action_queries
         if action_queries:
             with torch.device(device or "cpu"):
-                self.action_queries = nn.Parameter(torch.randn(action_queries, self.hidden_size, dtype=torch_dtype) * 0.02)
+                self.action_queries = nn.Parameter(
+                    torch.randn(action_queries, self.hidden_size, dtype=torch_dtype) * 0.02
+                )
         self.image_readout = None
         if c.image_readout:
             if not action_queries:
-                raise ValueError("image_readout adds the image tokens' readout to the OFT head's action queries: use head=oft")
+                raise ValueError(
+                    "image_readout adds the image tokens' readout to the OFT head's action queries: use head=oft"
+                )
             with torch.device(device or "cpu"):  # the data contract's views (keys.VIEWS), each tokens_per_image tokens
-                self.image_readout = nn.Linear(len(keys.VIEWS) * self.tokens_per_image * self.hidden_size, self.hidden_size,
-                                               dtype=torch_dtype)
+                self.image_readout = nn.Linear(
+                    len(keys.VIEWS) * self.tokens_per_image * self.hidden_size, self.hidden_size, dtype=torch_dtype
+                )
         mean, std = _image_stats(source)
         self.register_buffer("image_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -338,17 +449,23 @@ class VLMBackbone(nn.Module):
         """``[B, V, 3, R, R] uint8 -> (pixel_values [B*V*P, 3*tp*p*p], image_grid_thw [B*V, 3])``."""
         imgs = pixels.reshape(-1, *pixels.shape[-3:]).float() / 255.0
         if imgs.shape[-1] != self.image_size or imgs.shape[-2] != self.image_size:
-            imgs = nn.functional.interpolate(imgs, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+            imgs = nn.functional.interpolate(
+                imgs, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False, antialias=True
+            ).clamp(0, 1)
         imgs = (imgs - self.image_mean) / self.image_std
         return patchify_images(imgs, self.patch_size, self.merge_size, self.temporal_patch_size)
 
-    def build_input_ids(self, instructions: Sequence[str], num_views: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def build_input_ids(
+        self, instructions: Sequence[str], num_views: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Right-padded prompt ids ``[B, L]``, attention mask ``[B, L]`` and action-query mask ``[B, L]``
         (prompt, then the H query placeholders)."""
         cfg = self.vlm.config
         tok = self.text_tokenizer
         if isinstance(tok, ByteTokenizer):  # the tiny vocabulary has no chat-template tokens
-            image = [cfg.vision_start_token_id] + [cfg.image_token_id] * self.tokens_per_image + [cfg.vision_end_token_id]
+            image = (
+                [cfg.vision_start_token_id] + [cfg.image_token_id] * self.tokens_per_image + [cfg.vision_end_token_id]
+            )
             prompts = [image * num_views + tok(text) for text in instructions]
         else:
             image_token = tok.tok.convert_ids_to_tokens(cfg.image_token_id)
@@ -463,12 +580,19 @@ class StudentVLA(nn.Module):
 
     KIND = "student"
 
-    def __init__(self, config: StudentConfig, device: str | torch.device | None = None, hf_config: dict | None = None,
-                 tokenizer_dir: str | Path | None = None):
+    def __init__(
+        self,
+        config: StudentConfig,
+        device: str | torch.device | None = None,
+        hf_config: dict | None = None,
+        tokenizer_dir: str | Path | None = None,
+    ):
         super().__init__()
         self.config = config
         queries = config.head.horizon if isinstance(config.head, OFTHeadConfig) else 0
-        self.backbone = VLMBackbone(config.backbone, action_queries=queries, device=device, hf_config=hf_config, tokenizer_dir=tokenizer_dir)
+        self.backbone = VLMBackbone(
+            config.backbone, action_queries=queries, device=device, hf_config=hf_config, tokenizer_dir=tokenizer_dir
+        )
         with torch.device(device or "cpu"):
             self.adapter = Adapter(config.adapter, self.backbone.hidden_size)
             self.head = build_action_head(config.head, self.backbone.hidden_size)

@@ -102,7 +102,9 @@ def load_vae(pretrained_path: str | os.PathLike | None, preset: str = "compact",
         )
     if preset == "wan2.2":
         try:
-            return AutoencoderKLWan.from_pretrained(WAN22_REPO, subfolder="vae", local_files_only=True, low_cpu_mem_usage=False)
+            return AutoencoderKLWan.from_pretrained(
+                WAN22_REPO, subfolder="vae", local_files_only=True, low_cpu_mem_usage=False
+            )
         except Exception as e:
             raise FileNotFoundError(
                 f"the wan2.2 tokenizer needs the Wan2.2 VAE weights and none were found in the offline Hugging Face "
@@ -161,8 +163,12 @@ class VideoTokenizer(nn.Module):
         self.clip_frames, self.recon_frame, self.num_views = clip_frames, recon_frame, num_views
         self.vae.requires_grad_(False).eval()
         cfg = vae.config
-        self.register_buffer("latents_mean", torch.tensor(cfg.latents_mean, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False)
-        self.register_buffer("latents_std", torch.tensor(cfg.latents_std, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False)
+        self.register_buffer(
+            "latents_mean", torch.tensor(cfg.latents_mean, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "latents_std", torch.tensor(cfg.latents_std, dtype=torch.float32).view(1, -1, 1, 1, 1), persistent=False
+        )
         self.token_dim = int(cfg.z_dim)
         self._weights_fp: tuple[tuple, str] | None = None
 
@@ -221,7 +227,13 @@ class VideoTokenizer(nn.Module):
         key = tuple((name, t.data_ptr(), t._version) for name, t in state.items())
         if self._weights_fp is None or self._weights_fp[0] != key:
             h = hashlib.sha256()
-            h.update(json.dumps({k: v for k, v in dict(self.vae.config).items() if not k.startswith("_")}, sort_keys=True, default=str).encode())
+            h.update(
+                json.dumps(
+                    {k: v for k, v in dict(self.vae.config).items() if not k.startswith("_")},
+                    sort_keys=True,
+                    default=str,
+                ).encode()
+            )
             for name, tensor in sorted(state.items()):
                 h.update(name.encode())
                 h.update(tensor.detach().float().cpu().numpy().tobytes())
@@ -236,6 +248,12 @@ class VideoTokenizer(nn.Module):
 
 def build_tokenizer(config: TokenizerConfig) -> VideoTokenizer:
     """The :class:`VideoTokenizer` of ``config`` (validated by :class:`TokenizerConfig`)."""
-    vae = load_vae(config.pretrained_path, config.preset, config.allow_random, base_dim=config.base_dim,
-                   decoder_base_dim=config.decoder_base_dim, num_res_blocks=config.num_res_blocks)
+    vae = load_vae(
+        config.pretrained_path,
+        config.preset,
+        config.allow_random,
+        base_dim=config.base_dim,
+        decoder_base_dim=config.decoder_base_dim,
+        num_res_blocks=config.num_res_blocks,
+    )
     return VideoTokenizer(vae, config.clip_frames, config.recon_frame, config.num_views)

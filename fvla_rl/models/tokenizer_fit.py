@@ -36,7 +36,9 @@ class FitResult:
 def _clips_to_video(clip_pixels: torch.Tensor) -> torch.Tensor:
     """``[B, T, V, 3, R, R] uint8 -> [B*V, 3, T, R, R]`` in [-1, 1]."""
     b, t, v = clip_pixels.shape[:3]
-    return VideoTokenizer.to_unit_range(clip_pixels.permute(0, 2, 3, 1, 4, 5).reshape(b * v, 3, t, *clip_pixels.shape[-2:]))
+    return VideoTokenizer.to_unit_range(
+        clip_pixels.permute(0, 2, 3, 1, 4, 5).reshape(b * v, 3, t, *clip_pixels.shape[-2:])
+    )
 
 
 @torch.no_grad()
@@ -151,7 +153,7 @@ def fit_compact_vae(
         opt.step()
         sched.step()
         losses.append(loss.item())
-        recent = (recent + [clips])[-max(eval_batches, 1):]
+        recent = (recent + [clips])[-max(eval_batches, 1) :]
         if on_step is not None:
             on_step(step, losses[-1])
     vae.eval()
@@ -172,8 +174,9 @@ def make_eval_clips(sampler: ClipSampler, rows: torch.Tensor, n: int) -> list[to
     return [sampler.gather(r.view(1))[keys.CLIP_PIXELS] for r in pick]
 
 
-def make_train_clips(sampler: ClipSampler, rows: torch.Tensor, batch_size: int, fit_frames: int | None,
-                     generator: torch.Generator) -> Iterator[torch.Tensor]:
+def make_train_clips(
+    sampler: ClipSampler, rows: torch.Tensor, batch_size: int, fit_frames: int | None, generator: torch.Generator
+) -> Iterator[torch.Tensor]:
     """Endless uint8 clip batches ``[B, fit_frames, V, 3, R, R]`` at uniformly drawn windows of ``rows``."""
     while True:
         starts = rows[torch.randint(rows.numel(), (batch_size,), generator=generator)]

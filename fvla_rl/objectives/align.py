@@ -34,9 +34,16 @@ class AlignLoss(LossModule):
 
     _schedulable_buffers = frozenset({"align_weight"})
 
-    def __init__(self, backbone: TensorDictModuleBase, adapter: TensorDictModuleBase, action_head: ActionHead,
-                 teacher: TensorDictModuleBase | None = None, align_weight: float = 1.0,
-                 head_keys: tuple[str, str | None] = (keys.VLM_OUTPUT, keys.VLM_MASK), normalizer: Normalizer | None = None):
+    def __init__(
+        self,
+        backbone: TensorDictModuleBase,
+        adapter: TensorDictModuleBase,
+        action_head: ActionHead,
+        teacher: TensorDictModuleBase | None = None,
+        align_weight: float = 1.0,
+        head_keys: tuple[str, str | None] = (keys.VLM_OUTPUT, keys.VLM_MASK),
+        normalizer: Normalizer | None = None,
+    ):
         super().__init__()
         self.normalizer = normalizer  # actions (and proprio) in normalised units for L_A
         self.backbone, self.adapter, self.action_head = backbone, adapter, action_head
@@ -45,16 +52,32 @@ class AlignLoss(LossModule):
         if teacher is not None:
             teacher.requires_grad_(False)
         self.register_buffer("align_weight", torch.tensor(float(align_weight)))  # the paper's beta
-        self.in_keys = list(backbone.in_keys) + [keys.ACTION_CHUNK, keys.ACTION_MASK] + ([keys.PROPRIO] if action_head.proprio_dim > 0 else [])
+        self.in_keys = (
+            list(backbone.in_keys)
+            + [keys.ACTION_CHUNK, keys.ACTION_MASK]
+            + ([keys.PROPRIO] if action_head.proprio_dim > 0 else [])
+        )
         self.out_keys = ["loss_align", "loss_action", "align_mse"]
 
     @classmethod
-    def from_student(cls, student, teacher: TensorDictModuleBase | None = None, align_weight: float = 1.0,
-                     normalizer: Normalizer | None = None) -> "AlignLoss":
+    def from_student(
+        cls,
+        student,
+        teacher: TensorDictModuleBase | None = None,
+        align_weight: float = 1.0,
+        normalizer: Normalizer | None = None,
+    ) -> "AlignLoss":
         from fvla_rl.models import graphs
 
-        return cls(graphs.make_backbone_module(student), graphs.make_adapter_module(student), student.head, teacher,
-                   align_weight, graphs.student_head_keys(student), normalizer)
+        return cls(
+            graphs.make_backbone_module(student),
+            graphs.make_adapter_module(student),
+            student.head,
+            teacher,
+            align_weight,
+            graphs.student_head_keys(student),
+            normalizer,
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -80,7 +103,12 @@ class AlignLoss(LossModule):
         target = td.get(keys.TEACHER_EMBEDDING).detach()
         f_a = td.get(keys.ADAPTED_EMBEDDING)
         if target.shape != f_a.shape:
-            raise ValueError(f"teacher_embedding {tuple(target.shape)} != adapted_embedding {tuple(f_a.shape)}: set the "
-                             "teacher's target_tokens to the adapter's num_queries and the adapter's out_dim to the teacher's width")
+            raise ValueError(
+                f"teacher_embedding {tuple(target.shape)} != adapted_embedding {tuple(f_a.shape)}: set the "
+                "teacher's target_tokens to the adapter's num_queries and the adapter's out_dim to the teacher's width"
+            )
         mse = (f_a - target).pow(2).mean()
-        return TensorDict({"loss_align": self.align_weight * mse, "loss_action": loss_action, "align_mse": mse.detach()}, batch_size=[])
+        return TensorDict(
+            {"loss_align": self.align_weight * mse, "loss_action": loss_action, "align_mse": mse.detach()},
+            batch_size=[],
+        )

@@ -20,7 +20,9 @@ class BCLoss(LossModule):
     def __init__(self, policy, normalizer=None):
         super().__init__()
         self.policy, self.normalizer = policy, normalizer
-        self.in_keys = [keys.PIXELS, keys.ACTION_CHUNK, keys.ACTION_MASK] + ([keys.PROPRIO] if policy.proprio_dim else [])
+        self.in_keys = [keys.PIXELS, keys.ACTION_CHUNK, keys.ACTION_MASK] + (
+            [keys.PROPRIO] if policy.proprio_dim else []
+        )
         self.out_keys = ["loss_action"]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:

@@ -22,25 +22,44 @@ def chunk_returns(rewards: torch.Tensor, executed: torch.Tensor, gamma: float) -
     ``(R [..., T], gamma ** executed [..., T])``."""
     k = rewards.shape[-1]
     if (executed < 1).any() or (executed > k).any():
-        raise ValueError(f"executed steps per chunk must be in 1..{k} (the chunk length), got {executed.unique().tolist()}")
+        raise ValueError(
+            f"executed steps per chunk must be in 1..{k} (the chunk length), got {executed.unique().tolist()}"
+        )
     steps = torch.arange(k, device=rewards.device)
     ran = steps < executed.unsqueeze(-1)
     discounts = gamma ** steps.to(rewards.dtype)
     return (rewards * ran * discounts).sum(-1), gamma ** executed.to(rewards.dtype)
 
 
-def macro_gae(rewards: torch.Tensor, executed: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
-              done: torch.Tensor, terminated: torch.Tensor, gamma: float, lmbda: float) -> tuple[torch.Tensor, torch.Tensor]:
+def macro_gae(
+    rewards: torch.Tensor,
+    executed: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    done: torch.Tensor,
+    terminated: torch.Tensor,
+    gamma: float,
+    lmbda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over macro-steps from the per-step rewards ``rewards [..., T, k]`` (zeros past ``executed [..., T]``):
     ``(advantage [..., T, 1], value_target [..., T, 1])``; the other arguments as :func:`macro_gae_from_returns`."""
     ret, _ = chunk_returns(rewards, executed, gamma)
-    return macro_gae_from_returns(ret.unsqueeze(-1), executed, values, next_values, done, terminated, gamma, lmbda,
-                                  rewards.shape[-1])
+    return macro_gae_from_returns(
+        ret.unsqueeze(-1), executed, values, next_values, done, terminated, gamma, lmbda, rewards.shape[-1]
+    )
 
 
-def macro_gae_from_returns(returns: torch.Tensor, executed: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
-                           done: torch.Tensor, terminated: torch.Tensor, gamma: float, lmbda: float,
-                           chunk_length: int) -> tuple[torch.Tensor, torch.Tensor]:
+def macro_gae_from_returns(
+    returns: torch.Tensor,
+    executed: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    done: torch.Tensor,
+    terminated: torch.Tensor,
+    gamma: float,
+    lmbda: float,
+    chunk_length: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over macro-steps from the discounted chunk returns ``returns [..., T, 1]`` (what
     :func:`fvla_rl.envs.chunks.make_chunk_env` gives as the reward): ``(advantage [..., T, 1], value_target [..., T, 1])``.
 
@@ -53,8 +72,10 @@ def macro_gae_from_returns(returns: torch.Tensor, executed: torch.Tensor, values
         raise ValueError("a terminated step must also be done")
     k = chunk_length
     if (executed < 1).any() or (executed > k).any():
-        raise ValueError(f"executed steps per chunk must be in 1..{k} (the chunk length), got {executed.unique().tolist()}")
+        raise ValueError(
+            f"executed steps per chunk must be in 1..{k} (the chunk length), got {executed.unique().tolist()}"
+        )
     disc = gamma ** executed.to(returns.dtype)
     # a chunk that ran n < k steps bootstraps with gamma^n, not the scalar gamma^k of the recursion
-    correction = (disc - gamma ** k).unsqueeze(-1) * next_values * (~terminated)
-    return generalized_advantage_estimate(gamma ** k, lmbda, values, next_values, returns + correction, done, terminated)
+    correction = (disc - gamma**k).unsqueeze(-1) * next_values * (~terminated)
+    return generalized_advantage_estimate(gamma**k, lmbda, values, next_values, returns + correction, done, terminated)

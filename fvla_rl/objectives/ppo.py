@@ -73,8 +73,8 @@ def score_batch(actor, batch: TensorDictBase, chunk: int, reference=None, execut
         flat.set(keys.SAMPLE_LOG_PROB, (steps * executed_mask(n, steps.shape[0], steps.shape[1], steps.device)).sum(-1))
     feats, masks, values, logps, refs = [], [], [], [], []
     for i in range(0, flat.numel(), chunk):
-        mb = flat[i: i + chunk]
-        mb_n = None if n is None else n[i: i + chunk]
+        mb = flat[i : i + chunk]
+        mb_n = None if n is None else n[i : i + chunk]
         obs = _observation(actor, mb)
         cond, cond_valid, proprio, vf, vm = actor.features(*obs)
         logps.append(actor.stochastic.dist(cond, cond_valid, proprio, executed=mb_n).log_prob(mb[keys.ACTION_SAMPLE]))
@@ -117,7 +117,7 @@ def _next_values(actor, b: TensorDictBase, values: torch.Tensor, chunk: int) -> 
             nxt_td.set(keys.INSTRUCTION, sub.get(keys.INSTRUCTION))
         vals = []
         for i in range(0, sub.numel(), chunk):
-            *_, vf, vm = actor.features(*_observation(actor, nxt_td[i: i + chunk]))
+            *_, vf, vm = actor.features(*_observation(actor, nxt_td[i : i + chunk]))
             vals.append(actor.value(vf, vm))
         nxt[own] = torch.cat(vals)
     nxt[terminated.squeeze(-1)] = 0.0
@@ -137,8 +137,14 @@ def _pad(x: torch.Tensor, length: int) -> torch.Tensor:
     return torch.cat([x, pad], 1)
 
 
-def add_advantages(batch: TensorDictBase, executed: torch.Tensor, gamma: float, lmbda: float, chunk_length: int,
-                   normalize: bool = False) -> dict:
+def add_advantages(
+    batch: TensorDictBase,
+    executed: torch.Tensor,
+    gamma: float,
+    lmbda: float,
+    chunk_length: int,
+    normalize: bool = False,
+) -> dict:
     """``advantage`` and ``value_target`` ``[W, T, 1]`` of a scored batch (:func:`score_batch`), in place:
     macro-step GAE over each row with gamma^n bootstraps (``executed [W, T]``: env steps per macro-step).
 
@@ -148,16 +154,27 @@ def add_advantages(batch: TensorDictBase, executed: torch.Tensor, gamma: float, 
     and the raw advantages' ``advantage_mean`` and ``advantage_std``."""
     b = _rows(batch)
     nxt = b[keys.NEXT]
-    adv, target = macro_gae_from_returns(nxt[keys.REWARD], executed.view(b.shape), b[keys.STATE_VALUE],
-                                         nxt[keys.STATE_VALUE], nxt[keys.DONE].bool(), nxt[keys.TERMINATED].bool(),
-                                         gamma, lmbda, chunk_length)
+    adv, target = macro_gae_from_returns(
+        nxt[keys.REWARD],
+        executed.view(b.shape),
+        b[keys.STATE_VALUE],
+        nxt[keys.STATE_VALUE],
+        nxt[keys.DONE].bool(),
+        nxt[keys.TERMINATED].bool(),
+        gamma,
+        lmbda,
+        chunk_length,
+    )
     mean, std = adv.mean(), adv.std() if adv.numel() > 1 else adv.new_zeros(())
     b.set(keys.ADVANTAGE, (adv - mean) / (std + 1e-8) if normalize else adv)
     b.set(keys.VALUE_TARGET, target)
     var = target.var() if target.numel() > 1 else target.new_zeros(())
     resid = (target - b[keys.STATE_VALUE]).var() if target.numel() > 1 else var
-    return {"explained_variance": float(1 - resid / var) if var > 0 else float("nan"),
-            "advantage_mean": float(mean), "advantage_std": float(std)}
+    return {
+        "explained_variance": float(1 - resid / var) if var > 0 else float("nan"),
+        "advantage_mean": float(mean),
+        "advantage_std": float(std),
+    }
 
 
 def minibatch_buffer(size: int, minibatch_size: int, generator: torch.Generator | None = None, device="cpu"):
@@ -168,8 +185,12 @@ def minibatch_buffer(size: int, minibatch_size: int, generator: torch.Generator 
     lives on ``device``, which must be the generator's (the sampler permutes there)."""
     from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 
-    return ReplayBuffer(storage=LazyTensorStorage(size, device=device), sampler=SamplerWithoutReplacement(),
-                        batch_size=minibatch_size, generator=generator)
+    return ReplayBuffer(
+        storage=LazyTensorStorage(size, device=device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=minibatch_size,
+        generator=generator,
+    )
 
 
 class _RecordingActor(nn.Module):
@@ -211,21 +232,41 @@ class ChunkPPOLoss(nn.Module):
     (:func:`add_advantages` standardises them over the batch); the critic's loss compares the value head's normalised
     output with the value target normalised by the same statistics (``ValueHead.normalize``)."""
 
-    def __init__(self, actor, clip_epsilon: float = 0.2, entropy_coef: float = 0.0, critic_coef: float = 0.5,
-                 kl_coef: float = 0.0):
+    def __init__(
+        self,
+        actor,
+        clip_epsilon: float = 0.2,
+        entropy_coef: float = 0.0,
+        critic_coef: float = 0.5,
+        kl_coef: float = 0.0,
+    ):
         super().__init__()
         from tensordict.nn import TensorDictModule
         from torchrl.objectives import ClipPPOLoss
 
         self.recording = _RecordingActor(actor)
         self.value = actor.value
-        critic = TensorDictModule(_NormalizedValue(actor.value), in_keys=[keys.VLM_OUTPUT, keys.VLM_MASK],
-                                  out_keys=[keys.STATE_VALUE])
-        self.ppo = ClipPPOLoss(self.recording, critic, clip_epsilon=clip_epsilon, entropy_bonus=entropy_coef > 0,
-                               entropy_coeff=entropy_coef if entropy_coef > 0 else None, critic_coeff=critic_coef,
-                               loss_critic_type="l2", normalize_advantage=False, functional=False)
-        self.ppo.set_keys(action=keys.ACTION_SAMPLE, sample_log_prob=keys.SAMPLE_LOG_PROB, value=keys.STATE_VALUE,
-                          advantage=keys.ADVANTAGE, value_target=keys.VALUE_TARGET)
+        critic = TensorDictModule(
+            _NormalizedValue(actor.value), in_keys=[keys.VLM_OUTPUT, keys.VLM_MASK], out_keys=[keys.STATE_VALUE]
+        )
+        self.ppo = ClipPPOLoss(
+            self.recording,
+            critic,
+            clip_epsilon=clip_epsilon,
+            entropy_bonus=entropy_coef > 0,
+            entropy_coeff=entropy_coef if entropy_coef > 0 else None,
+            critic_coeff=critic_coef,
+            loss_critic_type="l2",
+            normalize_advantage=False,
+            functional=False,
+        )
+        self.ppo.set_keys(
+            action=keys.ACTION_SAMPLE,
+            sample_log_prob=keys.SAMPLE_LOG_PROB,
+            value=keys.STATE_VALUE,
+            advantage=keys.ADVANTAGE,
+            value_target=keys.VALUE_TARGET,
+        )
         self.kl_coef = kl_coef
 
     def forward(self, td: TensorDictBase, actor_loss: bool = True) -> dict:
@@ -241,7 +282,9 @@ class ChunkPPOLoss(nn.Module):
         out = {k: v.mean() if k.startswith("loss_") else v.detach().float().mean() for k, v in res.items()}
         if keys.REF_LOG_PROB in td.keys():
             # clamped: a log-probability sums over every executed (step, dim) entry, so an exp of the raw gap could overflow
-            log_r = (td[keys.REF_LOG_PROB] - self.recording.last_dist.log_prob(td[keys.ACTION_SAMPLE])).clamp(-20.0, 20.0)
+            log_r = (td[keys.REF_LOG_PROB] - self.recording.last_dist.log_prob(td[keys.ACTION_SAMPLE])).clamp(
+                -20.0, 20.0
+            )
             kl = (log_r.exp() - 1 - log_r).mean()  # k3: >= 0, unbiased under pi_theta
             out["kl_initial"] = kl.detach()
             if self.kl_coef > 0:

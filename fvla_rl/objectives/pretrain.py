@@ -31,8 +31,13 @@ class PretrainLoss(LossModule):
 
     _schedulable_buffers = frozenset({"recon_weight"})
 
-    def __init__(self, representation: TensorDictModuleBase, action_head: ActionHead, recon_weight: float = 1.0,
-                 normalizer: Normalizer | None = None):
+    def __init__(
+        self,
+        representation: TensorDictModuleBase,
+        action_head: ActionHead,
+        recon_weight: float = 1.0,
+        normalizer: Normalizer | None = None,
+    ):
         super().__init__()
         self.representation = representation
         self.normalizer = normalizer  # actions (and proprio) of the batch in normalised units for L_A
@@ -41,7 +46,9 @@ class PretrainLoss(LossModule):
         self.has_recon = keys.RECON in representation.out_keys
         extra = [keys.ACTION_CHUNK, keys.ACTION_MASK] + ([keys.RECON_TARGET] if self.has_recon else [])
         extra += [keys.PROPRIO] if action_head.proprio_dim > 0 else []
-        self.in_keys = list(dict.fromkeys([k for k in representation.in_keys if k not in representation.out_keys] + extra))
+        self.in_keys = list(
+            dict.fromkeys([k for k in representation.in_keys if k not in representation.out_keys] + extra)
+        )
         self.out_keys = ["loss_action"] + (["loss_recon", "recon_mse"] if self.has_recon else [])
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -53,7 +60,11 @@ class PretrainLoss(LossModule):
             self.normalizer.normalize_batch(td)
         td = self.representation(td)
         proprio = td.get(keys.PROPRIO) if self.action_head.proprio_dim > 0 else None
-        out = {"loss_action": self.action_head.loss(td.get(keys.JOINT_EMBEDDING), td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK), None, proprio)}
+        out = {
+            "loss_action": self.action_head.loss(
+                td.get(keys.JOINT_EMBEDDING), td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK), None, proprio
+            )
+        }
         if self.has_recon:
             mse = (td.get(keys.RECON) - td.get(keys.RECON_TARGET)).pow(2).mean()
             out["loss_recon"] = self.recon_weight * mse

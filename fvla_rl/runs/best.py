@@ -45,20 +45,32 @@ class BestCheckpoint:
             on_disk = None
         if on_disk != self.best.get("weights"):
             # a kill between writing model_best/ and best.json: the next better evaluation rewrites both
-            log.warning("%s does not hold the weights %s names (a run killed while saving it); it is replaced at the next "
-                        "better evaluation", self.dir, self.path)
+            log.warning(
+                "%s does not hold the weights %s names (a run killed while saving it); it is replaced at the next "
+                "better evaluation",
+                self.dir,
+                self.path,
+            )
 
     def offer(self, step: int, results: dict, save: Callable[[Path], None]) -> bool:
         """Record the evaluation of ``step`` (:class:`~fvla_rl.collectors.evaluation.PolicyEvaluator` results);
         if its overall success beats the best so far, ``save(model_best_dir)`` and rewrite best.json. True if it did."""
         overall = results["overall"]
-        evals = [e for e in (self.best or {}).get("evals", []) if e["step"] != step] + [{"step": step, "success_rate": overall["success_rate"]}]
+        evals = [e for e in (self.best or {}).get("evals", []) if e["step"] != step] + [
+            {"step": step, "success_rate": overall["success_rate"]}
+        ]
         better = self.best is None or overall["success_rate"] > self.best["success_rate"]
         if better:
             save(self.dir)
-            self.best = {"step": step, **{k: overall[k] for k in ("success_rate", "ci95", "episodes", "successes", "mean_length")},
-                         "tasks": {t: {k: r[k] for k in ("success_rate", "ci95", "episodes", "mean_length")} for t, r in results["tasks"].items()},
-                         "weights": read_config(self.dir)["weights"]}
+            self.best = {
+                "step": step,
+                **{k: overall[k] for k in ("success_rate", "ci95", "episodes", "successes", "mean_length")},
+                "tasks": {
+                    t: {k: r[k] for k in ("success_rate", "ci95", "episodes", "mean_length")}
+                    for t, r in results["tasks"].items()
+                },
+                "weights": read_config(self.dir)["weights"],
+            }
         self.best["evals"] = sorted(evals, key=lambda e: e["step"])
         atomic_write_json(self.path, self.best)
         return better

@@ -44,8 +44,10 @@ class NonFiniteLossError(FloatingPointError):
     the command line, prints ``what`` with the command of a new run at a lower learning rate instead (rerunning the
     same command would resume into the same NaN, and the run directory refuses another ``lr``)."""
 
-    ADVICE = ("Lower the learning rate in a new run (lr=<lower> name=<new name>: a run directory keeps the config it "
-              "started with), or check the data (fvla store-summary).")
+    ADVICE = (
+        "Lower the learning rate in a new run (lr=<lower> name=<new name>: a run directory keeps the config it "
+        "started with), or check the data (fvla store-summary)."
+    )
 
     def __init__(self, what: str):
         super().__init__(what)
@@ -56,15 +58,31 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def check_finite(losses: dict[str, torch.Tensor | float], step: int, last_checkpoint: int | None = None) -> None:
-    bad = {k: float(v) for k, v in ((k, v.detach() if hasattr(v, 'detach') else v) for k, v in losses.items()) if not math.isfinite(float(v))}
+    bad = {
+        k: float(v)
+        for k, v in ((k, v.detach() if hasattr(v, "detach") else v) for k, v in losses.items())
+        if not math.isfinite(float(v))
+    }
     if bad:
-        kept = f"the last good checkpoint (step {last_checkpoint}) is kept" if last_checkpoint else "no checkpoint was written yet"
+        kept = (
+            f"the last good checkpoint (step {last_checkpoint}) is kept"
+            if last_checkpoint
+            else "no checkpoint was written yet"
+        )
         raise NonFiniteLossError(f"non-finite loss at step {step}: {bad}; the run stopped and {kept}.")
 
 
-def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str, Any], optimizer=None, scheduler=None,
-                    generators: dict[str, torch.Generator] | None = None, extra: dict | None = None, keep: int = 2,
-                    optimizer_state: dict | None = None) -> Path:
+def save_checkpoint(
+    checkpoints: str | os.PathLike,
+    step: int,
+    models: dict[str, Any],
+    optimizer=None,
+    scheduler=None,
+    generators: dict[str, torch.Generator] | None = None,
+    extra: dict | None = None,
+    keep: int = 2,
+    optimizer_state: dict | None = None,
+) -> Path:
     """Write the checkpoint of ``step``; ``models`` maps a name to a module with ``save_pretrained(dir)``.
     ``optimizer_state``: stored instead of ``optimizer.state_dict()`` (a sharded optimiser's gathered state)."""
     root = Path(checkpoints)
@@ -76,9 +94,18 @@ def save_checkpoint(checkpoints: str | os.PathLike, step: int, models: dict[str,
     tmp.mkdir()
     for model_name, model in models.items():
         model.save_pretrained(tmp / model_name)
-    state = {"step": step, "rng": rng_state(), "generators": {k: g.get_state() for k, g in (generators or {}).items()},
-             "optimizer": optimizer_state if optimizer_state is not None else optimizer.state_dict() if optimizer is not None else None,
-             "scheduler": scheduler.state_dict() if scheduler is not None else None, "extra": extra or {}}
+    state = {
+        "step": step,
+        "rng": rng_state(),
+        "generators": {k: g.get_state() for k, g in (generators or {}).items()},
+        "optimizer": optimizer_state
+        if optimizer_state is not None
+        else optimizer.state_dict()
+        if optimizer is not None
+        else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "extra": extra or {},
+    }
     with open(tmp / "state.pt", "wb") as f:
         torch.save(state, f)
         f.flush()
@@ -188,8 +215,15 @@ def load_checkpoint(checkpoints: str | os.PathLike) -> Checkpoint | None:
     except DamagedCheckpoint as exc:
         damage = exc
     newest = _step_of(path) if path != latest else None
-    earlier = sorted((p for p in root.glob("step-*") if p.is_dir() and _step_of(p) is not None
-                      and (newest is None or _step_of(p) < newest)), key=_step_of, reverse=True)
+    earlier = sorted(
+        (
+            p
+            for p in root.glob("step-*")
+            if p.is_dir() and _step_of(p) is not None and (newest is None or _step_of(p) < newest)
+        ),
+        key=_step_of,
+        reverse=True,
+    )
     skipped = []
     for candidate in earlier:
         try:
@@ -198,10 +232,16 @@ def load_checkpoint(checkpoints: str | os.PathLike) -> Checkpoint | None:
             skipped.append(str(exc))
             continue
         also = f" (also damaged: {'; '.join(skipped)})" if skipped else ""
-        log.warning(f"checkpoint {path} is damaged: {damage}{also}; using the previous good checkpoint {candidate} "
-                    f"(step {ckpt.step})")
+        log.warning(
+            f"checkpoint {path} is damaged: {damage}{also}; using the previous good checkpoint {candidate} "
+            f"(step {ckpt.step})"
+        )
         return ckpt
     run = root.parent if root.name == "checkpoints" else root
-    also = f"; the earlier ones are damaged too ({'; '.join(skipped)})" if skipped else "; no earlier checkpoint is left"
-    raise RunError(f"checkpoint {path} is damaged: {damage}{also}. Delete {run} to start this run over, or start a "
-                   "new run with name=<new name>")
+    also = (
+        f"; the earlier ones are damaged too ({'; '.join(skipped)})" if skipped else "; no earlier checkpoint is left"
+    )
+    raise RunError(
+        f"checkpoint {path} is damaged: {damage}{also}. Delete {run} to start this run over, or start a "
+        "new run with name=<new name>"
+    )

@@ -80,8 +80,10 @@ def init_ranks(device: torch.device) -> tuple[Ranks, torch.device]:
 def micro_batch_size(global_batch: int, ranks: Ranks, grad_accum: int) -> int:
     parts = ranks.world * grad_accum
     if global_batch % parts:
-        raise ValueError(f"batch_size {global_batch} must be divisible by world size x grad_accum = {ranks.world} x {grad_accum}: "
-                         f"use a batch_size that is a multiple of {parts}")
+        raise ValueError(
+            f"batch_size {global_batch} must be divisible by world size x grad_accum = {ranks.world} x {grad_accum}: "
+            f"use a batch_size that is a multiple of {parts}"
+        )
     return global_batch // parts
 
 
@@ -116,8 +118,14 @@ class _ShardedLoss(torch.nn.Module):
         return dict(self._loss(batch).items())
 
 
-def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torch.nn.Module | None = None,
-         bf16: bool = False, units: tuple[type[torch.nn.Module], ...] = ()) -> torch.nn.Module:
+def wrap(
+    loss: torch.nn.Module,
+    ranks: Ranks,
+    parallel: str = "ddp",
+    model: torch.nn.Module | None = None,
+    bf16: bool = False,
+    units: tuple[type[torch.nn.Module], ...] = (),
+) -> torch.nn.Module:
     """The loss module to train through: itself in one process; with several ranks in DistributedDataParallel
     (``parallel="ddp"``) or sharded by FSDP2 (``"fsdp"``: ``model``, which holds every trained parameter of the loss,
     block by block (:func:`shard_units` of ``units``, the stage's :data:`fvla_rl.models.sharding.FSDP_UNITS`), then
@@ -130,7 +138,11 @@ def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torc
     if parallel == "fsdp":
         from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
-        mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if bf16 else MixedPrecisionPolicy()
+        mp = (
+            MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+            if bf16
+            else MixedPrecisionPolicy()
+        )
         if model is None:
             raise ValueError("parallel='fsdp' needs the model whose parameters the loss trains (wrap(..., model=...))")
         for unit in shard_units(model, units):
@@ -141,7 +153,9 @@ def wrap(loss: torch.nn.Module, ranks: Ranks, parallel: str = "ddp", model: torc
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [ranks.local_rank] if next(loss.parameters()).device.type == "cuda" else None
-    return DistributedDataParallel(_Outputs(loss), device_ids=device_ids, find_unused_parameters=True, broadcast_buffers=False)
+    return DistributedDataParallel(
+        _Outputs(loss), device_ids=device_ids, find_unused_parameters=True, broadcast_buffers=False
+    )
 
 
 def shard_units(model: torch.nn.Module, units: tuple[type[torch.nn.Module], ...] = ()) -> list[torch.nn.Module]:
@@ -187,7 +201,9 @@ def full_weights(model: torch.nn.Module, ranks: Ranks):
 
     full = get_model_state_dict(model, options=_full_options(cpu_offload=True))  # {} on ranks > 0
     # a gathered tensor can be a view into a padded all-gather buffer, which safetensors refuses to write
-    full = {k: v.clone() if v.untyped_storage().nbytes() != v.numel() * v.element_size() else v for k, v in full.items()}
+    full = {
+        k: v.clone() if v.untyped_storage().nbytes() != v.numel() * v.element_size() else v for k, v in full.items()
+    }
     for names in _tied(model):  # one tensor again, so that the file stores it once, as an unsharded model's would
         full.update({n: full[names[0]] for n in names[1:] if names[0] in full})
     if not ranks.main:

@@ -18,8 +18,15 @@ from fvla_rl.atomic import atomic_write_text
 from fvla_rl.runs.rundir import RunDir
 
 
-def make_torchrl_logger(kind: str, run: RunDir, stage: str, experiment: str, wandb_mode: str = "offline", project: str = "fvla_rl",
-                        tags: list[str] | None = None):
+def make_torchrl_logger(
+    kind: str,
+    run: RunDir,
+    stage: str,
+    experiment: str,
+    wandb_mode: str = "offline",
+    project: str = "fvla_rl",
+    tags: list[str] | None = None,
+):
     if kind == "none":
         return None
     if kind == "csv":
@@ -33,9 +40,18 @@ def make_torchrl_logger(kind: str, run: RunDir, stage: str, experiment: str, wan
         os.environ.setdefault("WANDB_SILENT", "true")
         from torchrl.record.loggers import WandbLogger
 
-        return WandbLogger(exp_name=run.path.name, offline=wandb_mode == "offline", save_dir=str(run.path), project=project,
-                           group=experiment, job_type=stage, config=run.config, id=_run_id(run), log_env_packages=False,
-                           tags=list(tags or []) or None)
+        return WandbLogger(
+            exp_name=run.path.name,
+            offline=wandb_mode == "offline",
+            save_dir=str(run.path),
+            project=project,
+            group=experiment,
+            job_type=stage,
+            config=run.config,
+            id=_run_id(run),
+            log_env_packages=False,
+            tags=list(tags or []) or None,
+        )
     raise ValueError(f"logger must be 'wandb', 'csv' or 'none', got {kind!r}")
 
 
@@ -52,11 +68,20 @@ def _run_id(run: RunDir) -> str:
 class RunLogger:
     """``log(metrics, step)`` -> metrics.jsonl and the TorchRL logger; ``close()`` finishes the wandb run."""
 
-    def __init__(self, run: RunDir | None, stage: str, experiment: str, kind: str = "wandb", wandb_mode: str = "offline",
-                 tags: list[str] | None = None):
+    def __init__(
+        self,
+        run: RunDir | None,
+        stage: str,
+        experiment: str,
+        kind: str = "wandb",
+        wandb_mode: str = "offline",
+        tags: list[str] | None = None,
+    ):
         """``run=None``: a process that logs nothing (a DDP rank other than 0)."""
         self.run = run
-        self.logger = make_torchrl_logger(kind, run, stage, experiment, wandb_mode, tags=tags) if run is not None else None
+        self.logger = (
+            make_torchrl_logger(kind, run, stage, experiment, wandb_mode, tags=tags) if run is not None else None
+        )
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
         if self.run is None:

@@ -39,7 +39,7 @@ def plot_metrics(rows: list[dict], out_dir: str | Path, skip: tuple[str, ...] = 
             ax.set_xlabel("step", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
-        for ax in list(axes.flat)[len(names):]:
+        for ax in list(axes.flat)[len(names) :]:
             ax.axis("off")
         fig.tight_layout()
         path = atomic_write(out / f"{prefix}.png", lambda f: fig.savefig(f, format="png", dpi=100))

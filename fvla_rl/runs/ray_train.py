@@ -44,10 +44,12 @@ def run_on_ray_train(stage: str, fn, cfg):
         fn(schema(**config))
 
     use_gpu = cfg.device != "cpu" and torch.cuda.is_available()
-    trainer = TorchTrainer(loop, train_loop_config=worker_cfg,
-                           scaling_config=ScalingConfig(num_workers=cfg.ray_workers, use_gpu=use_gpu,
-                                                        resources_per_worker={"CPU": 1}),
-                           run_config=RunConfig(name=f"{stage}_{cfg.name}", storage_path=str(run_root / "ray_train")))
+    trainer = TorchTrainer(
+        loop,
+        train_loop_config=worker_cfg,
+        scaling_config=ScalingConfig(num_workers=cfg.ray_workers, use_gpu=use_gpu, resources_per_worker={"CPU": 1}),
+        run_config=RunConfig(name=f"{stage}_{cfg.name}", storage_path=str(run_root / "ray_train")),
+    )
     trainer.fit()
     run_dir = run_root / stage / cfg.name
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]

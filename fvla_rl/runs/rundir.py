@@ -22,9 +22,18 @@ def git_revision(cwd: str | os.PathLike | None = None) -> dict:
     """``{"commit": sha, "dirty": bool}`` of the checkout the code runs from (``None`` outside git)."""
     here = Path(cwd or Path(__file__).resolve().parent)
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=here,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
+        )
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": sha or None, "dirty": dirty if sha else None}
@@ -48,15 +57,21 @@ def override_value(value: Any) -> str:
 def config_change_message(path: Path, old: dict, new: dict, keys: list[str], defaults: dict | None = None) -> str:
     """One line: which ``keys`` of the run at ``path`` differ between its ``old`` config and the ``new`` one, and the
     two ways on: the old values on the command line (a key the old run did not have: its default), or a new run."""
+
     def shown(cfg: dict, k: str) -> str:
         return repr(cfg[k]) if k in cfg else "(not set)"
 
     diffs = ", ".join(f"{k} {shown(old, k)} -> {shown(new, k)}" for k in keys)
-    restore = {k: old[k] if k in old else defaults[k] for k in keys
-               if k in new and (k in old or (defaults is not None and k in defaults))}
+    restore = {
+        k: old[k] if k in old else defaults[k]
+        for k in keys
+        if k in new and (k in old or (defaults is not None and k in defaults))
+    }
     back = " ".join(shlex.quote(f"{k}={override_value(v)}") for k, v in restore.items())
-    return (f"{path} was started with another config ({diffs}): to resume it, rerun with the old values"
-            f"{f' ({back})' if back else ''}; to train with the new ones, start a new run with name=<new name>")
+    return (
+        f"{path} was started with another config ({diffs}): to resume it, rerun with the old values"
+        f"{f' ({back})' if back else ''}; to train with the new ones, start a new run with name=<new name>"
+    )
 
 
 class RunDir:
@@ -67,8 +82,13 @@ class RunDir:
     be raised to continue training while a changed model or learning rate is refused.
     """
 
-    def __init__(self, path: str | os.PathLike, config: dict, ignore_on_resume: tuple[str, ...] = ("steps", "iterations", "progress", "logger"),
-                 defaults: dict | None = None):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        config: dict,
+        ignore_on_resume: tuple[str, ...] = ("steps", "iterations", "progress", "logger"),
+        defaults: dict | None = None,
+    ):
         """``defaults``: the schema's default values; a key the old run did not have (a field added to the schema
         since) is no change when the new value is its default, so runs started by older code still resume."""
         self.path = Path(path)
@@ -76,17 +96,28 @@ class RunDir:
         try:
             self._lock = lock_file(self.path / ".lock", note=f"pid {os.getpid()}\n")
         except LockHeld as held:
-            raise RunError(f"the run directory {self.path} is being written by {held.holder or 'another process'}; "
-                           "wait for it or use another run name") from None
+            raise RunError(
+                f"the run directory {self.path} is being written by {held.holder or 'another process'}; "
+                "wait for it or use another run name"
+            ) from None
         cfg_path = self.path / "config.json"
         self.resumed = cfg_path.exists()
         if self.resumed:
             old = json.loads(cfg_path.read_text())
             # a field added to the schema after the run started, at its default (or an empty one), is no change
-            changed = {k: (old.get(k), config.get(k)) for k in set(old) | set(config)
-                       if k not in ignore_on_resume and old.get(k) != config.get(k)
-                       and not (k not in old and (config.get(k) in (None, [], {})
-                                                  or (defaults is not None and k in defaults and defaults[k] == config.get(k))))}
+            changed = {
+                k: (old.get(k), config.get(k))
+                for k in set(old) | set(config)
+                if k not in ignore_on_resume
+                and old.get(k) != config.get(k)
+                and not (
+                    k not in old
+                    and (
+                        config.get(k) in (None, [], {})
+                        or (defaults is not None and k in defaults and defaults[k] == config.get(k))
+                    )
+                )
+            }
             if changed:
                 self._lock.close()  # refused: the lock is not held past the error (an in-process caller may retry)
                 raise RunError(config_change_message(self.path, old, config, sorted(changed), defaults))
@@ -109,7 +140,11 @@ class RunDir:
             self._metrics.close()
             self._metrics = None
         if self.metrics_path.exists():
-            keep = [line for line in self.metrics_path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+            keep = [
+                line
+                for line in self.metrics_path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= step
+            ]
             atomic_write_text(self.metrics_path, "".join(line + "\n" for line in keep))
 
     def log(self, metrics: dict[str, Any], step: int) -> None:

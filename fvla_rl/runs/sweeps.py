@@ -49,7 +49,11 @@ def sweep_tags() -> list[str]:
     record = Path(hc.sweep.dir) / "multirun.yaml"
     if not record.exists():
         return [raw for key, raw in job if not key.startswith("hydra")]
-    swept = {o.key_or_group for o in parser.parse_overrides(list(OmegaConf.load(record).hydra.overrides.task)) if o.is_sweep_override()}
+    swept = {
+        o.key_or_group
+        for o in parser.parse_overrides(list(OmegaConf.load(record).hydra.overrides.task))
+        if o.is_sweep_override()
+    }
     return [raw for key, raw in job if key in swept]
 
 
@@ -59,11 +63,18 @@ def record_trial(result=None, value: float | None = None, error: BaseException |
 
     out = Path(HydraConfig.get().runtime.output_dir)
     if error is not None:
-        record = {"status": "failed", "error": f"{type(error).__name__}: {error}",
-                  "traceback": "".join(traceback.format_exception(error))[-4000:]}
+        record = {
+            "status": "failed",
+            "error": f"{type(error).__name__}: {error}",
+            "traceback": "".join(traceback.format_exception(error))[-4000:],
+        }
     else:
         run_dir = result.get("root") if isinstance(result, dict) else getattr(result, "run_dir", None)
-        record = {"status": "ok", "objective": value, "run_dir": None if run_dir is None else str(Path(run_dir).resolve())}
+        record = {
+            "status": "ok",
+            "objective": value,
+            "run_dir": None if run_dir is None else str(Path(run_dir).resolve()),
+        }
     atomic_write_json(out / TRIAL, record)
 
 
@@ -102,17 +113,32 @@ def _success(run_dir: Path) -> tuple[float, list] | None:
 def summarize(sweep_dir: str | Path) -> list[dict]:
     """One row per trial (job directory) of the sweep, in job order."""
     root = Path(sweep_dir)
-    jobs = sorted((p for p in root.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)) if root.is_dir() else []
+    jobs = (
+        sorted((p for p in root.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+        if root.is_dir()
+        else []
+    )
     if not jobs:
-        raise FileNotFoundError(f"{root} has no trial directories (0/, 1/, ...): give the sweep's hydra.sweep.dir "
-                                "(the launchers print it)")
+        raise FileNotFoundError(
+            f"{root} has no trial directories (0/, 1/, ...): give the sweep's hydra.sweep.dir (the launchers print it)"
+        )
     rows = []
     for job in jobs:
-        row = {"trial": int(job.name), "overrides": _overrides(job), "status": "running or killed", "objective": None,
-               "run_dir": None, "losses": {}, "success": None, "error": None}
+        row = {
+            "trial": int(job.name),
+            "overrides": _overrides(job),
+            "status": "running or killed",
+            "objective": None,
+            "run_dir": None,
+            "losses": {},
+            "success": None,
+            "error": None,
+        }
         if (job / TRIAL).exists():
             rec = json.loads((job / TRIAL).read_text())
-            row.update(status=rec["status"], objective=rec.get("objective"), run_dir=rec.get("run_dir"), error=rec.get("error"))
+            row.update(
+                status=rec["status"], objective=rec.get("objective"), run_dir=rec.get("run_dir"), error=rec.get("error")
+            )
         if row["run_dir"]:
             run = Path(row["run_dir"])
             metrics_dir = run if (run / "metrics.jsonl").exists() else run / "pretrain" / "default"
@@ -120,8 +146,9 @@ def summarize(sweep_dir: str | Path) -> list[dict]:
             row["losses"] = {k: v for k, v in last.items() if k in ("train/loss", "val/loss_action", "val/loss_recon")}
             row["success"] = _success(run)
         rows.append(row)
-    swept = sorted({k for r in rows for k in r["overrides"]
-                    if len({r2["overrides"].get(k) for r2 in rows}) > 1 or len(rows) == 1})
+    swept = sorted(
+        {k for r in rows for k in r["overrides"] if len({r2["overrides"].get(k) for r2 in rows}) > 1 or len(rows) == 1}
+    )
     for r in rows:
         r["swept"] = {k: r["overrides"].get(k) for k in swept}
     return rows
@@ -137,10 +164,21 @@ def format_summary(rows: list[dict]) -> str:
         return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
 
     for r in rows:
-        succ = "" if r["success"] is None else f"{r['success'][0]:.0%} [{r['success'][1][0]:.0%}, {r['success'][1][1]:.0%}]"
+        succ = (
+            ""
+            if r["success"] is None
+            else f"{r['success'][0]:.0%} [{r['success'][1][0]:.0%}, {r['success'][1][1]:.0%}]"
+        )
         status = r["status"] if r["status"] != "failed" else f"failed: {r['error']}"
-        cells = [str(r["trial"]), *(str(r["swept"][k]) for k in swept), status, *(num(r["losses"].get(k)) for k in loss_keys),
-                 succ, num(r["objective"]), r["run_dir"] or ""]
+        cells = [
+            str(r["trial"]),
+            *(str(r["swept"][k]) for k in swept),
+            status,
+            *(num(r["losses"].get(k)) for k in loss_keys),
+            succ,
+            num(r["objective"]),
+            r["run_dir"] or "",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -171,7 +209,10 @@ def plot_summary(rows: list[dict], path: str | Path) -> Path | None:
     for r in rows:
         if r["status"] == "failed" and as_float(r["swept"][key]) is not None:
             ax.axvline(as_float(r["swept"][key]), color="red", alpha=0.3, ls="--")
-    ax.set_title(f"{len(done)} of {len(rows)} trials finished" + (" (red: failed)" if any(r["status"] == "failed" for r in rows) else ""))
+    ax.set_title(
+        f"{len(done)} of {len(rows)} trials finished"
+        + (" (red: failed)" if any(r["status"] == "failed" for r in rows) else "")
+    )
     fig.tight_layout()
     path = Path(path)
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))

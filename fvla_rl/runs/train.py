@@ -19,8 +19,19 @@ from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
 from fvla_rl.rng import rng_state, set_rng_state
 from fvla_rl.runs import distributed
 from fvla_rl.runs.checkpoint import NonFiniteLossError, check_finite, load_checkpoint, save_checkpoint
-from fvla_rl.runs.distributed import (PARALLEL, Ranks, any_rank, barrier, full_optimizer_state, full_weights, gather,
-                                      load_full_state, no_sync, sharded, stream_seeds)
+from fvla_rl.runs.distributed import (
+    PARALLEL,
+    Ranks,
+    any_rank,
+    barrier,
+    full_optimizer_state,
+    full_weights,
+    gather,
+    load_full_state,
+    no_sync,
+    sharded,
+    stream_seeds,
+)
 from fvla_rl.runs.logging import RunLogger
 from fvla_rl.runs.plots import plot_metrics
 from fvla_rl.runs.rundir import RunDir
@@ -137,16 +148,27 @@ def sampler_generators(cfg: TrainLoopConfig, ranks: Ranks) -> dict[str, torch.Ge
     return {"sampler" if j == 0 else f"sampler_{j}": g for j, g in enumerate(gens)}
 
 
-def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optimizer, scheduler,
-             generators: dict[str, torch.Generator], files: dict[str, dict]):
+def open_run(
+    stage: str,
+    cfg: TrainLoopConfig,
+    ranks: Ranks,
+    models: dict,
+    optimizer,
+    scheduler,
+    generators: dict[str, torch.Generator],
+    files: dict[str, dict],
+):
     """The stage's run directory ``<run_root>/<stage>/<name>``, resumed if it has a checkpoint: ``(run, start, logger)``.
 
     Rank 0 owns it (lock, config check, ``files`` written as JSON, the logger); the other ranks get its path, read
     the checkpoint and log nothing. A fresh run reseeds ranks > 0 so that each draws its own noise from the same
     initial weights."""
     path = Path(cfg.run_root) / stage / cfg.name
-    defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(cfg)
-                if f.default is not MISSING or f.default_factory is not MISSING}
+    defaults = {
+        f.name: (f.default if f.default is not MISSING else f.default_factory())
+        for f in fields(cfg)
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
     run = RunDir(path, asdict(cfg), defaults=defaults) if ranks.main else path
     if ranks.main:
         for name, obj in files.items():
@@ -155,7 +177,11 @@ def open_run(stage: str, cfg: TrainLoopConfig, ranks: Ranks, models: dict, optim
     start = resume(run, models, optimizer, scheduler, generators, ranks)
     if ranks.rank > 0 and not start:
         torch.manual_seed(cfg.seed + ranks.rank)
-    return run, start, RunLogger(run if ranks.main else None, stage, cfg.experiment, cfg.logger, cfg.wandb_mode, cfg.tags)
+    return (
+        run,
+        start,
+        RunLogger(run if ranks.main else None, stage, cfg.experiment, cfg.logger, cfg.wandb_mode, cfg.tags),
+    )
 
 
 def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> int:
@@ -182,8 +208,10 @@ def resume(run, models: dict, optimizer, scheduler, generators: dict, ranks: Ran
     per_rank = ckpt.state["extra"].get("rank_states")
     if ranks.active:
         if per_rank is None or len(per_rank) != ranks.world:
-            raise ValueError(f"{ckpt.path} was written by {len(per_rank or [None])} rank(s), this job has {ranks.world}: "
-                             "resume with the same number of processes (or start another run name)")
+            raise ValueError(
+                f"{ckpt.path} was written by {len(per_rank or [None])} rank(s), this job has {ranks.world}: "
+                "resume with the same number of processes (or start another run name)"
+            )
         _restore_rank_state(per_rank[ranks.rank], generators)
     if ranks.main:
         run.truncate_metrics(ckpt.step)
@@ -201,7 +229,9 @@ def _restore_rank_state(state: dict, generators: dict) -> None:
     set_rng_state(state["rng"])
 
 
-def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()) -> None:
+def save_rank_checkpoint(
+    run, step: int, models: dict, optimizer, scheduler, generators: dict, ranks: Ranks = Ranks()
+) -> None:
     """Every rank calls this at a checkpoint step; rank 0 writes the checkpoint with all ranks' RNG/sampler states
     (and, under FSDP, the weights and optimiser state gathered from every rank's shards)."""
     states = gather(_rank_state(generators), ranks) if ranks.active else None
@@ -211,13 +241,32 @@ def save_rank_checkpoint(run, step: int, models: dict, optimizer, scheduler, gen
         for m in shards:
             stack.enter_context(full_weights(m, ranks))
         if ranks.main:
-            save_checkpoint(run.checkpoints, step, models, optimizer, scheduler, generators,
-                            extra={"rank_states": states} if states else None, optimizer_state=opt_state)
+            save_checkpoint(
+                run.checkpoints,
+                step,
+                models,
+                optimizer,
+                scheduler,
+                generators,
+                extra={"rank_states": states} if states else None,
+                optimizer_state=opt_state,
+            )
     barrier(ranks)
 
 
-def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_clip: float, step: int,
-               last_checkpoint: int | None, ranks: Ranks = Ranks(), precision: str = "fp32", device: torch.device | None = None):
+def train_step(
+    loss,
+    micro_batches: list,
+    optimizer,
+    scheduler,
+    params,
+    grad_clip: float,
+    step: int,
+    last_checkpoint: int | None,
+    ranks: Ranks = Ranks(),
+    precision: str = "fp32",
+    device: torch.device | None = None,
+):
     """One optimiser step over this rank's micro-batches: ``(out, total, grad_norm)``.
 
     Backward through each micro-batch's summed ``loss_*`` terms / the number of micro-batches (DDP all-reduces
@@ -237,8 +286,10 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
             losses = {k: v for k, v in out.items() if k.startswith("loss_")}
             if any_rank(not all(bool(torch.isfinite(v).all()) for v in losses.values()), ranks):
                 check_finite(losses, step, last_checkpoint)  # this rank's terms, if they are the bad ones
-                raise NonFiniteLossError(f"non-finite loss on another rank at step {step}; every rank stopped and the "
-                                         f"last good checkpoint (step {last_checkpoint}) is kept")
+                raise NonFiniteLossError(
+                    f"non-finite loss on another rank at step {step}; every rank stopped and the "
+                    f"last good checkpoint (step {last_checkpoint}) is kept"
+                )
             (sum(losses.values()) / n).backward()
         outs.append({k: v.detach() for k, v in out.items()})
     with span("grad_clip"):
@@ -256,8 +307,14 @@ def train_step(loss, micro_batches: list, optimizer, scheduler, params, grad_cli
 def step_metrics(out, total, optimizer, grad_norm, samples: int, t0: float) -> dict:
     """``train/<term>`` of every loss output, ``train/loss``, ``train/lr``, ``train/grad_norm``, ``time/samples_per_s``."""
     metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
-    metrics.update({"train/loss": float(total), "train/lr": optimizer.param_groups[0]["lr"], "train/grad_norm": float(grad_norm),
-                    "time/samples_per_s": samples / (time.perf_counter() - t0)})
+    metrics.update(
+        {
+            "train/loss": float(total),
+            "train/lr": optimizer.param_groups[0]["lr"],
+            "train/grad_norm": float(grad_norm),
+            "time/samples_per_s": samples / (time.perf_counter() - t0),
+        }
+    )
     return metrics
 
 
@@ -336,8 +393,14 @@ def fit(loop: TrainLoop) -> dict:
     fsdp = distributed.sharded(loop.model)  # validation, gathers and saves are collective: every rank takes part
     models = {loop.model_name: loop.model}
     last_ckpt, final = (loop.start or None), {}
-    bar = tqdm(total=cfg.steps, initial=loop.start, desc=f"{loop.stage} {cfg.name}", unit="step",
-               disable=not (cfg.progress and ranks.main), dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=loop.start,
+        desc=f"{loop.stage} {cfg.name}",
+        unit="step",
+        disable=not (cfg.progress and ranks.main),
+        dynamic_ncols=True,
+    )
     t0, seen = time.perf_counter(), 0
     loop.model.train()
     try:
@@ -345,18 +408,39 @@ def fit(loop: TrainLoop) -> dict:
             scheduled = loop.before_step(step) if loop.before_step else {}
             batches = [prepare(_draw(s)) for s in loop.streams]
             with span("train_step"):
-                out, total, grad_norm = train_step(loop.train_loss, batches, loop.optimizer, loop.scheduler, loop.model.parameters(),
-                                                   cfg.grad_clip, step, last_ckpt, ranks, cfg.precision, device)
+                out, total, grad_norm = train_step(
+                    loop.train_loss,
+                    batches,
+                    loop.optimizer,
+                    loop.scheduler,
+                    loop.model.parameters(),
+                    cfg.grad_clip,
+                    step,
+                    last_ckpt,
+                    ranks,
+                    cfg.precision,
+                    device,
+                )
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
                 with span("step_metrics"):
                     metrics = step_metrics(out, total, loop.optimizer, grad_norm, seen, t0)
-                metrics = {**distributed.mean_over_ranks(metrics, ranks),
-                           **scheduled, **mixture_metrics(loop.streams), **(loop.log_extra() if loop.log_extra else {})}
+                metrics = {
+                    **distributed.mean_over_ranks(metrics, ranks),
+                    **scheduled,
+                    **mixture_metrics(loop.streams),
+                    **(loop.log_extra() if loop.log_extra else {}),
+                }
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
                     with span("validation"):
-                        metrics.update(validation_losses(loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches,
-                                                         lambda b: prepare(b, train=False)))
+                        metrics.update(
+                            validation_losses(
+                                loop.train_loss if fsdp else loop.loss,
+                                loop.model,
+                                loop.val_batches,
+                                lambda b: prepare(b, train=False),
+                            )
+                        )
                 with span("log"):
                     loop.logger.log(metrics, step)
                 final = metrics
@@ -379,6 +463,8 @@ def fit(loop: TrainLoop) -> dict:
             loop.save(run_path / "model")
     if ranks.main:
         loop.run.close()
-        print(f"{loop.stage} {run_path}: {cfg.steps} steps; "
-              + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse"))
+        print(
+            f"{loop.stage} {run_path}: {cfg.steps} steps; "
+            + ", ".join(f"{k} {v:.4f}" for k, v in final.items() if "loss" in k or k == "train/align_mse")
+        )
     return final

@@ -123,8 +123,22 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
-    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, dropped_proprio, make_prepare, proprio_dim
+    from fvla_rl.runs.train import (
+        TrainLoop,
+        fit,
+        make_normalizer,
+        open_run,
+        sampler_generators,
+        setup_device,
+        uses_bf16,
+    )
+    from fvla_rl.stages.policy_training import (
+        PeriodicEvaluation,
+        augment_generator,
+        dropped_proprio,
+        make_prepare,
+        proprio_dim,
+    )
 
     # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
     ranks, device = distributed.init_ranks(setup_device(cfg))
@@ -134,41 +148,87 @@ def align(cfg: AlignConfig) -> AlignResult:
     evaluation = PeriodicEvaluation(cfg, store, ranks)  # eval_every on the first store's tasks: seeds checked now
     preset = presets.build_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
-        preset = replace(preset, student=replace(preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)))
+        preset = replace(
+            preset,
+            student=replace(
+                preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)
+            ),
+        )
     use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0
     teacher, tokenizer, tok_dir = None, None, None
     # F_a has one token per motor token of M_f (N_a = N/2 of the store's clip geometry; 980 at the paper's),
     # so the baseline's student is the same network as the aligned one
     n_motor = TokenLayout.from_clip(len(frame_offsets(cfg.horizon, cfg.frames)), store.meta.resolution).num_tokens // 2
-    preset = replace(preset, student=replace(preset.student, adapter=replace(preset.student.adapter, num_queries=n_motor),
-                                             head=replace(preset.student.head, proprio_dim=proprio_dim(cfg, mix))))
+    preset = replace(
+        preset,
+        student=replace(
+            preset.student,
+            adapter=replace(preset.student.adapter, num_queries=n_motor),
+            head=replace(preset.student.head, proprio_dim=proprio_dim(cfg, mix)),
+        ),
+    )
     if use_teacher:
         extra = read_config(cfg.teacher, "jvpm").get("extra", {})
         teacher = Teacher.from_pretrained(cfg.teacher, target_tokens=n_motor).to(device)
         width = teacher.encoder.config.width
         if preset.student.adapter.out_dim != width:
-            raise ValueError(f"the student's adapter outputs width {preset.student.adapter.out_dim} but the teacher's M_f has width "
-                             f"{width}: use the same model preset for pretrain and align")
+            raise ValueError(
+                f"the student's adapter outputs width {preset.student.adapter.out_dim} but the teacher's M_f has width "
+                f"{width}: use the same model preset for pretrain and align"
+            )
         tok_dir = extra.get("tokenizer_dir")
-        tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
-                                                    clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
-                                                    recon_frame=extra.get("recon_frame", "first")))
+        tokenizer = build_tokenizer(
+            TokenizerConfig(
+                preset=preset.tokenizer.preset,
+                pretrained_path=tok_dir,
+                clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
+                recon_frame=extra.get("recon_frame", "first"),
+            )
+        )
     tokens = cfg.tokens if use_teacher else "none"
     caches = None  # per store: its teacher-embedding cache
     if use_teacher and cfg.teacher_cache and cfg.tokens == "pixels":
-        print("note: teacher_cache=true is ignored with tokens=pixels: the teacher reads the VAE's tokens in the loop "
-              "(the teacher cache is computed from the latent cache; tokens=cache uses it)")
+        print(
+            "note: teacher_cache=true is ignored with tokens=pixels: the teacher reads the VAE's tokens in the loop "
+            "(the teacher cache is computed from the latent cache; tokens=cache uses it)"
+        )
     elif use_teacher and cfg.teacher_cache:  # the batches carry M_f: no teacher in memory, none to call
-        caches = [make_teacher_cache(cfg, teacher, store_latent_cache(s, tokenizer, cfg.horizon, cfg.frames, tok_dir), device)
-                  for s in mix.stores]
+        caches = [
+            make_teacher_cache(cfg, teacher, store_latent_cache(s, tokenizer, cfg.horizon, cfg.frames, tok_dir), device)
+            for s in mix.stores
+        ]
         teacher = None
     samplers = sampler_generators(cfg, ranks)
     # the windows of every student (and of the reference): the same stride and generators whatever beta is
-    streams = [mix.clip_source(tokenizer, "train", micro, cfg.horizon, cfg.frames, tokens, g, pixels=True, tokenizer_dir=tok_dir,
-                               caches=caches, stride=cfg.window_stride) for g in samplers.values()]
-    held = mix.clip_source(tokenizer, "held_out", cfg.batch_size, cfg.horizon, cfg.frames, tokens,
-                           torch.Generator().manual_seed(cfg.seed + 1), pixels=True, tokenizer_dir=tok_dir, caches=caches,
-                           stride=cfg.window_stride)
+    streams = [
+        mix.clip_source(
+            tokenizer,
+            "train",
+            micro,
+            cfg.horizon,
+            cfg.frames,
+            tokens,
+            g,
+            pixels=True,
+            tokenizer_dir=tok_dir,
+            caches=caches,
+            stride=cfg.window_stride,
+        )
+        for g in samplers.values()
+    ]
+    held = mix.clip_source(
+        tokenizer,
+        "held_out",
+        cfg.batch_size,
+        cfg.horizon,
+        cfg.frames,
+        tokens,
+        torch.Generator().manual_seed(cfg.seed + 1),
+        pixels=True,
+        tokenizer_dir=tok_dir,
+        caches=caches,
+        stride=cfg.window_stride,
+    )
     val_batches = [held.sample() for _ in range(cfg.val_batches)]
     normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
@@ -179,11 +239,21 @@ def align(cfg: AlignConfig) -> AlignResult:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
     train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device), FSDP_UNITS)
-    opt = torch.optim.AdamW([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(
+        [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     generators = {**samplers, **augment_generator(cfg, ranks)}
-    run, start, logger = open_run("align", cfg, ranks, {"student": student}, opt, sched, generators,
-                                  {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()})
+    run, start, logger = open_run(
+        "align",
+        cfg,
+        ranks,
+        {"student": student},
+        opt,
+        sched,
+        generators,
+        {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()},
+    )
 
     # --- 3. the loop (fvla_rl.runs.train.fit: the one training loop of every stage)
     # the student's views are shifted in training batches; clip_pixels are gathered only for a teacher reading pixels
@@ -193,13 +263,36 @@ def align(cfg: AlignConfig) -> AlignResult:
     def set_beta(step):
         # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and
         # logs align_mse); beta = 0 exactly is the baseline, which skips the teacher
-        loss_fn.align_weight = beta = cosine_decay(step - 1, cfg.steps, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
+        loss_fn.align_weight = beta = (
+            cosine_decay(step - 1, cfg.steps, cfg.align_weight, cfg.align_weight_end) if use_teacher else 0.0
+        )
         return {"train/beta": beta}
 
     try:
-        final = fit(TrainLoop("align", cfg, student, "student", loss_fn, train_loss, streams, val_batches, opt, sched, generators, run,
-                              start, logger, ranks, device, prepare=prepare, before_step=set_beta,
-                              after_log=evaluation.hook(run, student, normalizer, logger), save=FutureVLAPolicy(student, normalizer).save))
+        final = fit(
+            TrainLoop(
+                "align",
+                cfg,
+                student,
+                "student",
+                loss_fn,
+                train_loss,
+                streams,
+                val_batches,
+                opt,
+                sched,
+                generators,
+                run,
+                start,
+                logger,
+                ranks,
+                device,
+                prepare=prepare,
+                before_step=set_beta,
+                after_log=evaluation.hook(run, student, normalizer, logger),
+                save=FutureVLAPolicy(student, normalizer).save,
+            )
+        )
     finally:
         evaluation.close()
     run_path = Path(cfg.run_root) / "align" / cfg.name
@@ -213,10 +306,14 @@ def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):
     from fvla_rl.data.teacher_cache import build_teacher_cache
 
     t0 = time.perf_counter()
-    cache, built = build_teacher_cache(teacher, latents, getattr(torch, cfg.teacher_cache_dtype), device=device, progress=cfg.progress)
+    cache, built = build_teacher_cache(
+        teacher, latents, getattr(torch, cfg.teacher_cache_dtype), device=device, progress=cfg.progress
+    )
     size = sum(f.stat().st_size for f in cache.path.iterdir())
-    print(f"teacher-embedding cache {cache.path}: {'built in %.1f s' % (time.perf_counter() - t0) if built else 'reused'}, "
-          f"{len(cache)} windows, {size / 2**20:.1f} MiB {cache.meta['dtype']}")
+    print(
+        f"teacher-embedding cache {cache.path}: {'built in %.1f s' % (time.perf_counter() - t0) if built else 'reused'}, "
+        f"{len(cache)} windows, {size / 2**20:.1f} MiB {cache.meta['dtype']}"
+    )
     return cache
 
 

@@ -117,8 +117,12 @@ class CollectConfig:
 def plan_jobs(store: EpisodeStore, cfg: CollectConfig) -> tuple[Iterator[tuple[str, int]], dict[str, int]]:
     """Pending ``(task, seed)`` jobs, round-robin over tasks, and how many episodes each task lacks."""
     done = store.seeds_done()
-    failed = {(t, s) for known in (store.meta.failed_seeds, store.meta.refused_seeds) for t, seeds in known.items()
-              for s in seeds}
+    failed = {
+        (t, s)
+        for known in (store.meta.failed_seeds, store.meta.refused_seeds)
+        for t, seeds in known.items()
+        for s in seeds
+    }
     have = {t: sum(1 for e in store.meta.episodes if e.task == t) for t in cfg.tasks}
     need = {t: max(0, cfg.episodes_per_task - have[t]) for t in cfg.tasks}
     budget = cfg.max_attempts_factor * cfg.episodes_per_task + 5
@@ -179,8 +183,10 @@ class DeferredInterrupt:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print("\nCtrl-C: stopping after the episodes that have arrived are committed (Ctrl-C again to stop now)",
-              file=sys.stderr)
+        print(
+            "\nCtrl-C: stopping after the episodes that have arrived are committed (Ctrl-C again to stop now)",
+            file=sys.stderr,
+        )
 
     def check(self) -> None:
         if self.requested:
@@ -201,10 +207,12 @@ def check_proprio_layout(store: EpisodeStore) -> None:
 
     shape = (store.meta.row_schema.get(keys.PROPRIO) or [[None]])[0]
     if store.meta.episodes and shape[-1] != PROPRIO_DIM:
-        raise StoreError(f"{store.path} holds {shape[-1]}-d proprio and this collector records {PROPRIO_DIM}-d (qpos, qvel, "
-                         "then the task goal the cameras cannot see, fvla_rl.envs.maniskill.PROPRIO_FIELDS): it was "
-                         "collected by an earlier version. Collect into a new store=... (policies trained on this one "
-                         "still evaluate: they read the first entries of the proprio)")
+        raise StoreError(
+            f"{store.path} holds {shape[-1]}-d proprio and this collector records {PROPRIO_DIM}-d (qpos, qvel, "
+            "then the task goal the cameras cannot see, fvla_rl.envs.maniskill.PROPRIO_FIELDS): it was "
+            "collected by an earlier version. Collect into a new store=... (policies trained on this one "
+            "still evaluate: they read the first entries of the proprio)"
+        )
 
 
 def collect(cfg: CollectConfig) -> EpisodeStore:
@@ -220,7 +228,9 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
     try:
         _collect_into(store, cfg)
     except StoreFullError as exc:
-        raise StoreFullError(f"{exc} With `fvla collect`: a new `store=` path and a larger `store_max_frames`.") from exc
+        raise StoreFullError(
+            f"{exc} With `fvla collect`: a new `store=` path and a larger `store_max_frames`."
+        ) from exc
     finally:
         store.close()
     return store
@@ -257,10 +267,17 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
         store.meta.render, store.meta.proprio_fields = render, PROPRIO_FIELDS
         store.commit()
     elif store.meta.render is None:  # its episodes' settings are unknown: recording ours would claim them for all
-        log.warning("the store at %s was collected before render settings were recorded: they stay unrecorded "
-                    "(meta.json render: null) and this run renders with %s", store.path, render)
-    pool = WorkerPool(cfg.workers, dict(resolution=cfg.resolution, control_mode=cfg.control_mode, **render),
-                      ray_address=cfg.ray_address)
+        log.warning(
+            "the store at %s was collected before render settings were recorded: they stay unrecorded "
+            "(meta.json render: null) and this run renders with %s",
+            store.path,
+            render,
+        )
+    pool = WorkerPool(
+        cfg.workers,
+        dict(resolution=cfg.resolution, control_mode=cfg.control_mode, **render),
+        ray_address=cfg.ray_address,
+    )
     bar = tqdm(total=total, desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True)
     t0, frames, attempts, failed, refused = time.perf_counter(), 0, 0, 0, 0
     with DeferredInterrupt() as interrupt:
@@ -287,22 +304,36 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
                         log.info("refused the demo of %s seed %d: %s", r.task, r.seed, refusal)
                         continue
                     store.meta.control_freq = store.meta.control_freq or r.info["control_freq"]
-                    store.append_episode(r.episode, task=r.task, instruction=instruction_for(r.task),
-                                         seed=r.seed, worker=r.worker, source="motion_planning",
-                                         privileged_layout=r.info.get("privileged_layout"))
+                    store.append_episode(
+                        r.episode,
+                        task=r.task,
+                        instruction=instruction_for(r.task),
+                        seed=r.seed,
+                        worker=r.worker,
+                        source="motion_planning",
+                        privileged_layout=r.info.get("privileged_layout"),
+                    )
                     remaining[r.task] -= 1
                     frames += r.info["length"]
                     bar.update(1)
                 dt = time.perf_counter() - t0
-                bar.set_postfix(ep_s=f"{bar.n / dt:.2f}", fr_s=f"{frames / dt:.1f}", tried=attempts, failed=failed,
-                                refused=refused, restarts=pool.restarts)
+                bar.set_postfix(
+                    ep_s=f"{bar.n / dt:.2f}",
+                    fr_s=f"{frames / dt:.1f}",
+                    tried=attempts,
+                    failed=failed,
+                    refused=refused,
+                    restarts=pool.restarts,
+                )
                 interrupt.check()
                 if not any(remaining.values()):
                     break
         except KeyboardInterrupt:
             bar.close()
-            print(f"\ninterrupted: {store.path} holds {len(store)} whole episodes; rerun the same command to "
-                  "continue.", file=sys.stderr)
+            print(
+                f"\ninterrupted: {store.path} holds {len(store)} whole episodes; rerun the same command to continue.",
+                file=sys.stderr,
+            )
             raise
         finally:
             bar.close()
@@ -310,13 +341,29 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
     short = {t: n for t, n in remaining.items() if n}
     if short:
         log.warning("gave up on %s after the seed budget (planner or conversion failures, or refused demos)", short)
-    log.info("collect: %d episodes stored, %d seeds failed (planner or conversion), %d demos refused (shorter than "
-             "min_demo_steps=%d frames) in %d attempts", total - sum(remaining.values()), failed, refused,
-             cfg.min_demo_steps, attempts)
+    log.info(
+        "collect: %d episodes stored, %d seeds failed (planner or conversion), %d demos refused (shorter than "
+        "min_demo_steps=%d frames) in %d attempts",
+        total - sum(remaining.values()),
+        failed,
+        refused,
+        cfg.min_demo_steps,
+        attempts,
+    )
     store.meta.provenance.setdefault("collect", []).append(
-        dict(tasks=cfg.tasks, workers=cfg.workers, seed=cfg.seed, seconds=round(time.perf_counter() - t0, 1),
-             frames=frames, attempts=attempts, failed=failed, refused=refused, min_demo_steps=cfg.min_demo_steps,
-             worker_restarts=pool.restarts))
+        dict(
+            tasks=cfg.tasks,
+            workers=cfg.workers,
+            seed=cfg.seed,
+            seconds=round(time.perf_counter() - t0, 1),
+            frames=frames,
+            attempts=attempts,
+            failed=failed,
+            refused=refused,
+            min_demo_steps=cfg.min_demo_steps,
+            worker_restarts=pool.restarts,
+        )
+    )
     store.commit()
 
 

@@ -39,14 +39,18 @@ from fvla_rl.collectors.evaluation import DEMONSTRATOR, TEST_SEED, format_result
 
 @dataclass
 class EvaluateConfig:
-    policy: str = "runs/align/default/model"  # a policy directory (student or reference), or "demonstrator" (the motion planner)
+    policy: str = (
+        "runs/align/default/model"  # a policy directory (student or reference), or "demonstrator" (the motion planner)
+    )
     store: str | None = "data/store"  # the training store: default tasks, resolution, and the seeds to avoid
     tasks: list[str] = field(default_factory=list)  # empty: the store's tasks
     episodes_per_task: int = 10
     seed: int = TEST_SEED  # the test scenes; align picks model_best on its own validation seeds (200000..)
     allow_seed_overlap: bool = False
     execute_steps: int = 8
-    max_steps: int | None = None  # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
+    max_steps: int | None = (
+        None  # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
+    )
     resolution: int | None = None  # None: the store's
     workers: int = 2  # Ray actors; 0 = in this process
     videos_per_task: int = 2
@@ -90,8 +94,10 @@ def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
         from fvla_rl.envs.demos import SUPPORTED_DEMO_TASKS
 
         if unplanned := [t for t in tasks if t not in SUPPORTED_DEMO_TASKS]:
-            raise ValueError(f"policy=demonstrator needs ManiSkill's motion-planning solution of each task; {unplanned} have none "
-                             f"(tasks with one: {sorted(SUPPORTED_DEMO_TASKS)})")
+            raise ValueError(
+                f"policy=demonstrator needs ManiSkill's motion-planning solution of each task; {unplanned} have none "
+                f"(tasks with one: {sorted(SUPPORTED_DEMO_TASKS)})"
+            )
     if isinstance(normalizer, StoreNormalizers):  # a mixture's policy: every task must map to one store's statistics
         for t in tasks:
             normalizer.for_task(t, cfg.normalizer_store)
@@ -100,7 +106,11 @@ def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
         raise ValueError("pass resolution=... (the training store's frame size) or store=...")
     seeds = seed_range(tasks, cfg.seed, cfg.episodes_per_task)
     if store is not None and not cfg.allow_seed_overlap:
-        check_seeds_unused(store, seeds, "choose another seed=..., or allow_seed_overlap=true to evaluate on training scenes on purpose")
+        check_seeds_unused(
+            store,
+            seeds,
+            "choose another seed=..., or allow_seed_overlap=true to evaluate on training scenes on purpose",
+        )
     render = store_render(store, cfg.allow_render_mismatch)  # before any worker starts
     out = Path(cfg.run_root) / "evaluate" / cfg.name
     out.mkdir(parents=True, exist_ok=True)

@@ -50,19 +50,29 @@ class PipelineConfig:
     episodes_per_task: int = 25
     workers: int = 2
     resolution: int = 64
-    tokenizer_steps: int | None = 150  # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
-    tokenizer_probe: bool = False  # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
+    tokenizer_steps: int | None = (
+        150  # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
+    )
+    tokenizer_probe: bool = (
+        False  # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
+    )
     pretrain_steps: int = 300
     align_steps: int = 1500
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
     recon_weight: float = 1.0  # the paper's lambda (pretrain's recon_weight; Tab. 11)
-    ablation: str = "d"  # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
+    ablation: str = (
+        "d"  # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
+    )
     recon_frame: str = "first"  # Tab. 13: the frame pretrain's visual stream reconstructs (first | last)
     horizon: int = 17  # clip window in frames (4N+1; Fig. 5): tokenizer cache, pretrain, both students
     frames: int | None = None  # frame-index strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); None: every frame of the window
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
-    references: bool = True  # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
-    reference_steps: int = 1650  # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
+    references: bool = (
+        True  # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
+    )
+    reference_steps: int = (
+        1650  # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
+    )
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
     concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
     # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md
@@ -88,20 +98,33 @@ class PipelineConfig:
 
         self.model = model_sizes(self.model)  # a preset name or the composed node: checked and filled in
         if self.model.name == "paper" and not (self.vae_path and self.vlm_path):
-            raise ValueError("model=paper runs every stage at the paper preset: give vae_path=<Wan2.2 VAE dir> and "
-                             "vlm_path=<Qwen3-VL-4B-Instruct dir> (neither can be downloaded here).")
+            raise ValueError(
+                "model=paper runs every stage at the paper preset: give vae_path=<Wan2.2 VAE dir> and "
+                "vlm_path=<Qwen3-VL-4B-Instruct dir> (neither can be downloaded here)."
+            )
         if self.ablation not in ABLATION_LETTERS:
-            raise ValueError(f"ablation is a Table 5 variant letter, as pretrain's config group: one of {sorted(ABLATION_LETTERS)} "
-                             f"(a: no pretraining, b: motor tokens only, c: split without the gate, d: full JVPM), got {self.ablation!r}")
+            raise ValueError(
+                f"ablation is a Table 5 variant letter, as pretrain's config group: one of {sorted(ABLATION_LETTERS)} "
+                f"(a: no pretraining, b: motor tokens only, c: split without the gate, d: full JVPM), got {self.ablation!r}"
+            )
         if self.ablation == "a" and not self.baseline:
-            raise ValueError("ablation=a (no future guidance) trains only the wo/ JVPM student, which baseline=false leaves out: "
-                             "drop baseline=false (variant a is the baseline)")
+            raise ValueError(
+                "ablation=a (no future guidance) trains only the wo/ JVPM student, which baseline=false leaves out: "
+                "drop baseline=false (variant a is the baseline)"
+            )
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last' (Table 13), got {self.recon_frame!r}")
-        frame_offsets(self.horizon, self.frames)  # a horizon that is not 4N+1, or a strategy it cannot hold: the clear error now
+        frame_offsets(
+            self.horizon, self.frames
+        )  # a horizon that is not 4N+1, or a strategy it cannot hold: the clear error now
 
 
-ABLATION_LETTERS = ("a", "b", "c", "d")  # pretrain's `ablation` group (conf/ablation/<letter>.yaml); a: nothing to pretrain
+ABLATION_LETTERS = (
+    "a",
+    "b",
+    "c",
+    "d",
+)  # pretrain's `ablation` group (conf/ablation/<letter>.yaml); a: nothing to pretrain
 
 
 def differs(cfg: PipelineConfig, name: str) -> bool:
@@ -123,8 +146,13 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     pipeline's commands (and its ``stages.json``) are the ones it always ran."""
     root = Path(cfg.root)
     store = Path(cfg.store) if cfg.store else root / "store"
-    common = [f"run_root={root}", f"logger={cfg.logger}", f"progress={str(cfg.progress).lower()}", f"seed={cfg.seed}",
-              f"experiment={cfg.experiment}"]
+    common = [
+        f"run_root={root}",
+        f"logger={cfg.logger}",
+        f"progress={str(cfg.progress).lower()}",
+        f"seed={cfg.seed}",
+        f"experiment={cfg.experiment}",
+    ]
     tasks = "[" + ",".join(cfg.tasks) + "]"
     teacher = root / "pretrain" / "default" / "model"
     # the CPU scale is every stage's default; model=paper is passed on with the weights it needs
@@ -135,24 +163,72 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     # the clip strategy decides the latent cache (its fingerprint) and the token count of M_f and F_a: every stage
     # that builds or reads clips gets it; recon_frame changes the cache's target (tokenizer) and what pretrain
     # reconstructs (align reads it from the teacher's model directory)
-    clip = ([f"horizon={cfg.horizon}"] if differs(cfg, "horizon") else []) + ([f"frames={cfg.frames}"] if differs(cfg, "frames") else [])
+    clip = ([f"horizon={cfg.horizon}"] if differs(cfg, "horizon") else []) + (
+        [f"frames={cfg.frames}"] if differs(cfg, "frames") else []
+    )
     target = [f"recon_frame={cfg.recon_frame}"] if differs(cfg, "recon_frame") else []
-    variant = [f"ablation={cfg.ablation}"] if differs(cfg, "ablation") else []  # the group choice, as `fvla pretrain ablation=c`
-    align = ([f"store={store}", f"teacher={teacher}", f"steps={cfg.align_steps}", f"head={cfg.head}",
-              f"proprio_dropout={cfg.proprio_dropout}"] + common + model + sizes + windows
-             + ([f"pretrained_path={cfg.vlm_path}"] if paper else []) + clip)
+    variant = (
+        [f"ablation={cfg.ablation}"] if differs(cfg, "ablation") else []
+    )  # the group choice, as `fvla pretrain ablation=c`
+    align = (
+        [
+            f"store={store}",
+            f"teacher={teacher}",
+            f"steps={cfg.align_steps}",
+            f"head={cfg.head}",
+            f"proprio_dropout={cfg.proprio_dropout}",
+        ]
+        + common
+        + model
+        + sizes
+        + windows
+        + ([f"pretrained_path={cfg.vlm_path}"] if paper else [])
+        + clip
+    )
     limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
-    evaluate = [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.eval_episodes}", f"execute_steps={cfg.execute_steps}",
-                f"workers={cfg.workers}", f"run_root={root}", f"progress={str(cfg.progress).lower()}"] + limit
+    evaluate = [
+        f"store={store}",
+        f"tasks={tasks}",
+        f"episodes_per_task={cfg.eval_episodes}",
+        f"execute_steps={cfg.execute_steps}",
+        f"workers={cfg.workers}",
+        f"run_root={root}",
+        f"progress={str(cfg.progress).lower()}",
+    ] + limit
     steps = {
-        "collect": [f"store={store}", f"tasks={tasks}", f"episodes_per_task={cfg.episodes_per_task}", f"workers={cfg.workers}",
-                    f"resolution={cfg.resolution}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"] + model,
-        "tokenizer": [f"store={store}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}", f"cache_stride={cfg.window_stride}"]
-                     + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else [])
-                     + ([] if cfg.tokenizer_probe else ["probe=false"])
-                     + (model + [f"pretrained_path={cfg.vae_path}"] if paper else []) + clip + target,
-        "pretrain": [f"store={store}", f"steps={cfg.pretrain_steps}", f"head={cfg.head}", f"recon_weight={cfg.recon_weight}"] + common
-                    + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else []) + sizes + variant + target + clip,
+        "collect": [
+            f"store={store}",
+            f"tasks={tasks}",
+            f"episodes_per_task={cfg.episodes_per_task}",
+            f"workers={cfg.workers}",
+            f"resolution={cfg.resolution}",
+            f"seed={cfg.seed}",
+            f"progress={str(cfg.progress).lower()}",
+        ]
+        + model,
+        "tokenizer": [
+            f"store={store}",
+            f"seed={cfg.seed}",
+            f"progress={str(cfg.progress).lower()}",
+            f"cache_stride={cfg.window_stride}",
+        ]
+        + ([f"steps={cfg.tokenizer_steps}"] if cfg.tokenizer_steps else [])
+        + ([] if cfg.tokenizer_probe else ["probe=false"])
+        + (model + [f"pretrained_path={cfg.vae_path}"] if paper else [])
+        + clip
+        + target,
+        "pretrain": [
+            f"store={store}",
+            f"steps={cfg.pretrain_steps}",
+            f"head={cfg.head}",
+            f"recon_weight={cfg.recon_weight}",
+        ]
+        + common
+        + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else [])
+        + sizes
+        + variant
+        + target
+        + clip,
         "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
         "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
         "reference": [f"store={store}", f"steps={cfg.reference_steps}", "name=cnn"] + common + windows,
@@ -161,9 +237,12 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         "evaluate_jvpm": evaluate + ["name=jvpm", f"policy={root / 'align' / 'jvpm' / 'model'}"],
         "evaluate_wo_jvpm": evaluate + ["name=wo_jvpm", f"policy={root / 'align' / 'wo_jvpm' / 'model'}"],
     }
-    skip = (({"collect", "tokenizer"} if cfg.store else set()) | (set() if cfg.baseline else {"align_wo_jvpm", "evaluate_wo_jvpm"})
-            | (set() if cfg.references else {"reference", "evaluate_demonstrator", "evaluate_reference"})
-            | ({"pretrain", "align_jvpm", "evaluate_jvpm"} if cfg.ablation == "a" else set()))  # (a): no teacher to train
+    skip = (
+        ({"collect", "tokenizer"} if cfg.store else set())
+        | (set() if cfg.baseline else {"align_wo_jvpm", "evaluate_wo_jvpm"})
+        | (set() if cfg.references else {"reference", "evaluate_demonstrator", "evaluate_reference"})
+        | ({"pretrain", "align_jvpm", "evaluate_jvpm"} if cfg.ablation == "a" else set())
+    )  # (a): no teacher to train
     return {k: v for k, v in steps.items() if k not in skip}
 
 
@@ -182,8 +261,14 @@ def pipeline(cfg: PipelineConfig) -> dict:
     marker = root / "stages.json"
     done = json.loads(marker.read_text()) if marker.exists() else {}
     evaluators: dict = {}  # every row is evaluated by one pool of workers (same seeds, limit and rendering)
-    run_fn = {"collect": collect, "tokenizer": tokenizer_stage, "pretrain": pretrain, "align": align, "reference": reference,
-              "evaluate": partial(evaluate, evaluators=evaluators)}
+    run_fn = {
+        "collect": collect,
+        "tokenizer": tokenizer_stage,
+        "pretrain": pretrain,
+        "align": align,
+        "reference": reference,
+        "evaluate": partial(evaluate, evaluators=evaluators),
+    }
     try:
         results = run_steps(cfg, stage_overrides(cfg), run_fn, done, marker)
     finally:
@@ -193,12 +278,16 @@ def pipeline(cfg: PipelineConfig) -> dict:
     atomic_write_json(root / "summary.json", summary)
     print("\n[pipeline] closed-loop success on the same held-out seeds, episode limit and execute_steps")
     print(format_table({ROW_NAMES.get(name, name): r for name, r in results.items()}))
-    print(f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
-          f"reference/cnn, evaluate/{{demonstrator,reference,jvpm,wo_jvpm}} (results.json, videos/), summary.json")
+    print(
+        f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
+        f"reference/cnn, evaluate/{{demonstrator,reference,jvpm,wo_jvpm}} (results.json, videos/), summary.json"
+    )
     return summary
 
 
-def run_steps(cfg: PipelineConfig, steps: dict[str, list[str]], run_fn: dict, done: dict, marker: Path) -> dict[str, dict]:
+def run_steps(
+    cfg: PipelineConfig, steps: dict[str, list[str]], run_fn: dict, done: dict, marker: Path
+) -> dict[str, dict]:
     """Run the ``steps`` not ``done`` with the same settings, each recorded in ``done`` and ``marker`` as it finishes;
     returns the evaluations' results by row (those done earlier read back from their results.json)."""
     from fvla_rl.atomic import atomic_write_json
@@ -213,7 +302,9 @@ def run_steps(cfg: PipelineConfig, steps: dict[str, list[str]], run_fn: dict, do
         if done.get(step, {}).get("overrides") == overrides:
             print(f"[pipeline] {step}: done earlier with the same settings, reused")
             if stage == "evaluate":
-                results[step.removeprefix("evaluate_")] = json.loads((root / "evaluate" / step.removeprefix("evaluate_") / "results.json").read_text())
+                results[step.removeprefix("evaluate_")] = json.loads(
+                    (root / "evaluate" / step.removeprefix("evaluate_") / "results.json").read_text()
+                )
             continue
         if step in TRAINING and cfg.concurrent > 1:  # every training step left, side by side (one process each)
             todo = {s: o for s, o in steps.items() if s in TRAINING and done.get(s, {}).get("overrides") != o}
@@ -244,13 +335,21 @@ def make_summary(cfg: PipelineConfig, done: dict, results: dict[str, dict]) -> d
     seeds), the episode limit, and ``student``: the row of the variant's student, whose overall success is
     ``objective`` (what a sweep over the pipeline maximises)."""
     student = student_row(cfg)
-    summary = {"config": asdict(cfg), "seconds": {k: v["seconds"] for k, v in done.items()},
-               "success": {name: {t: r["tasks"][t]["success_rate"] for t in r["tasks"]} | {"overall": r["overall"]["success_rate"]}
-                           for name, r in results.items()},
-               "ci95": {name: r["overall"]["ci95"] for name, r in results.items()},
-               "counts": {name: {t: [r["tasks"][t]["successes"], r["tasks"][t]["episodes"]] for t in r["tasks"]}
-                          | {"overall": [r["overall"]["successes"], r["overall"]["episodes"]]} for name, r in results.items()},
-               "student": student}
+    summary = {
+        "config": asdict(cfg),
+        "seconds": {k: v["seconds"] for k, v in done.items()},
+        "success": {
+            name: {t: r["tasks"][t]["success_rate"] for t in r["tasks"]} | {"overall": r["overall"]["success_rate"]}
+            for name, r in results.items()
+        },
+        "ci95": {name: r["overall"]["ci95"] for name, r in results.items()},
+        "counts": {
+            name: {t: [r["tasks"][t]["successes"], r["tasks"][t]["episodes"]] for t in r["tasks"]}
+            | {"overall": [r["overall"]["successes"], r["overall"]["episodes"]]}
+            for name, r in results.items()
+        },
+        "student": student,
+    }
     summary["objective"] = summary["success"][student]["overall"] if student in results else None
     summary["root"] = str(Path(cfg.root))
     summary["max_steps"] = next(iter(results.values()))["max_steps"] if results else None  # the limit of every row
@@ -279,10 +378,19 @@ def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
                     break
                 stage = step.split("_")[0]
                 overrides = waiting.pop(step)
-                cmd = [sys.executable, "-m", f"fvla_rl.stages.{stage}", *overrides, "progress=false",
-                       f"hydra.run.dir={logs / step}", "hydra.output_subdir=null"]
-                print(f"\n[pipeline] {step} (in the background, log {logs / f'{step}.log'}): fvla {stage} {' '.join(overrides)}",
-                      flush=True)
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    f"fvla_rl.stages.{stage}",
+                    *overrides,
+                    "progress=false",
+                    f"hydra.run.dir={logs / step}",
+                    "hydra.output_subdir=null",
+                ]
+                print(
+                    f"\n[pipeline] {step} (in the background, log {logs / f'{step}.log'}): fvla {stage} {' '.join(overrides)}",
+                    flush=True,
+                )
                 log = open(logs / f"{step}.log", "w")
                 running[step] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), time.perf_counter(), log)
             time.sleep(1.0)
@@ -293,8 +401,10 @@ def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
                 del running[step]
                 if proc.returncode != 0:
                     tail = (logs / f"{step}.log").read_text().strip().splitlines()[-15:]
-                    raise RuntimeError(f"pipeline step {step} failed (exit {proc.returncode}); the end of {logs / f'{step}.log'}:\n"
-                                       + "\n".join(tail))
+                    raise RuntimeError(
+                        f"pipeline step {step} failed (exit {proc.returncode}); the end of {logs / f'{step}.log'}:\n"
+                        + "\n".join(tail)
+                    )
                 finished.add(step)
                 seconds = round(time.perf_counter() - t0, 1)
                 print(f"[pipeline] {step}: {seconds:.0f} s", flush=True)
@@ -306,7 +416,12 @@ def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
             log.close()
 
 
-ROW_NAMES = {"demonstrator": "demonstrator (ceiling)", "reference": "reference CNN", "jvpm": "w/ JVPM", "wo_jvpm": "wo/ JVPM (beta=0)"}
+ROW_NAMES = {
+    "demonstrator": "demonstrator (ceiling)",
+    "reference": "reference CNN",
+    "jvpm": "w/ JVPM",
+    "wo_jvpm": "wo/ JVPM (beta=0)",
+}
 
 SCHEMA = PipelineConfig  # what conf/pipeline.yaml is checked against (tests/test_config.py)
 

@@ -37,9 +37,13 @@ class PolicyTrainConfig(TrainLoopConfig):
     # the fraction of training samples whose proprio is replaced by its mean (normalised 0): without it a student
     # can fit the demos from proprio alone and ignore its views (docs/results.md "Levers"); 0: off
     proprio_dropout: float = 0.0
-    eval_every: int | None = None  # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
+    eval_every: int | None = (
+        None  # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
+    )
     eval_episodes: int = 5  # per task of the store
-    eval_seed: int = VALIDATION_SEED  # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
+    eval_seed: int = (
+        VALIDATION_SEED  # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
+    )
     eval_workers: int = 2  # Ray actors, alive for the whole run; 0 = in this process
     eval_execute_steps: int = 8  # k, as evaluate's execute_steps
     eval_max_steps: int | None = None  # None: the imitation limit, as evaluate's max_steps
@@ -52,15 +56,21 @@ class PolicyTrainConfig(TrainLoopConfig):
         if self.window_stride < 1 or self.shift < 0:
             raise ValueError(f"window_stride must be >= 1 and shift >= 0, got {self.window_stride} and {self.shift}")
         if not 0.0 <= self.proprio_dropout < 1.0:
-            raise ValueError(f"proprio_dropout is a fraction of the training samples in [0, 1), got {self.proprio_dropout}")
+            raise ValueError(
+                f"proprio_dropout is a fraction of the training samples in [0, 1), got {self.proprio_dropout}"
+            )
         if self.eval_every is not None:
             if self.eval_every < 1 or self.eval_episodes < 1 or self.eval_execute_steps < 1 or self.eval_workers < 0:
-                raise ValueError("eval_every, eval_episodes and eval_execute_steps must be >= 1 and eval_workers >= 0 "
-                                 "(eval_every=null turns evaluation off)")
+                raise ValueError(
+                    "eval_every, eval_episodes and eval_execute_steps must be >= 1 and eval_workers >= 0 "
+                    "(eval_every=null turns evaluation off)"
+                )
             if self.eval_seed < VALIDATION_SEED and self.eval_seed + self.eval_episodes > TEST_SEED:
-                raise ValueError(f"eval_seed={self.eval_seed} with eval_episodes={self.eval_episodes} overlaps evaluate's test seeds "
-                                 f"({TEST_SEED}..{VALIDATION_SEED - 1}): choosing model_best on them would bias the success "
-                                 f"evaluate reports; use eval_seed >= {VALIDATION_SEED}")
+                raise ValueError(
+                    f"eval_seed={self.eval_seed} with eval_episodes={self.eval_episodes} overlaps evaluate's test seeds "
+                    f"({TEST_SEED}..{VALIDATION_SEED - 1}): choosing model_best on them would bias the success "
+                    f"evaluate reports; use eval_seed >= {VALIDATION_SEED}"
+                )
 
 
 def proprio_dim(cfg: PolicyTrainConfig, mix) -> int:
@@ -71,8 +81,10 @@ def proprio_dim(cfg: PolicyTrainConfig, mix) -> int:
     if not cfg.proprio:
         return 0
     if keys.PROPRIO in mix.unshared:
-        raise ValueError("the stores of this mixture record proprio of different widths, so batches carry none: train with "
-                         "proprio=false (or mix stores of one robot)")
+        raise ValueError(
+            "the stores of this mixture record proprio of different widths, so batches carry none: train with "
+            "proprio=false (or mix stores of one robot)"
+        )
     schema = mix.stores[0].meta.row_schema
     if keys.PROPRIO not in schema:
         raise ValueError(f"the store {mix.stores[0].path} records no proprio: train with proprio=false")
@@ -103,7 +115,9 @@ def augment_generator(cfg: PolicyTrainConfig, ranks) -> dict[str, torch.Generato
     return {"augment": torch.Generator().manual_seed(cfg.seed * 1009 + 17 + ranks.rank)}
 
 
-def make_prepare(cfg: PolicyTrainConfig, device, generator: torch.Generator, normalizer=None, dropped: torch.Tensor | None = None):
+def make_prepare(
+    cfg: PolicyTrainConfig, device, generator: torch.Generator, normalizer=None, dropped: torch.Tensor | None = None
+):
     """The loop's ``prepare`` hook: a batch on ``device``; a training batch gets its current views shifted and, with
     ``proprio_dropout``, that fraction of its samples' proprio entries ``dropped`` (:func:`dropped_proprio`; None:
     all) set to the ``normalizer``'s mean (normalised 0)."""
@@ -136,10 +150,15 @@ class PeriodicEvaluation:
         self.cfg, self.ranks, self.evaluator = cfg, ranks, None
         if cfg.eval_every and ranks.main:
             seeds = seed_range(store.meta.tasks, cfg.eval_seed, cfg.eval_episodes)
-            check_seeds_unused(store, seeds, f"choose another eval_seed=... (validation seeds start at {VALIDATION_SEED})")
-            render = store_render(store, cfg.eval_allow_render_mismatch, "eval_allow_render_mismatch=true (or eval_every=null)")
-            self.evaluator = PolicyEvaluator(seeds, store.meta.resolution, cfg.eval_workers, cfg.eval_execute_steps,
-                                             cfg.eval_max_steps, **render)
+            check_seeds_unused(
+                store, seeds, f"choose another eval_seed=... (validation seeds start at {VALIDATION_SEED})"
+            )
+            render = store_render(
+                store, cfg.eval_allow_render_mismatch, "eval_allow_render_mismatch=true (or eval_every=null)"
+            )
+            self.evaluator = PolicyEvaluator(
+                seeds, store.meta.resolution, cfg.eval_workers, cfg.eval_execute_steps, cfg.eval_max_steps, **render
+            )
         self.best = None
 
     def hook(self, run, model, normalizer, logger):
@@ -171,4 +190,6 @@ class PeriodicEvaluation:
             self.evaluator.close()
         if self.best is not None and self.best.best is not None:
             b = self.best.best
-            print(f"model_best: step {b['step']}, success {b['success_rate']:.0%} on {b['episodes']} validation episodes ({self.best.dir})")
+            print(
+                f"model_best: step {b['step']}, success {b['success_rate']:.0%} on {b['episodes']} validation episodes ({self.best.dir})"
+            )

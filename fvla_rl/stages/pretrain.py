@@ -47,7 +47,9 @@ class PretrainConfig(TrainLoopConfig):
     ablation: str = "full"  # Table 5 (config group `ablation=a|b|c|d`): full | split_no_gate | motor_only
     recon_weight: float = 1.0  # lambda
     tokens: str = "cache"  # "cache": the store's latent cache; "pixels": encode every batch (VAE in the loop)
-    tokenizer_dir: str | None = None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes; the first store's)
+    tokenizer_dir: str | None = (
+        None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes; the first store's)
+    )
     horizon: int = 17
     frames: int | None = None
     recon_frame: str = "first"  # first | last (config group `recon_frame`)
@@ -61,7 +63,9 @@ class PretrainConfig(TrainLoopConfig):
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}")
         if self.tokens not in ("cache", "pixels"):
-            raise ValueError(f"tokens must be 'cache' (the latent cache of `fvla tokenizer`) or 'pixels', got {self.tokens!r}")
+            raise ValueError(
+                f"tokens must be 'cache' (the latent cache of `fvla tokenizer`) or 'pixels', got {self.tokens!r}"
+            )
 
 
 @dataclass
@@ -96,7 +100,15 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
+    from fvla_rl.runs.train import (
+        TrainLoop,
+        fit,
+        make_normalizer,
+        open_run,
+        sampler_generators,
+        setup_device,
+        uses_bf16,
+    )
 
     # --- 1. data: the store(s), each one's split, the tokenizer, batches of training / held-out windows
     # (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
@@ -107,13 +119,29 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
     preset = presets.build_preset(cfg.model, head=cfg.head)
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
-    tokenizer = build_tokenizer(TokenizerConfig(preset=preset.tokenizer.preset, pretrained_path=tok_dir,
-                                                clip_frames=clip_frames, recon_frame=cfg.recon_frame))
+    tokenizer = build_tokenizer(
+        TokenizerConfig(
+            preset=preset.tokenizer.preset,
+            pretrained_path=tok_dir,
+            clip_frames=clip_frames,
+            recon_frame=cfg.recon_frame,
+        )
+    )
     samplers = sampler_generators(cfg, ranks)
-    streams = [mix.clip_source(tokenizer, "train", micro, cfg.horizon, cfg.frames, cfg.tokens, g, tokenizer_dir=tok_dir)
-               for g in samplers.values()]
-    held = mix.clip_source(tokenizer, "held_out", cfg.batch_size, cfg.horizon, cfg.frames, cfg.tokens,
-                           torch.Generator().manual_seed(cfg.seed + 1), tokenizer_dir=tok_dir)
+    streams = [
+        mix.clip_source(tokenizer, "train", micro, cfg.horizon, cfg.frames, cfg.tokens, g, tokenizer_dir=tok_dir)
+        for g in samplers.values()
+    ]
+    held = mix.clip_source(
+        tokenizer,
+        "held_out",
+        cfg.batch_size,
+        cfg.horizon,
+        cfg.frames,
+        cfg.tokens,
+        torch.Generator().manual_seed(cfg.seed + 1),
+        tokenizer_dir=tok_dir,
+    )
     val_batches = [held.sample() for _ in range(cfg.val_batches)]  # fixed held-out batches: comparable val curves
     normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
@@ -121,27 +149,67 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     preset = replace(preset, jvpm=replace(preset.jvpm, encoder=replace(preset.jvpm.encoder, ablation=cfg.ablation)))
     layout = TokenLayout.from_clip(clip_frames, store.meta.resolution, tokenizer.num_views)  # the store's geometry
     model = presets.build_jvpm(preset, layout=layout).to(device)
-    rep = graphs.make_pretrain_representation(model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None)
+    rep = graphs.make_pretrain_representation(
+        model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None
+    )
     loss_fn = PretrainLoss(rep, model.head, cfg.recon_weight, normalizer)
     train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, model, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    run, start, logger = open_run("pretrain", cfg, ranks, {"model": model}, opt, sched, samplers,
-                                  {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()})
+    run, start, logger = open_run(
+        "pretrain",
+        cfg,
+        ranks,
+        {"model": model},
+        opt,
+        sched,
+        samplers,
+        {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()},
+    )
 
     # --- 3. the loop (fvla_rl.runs.train.fit: the one training loop of every stage)
     def gates():
         if not model.encoder.has_gate:
             return {}
-        return {f"train/gate_{i}": float(g) for i, g in enumerate(distributed.full_tensor(model.encoder.gates().detach()))}
+        return {
+            f"train/gate_{i}": float(g) for i, g in enumerate(distributed.full_tensor(model.encoder.gates().detach()))
+        }
 
     def save(path):
-        model.save_pretrained(path, extra={**normalizer_extra(normalizer), "step": cfg.steps, "store": str(Path(store.path).resolve()),
-                                           "recon_frame": cfg.recon_frame, "tokenizer_dir": str(Path(tok_dir).resolve()),
-                                           **({"stores": [str(Path(s.path).resolve()) for s in mix.stores]} if mix.is_mixture else {})})
+        model.save_pretrained(
+            path,
+            extra={
+                **normalizer_extra(normalizer),
+                "step": cfg.steps,
+                "store": str(Path(store.path).resolve()),
+                "recon_frame": cfg.recon_frame,
+                "tokenizer_dir": str(Path(tok_dir).resolve()),
+                **({"stores": [str(Path(s.path).resolve()) for s in mix.stores]} if mix.is_mixture else {}),
+            },
+        )
 
-    final = fit(TrainLoop("pretrain", cfg, model, "model", loss_fn, train_loss, streams, val_batches, opt, sched, samplers, run, start,
-                          logger, ranks, device, log_extra=gates, save=save))
+    final = fit(
+        TrainLoop(
+            "pretrain",
+            cfg,
+            model,
+            "model",
+            loss_fn,
+            train_loss,
+            streams,
+            val_batches,
+            opt,
+            sched,
+            samplers,
+            run,
+            start,
+            logger,
+            ranks,
+            device,
+            log_extra=gates,
+            save=save,
+        )
+    )
     run_path = Path(cfg.run_root) / "pretrain" / cfg.name
     distributed.barrier(ranks)
     distributed.shutdown(ranks)

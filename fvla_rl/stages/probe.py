@@ -43,8 +43,11 @@ from fvla_rl.envs.privileged import position_slices
 from fvla_rl.models.probe import ridge_probe
 
 FEATURES = ("tokens", "pixels", "random_vae")
-FEATURE_NOTES = {"tokens": "fitted tokenizer, first latent frame", "pixels": "downsampled pixels (baseline)",
-                 "random_vae": "random-init VAE, first latent frame (floor)"}
+FEATURE_NOTES = {
+    "tokens": "fitted tokenizer, first latent frame",
+    "pixels": "downsampled pixels (baseline)",
+    "random_vae": "random-init VAE, first latent frame (floor)",
+}
 
 
 def probe_rows(store: EpisodeStore, episodes: list[int], stride: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,9 +112,18 @@ def random_like(tokenizer, seed: int = 0):
     return VideoTokenizer(vae, tokenizer.clip_frames, tokenizer.recon_frame, tokenizer.num_views)
 
 
-def run_probe(store: EpisodeStore, tokenizer, train_episodes: list[int], held_episodes: list[int], *,
-              stride: int = 2, pixel_side: int = 16, seed: int = 0, out: Path | None = None,
-              plots: bool = True) -> dict:
+def run_probe(
+    store: EpisodeStore,
+    tokenizer,
+    train_episodes: list[int],
+    held_episodes: list[int],
+    *,
+    stride: int = 2,
+    pixel_side: int = 16,
+    seed: int = 0,
+    out: Path | None = None,
+    plots: bool = True,
+) -> dict:
     """The probe table (feature -> target -> held-out R²) with its settings; ``probe.png`` into ``out``.
 
     ``train_episodes`` / ``held_episodes`` are episode indices. Raises :class:`StoreError` if the store
@@ -119,17 +131,21 @@ def run_probe(store: EpisodeStore, tokenizer, train_episodes: list[int], held_ep
     """
     store.privileged_layout()
     if not train_episodes or not held_episodes:
-        raise ValueError(f"the probe needs training and held-out episodes, got {len(train_episodes)} and "
-                         f"{len(held_episodes)}: collect more episodes (at least 2).")
+        raise ValueError(
+            f"the probe needs training and held-out episodes, got {len(train_episodes)} and "
+            f"{len(held_episodes)}: collect more episodes (at least 2)."
+        )
     t0 = time.perf_counter()
     rows_tr, groups = probe_rows(store, train_episodes, stride)
     rows_te, _ = probe_rows(store, held_episodes, stride)
     tg_tr, tg_te = probe_targets(store, rows_tr), probe_targets(store, rows_te)
     names = [n for n in tg_tr if n in tg_te]
     frames_tr, frames_te = _frames(store, rows_tr), _frames(store, rows_te)
-    extract = {"tokens": lambda p: token_features(tokenizer, p),
-               "pixels": lambda p: pixel_features(p, pixel_side),
-               "random_vae": lambda p, rnd=random_like(tokenizer, seed): token_features(rnd, p)}
+    extract = {
+        "tokens": lambda p: token_features(tokenizer, p),
+        "pixels": lambda p: pixel_features(p, pixel_side),
+        "random_vae": lambda p, rnd=random_like(tokenizer, seed): token_features(rnd, p),
+    }
     table, alphas, preds, dims = {}, {}, {}, {}
     for feat in FEATURES:
         x_tr, x_te = extract[feat](frames_tr), extract[feat](frames_te)
@@ -155,7 +171,7 @@ def run_probe(store: EpisodeStore, tokenizer, train_episodes: list[int], held_ep
         "pixel_side": pixel_side,
         "seconds": round(time.perf_counter() - t0, 1),
         "note": "ridge regression (alpha by episode-grouped 4-fold CV) from a window's first frame features to "
-                "the xyz positions of that frame; variance-weighted R^2 on held-out episodes",
+        "the xyz positions of that frame; variance-weighted R^2 on held-out episodes",
     }
     if plots and out is not None:
         save_probe_png(Path(out) / "probe.png", preds, table)
@@ -174,9 +190,11 @@ def format_probe_table(report: dict) -> str:
     """The R² table, one row per feature set, one column per target."""
     table = report["r2_held_out"]
     names = report["targets"]
-    lines = [f"probe R² on held-out episodes ({report['held_out_frames']} frames of {len(report['held_out_episodes'])} "
-             f"episodes; fitted on {report['train_frames']} frames)",
-             f"{'features':<12}{'dim':>6}" + "".join(f"{n:>11}" for n in names)]
+    lines = [
+        f"probe R² on held-out episodes ({report['held_out_frames']} frames of {len(report['held_out_episodes'])} "
+        f"episodes; fitted on {report['train_frames']} frames)",
+        f"{'features':<12}{'dim':>6}" + "".join(f"{n:>11}" for n in names),
+    ]
     for feat, row in table.items():
         lines.append(f"{feat:<12}{report['feature_dims'][feat]:>6}" + "".join(f"{row[n]:>11.3f}" for n in names))
     return "\n".join(lines)
@@ -219,9 +237,13 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="compact", choices=("compact", "wan2.2"))
     p.add_argument("--out", default=None, help="where probe.json and probe.png go (default: the tokenizer directory)")
     p.add_argument("--stride", type=int, default=2, help="probe every stride-th frame of each episode (default 2)")
-    p.add_argument("--holdout-fraction", type=float, default=None,
-                   help="hold out this fraction of the store's episodes (split_episodes; default: the split named by the "
-                        "tokenizer's fit_report.json, else 0.25)")
+    p.add_argument(
+        "--holdout-fraction",
+        type=float,
+        default=None,
+        help="hold out this fraction of the store's episodes (split_episodes; default: the split named by the "
+        "tokenizer's fit_report.json, else 0.25)",
+    )
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
     from fvla_rl.data.clips import split_episodes

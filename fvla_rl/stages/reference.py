@@ -63,9 +63,23 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.objectives import BCLoss
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import TrainLoop, fit, make_normalizer, open_run, sampler_generators, setup_device, uses_bf16
+    from fvla_rl.runs.train import (
+        TrainLoop,
+        fit,
+        make_normalizer,
+        open_run,
+        sampler_generators,
+        setup_device,
+        uses_bf16,
+    )
     from fvla_rl.schedules import make_lr_scheduler
-    from fvla_rl.stages.policy_training import PeriodicEvaluation, augment_generator, dropped_proprio, make_prepare, proprio_dim
+    from fvla_rl.stages.policy_training import (
+        PeriodicEvaluation,
+        augment_generator,
+        dropped_proprio,
+        make_prepare,
+        proprio_dim,
+    )
 
     # --- 1. data: the students' split, windows and normaliser
     ranks, device = distributed.init_ranks(setup_device(cfg))
@@ -74,31 +88,78 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     store = mix.stores[0]
     evaluation = PeriodicEvaluation(cfg, store, ranks)
     samplers = sampler_generators(cfg, ranks)
-    streams = [mix.clip_source(None, "train", micro, cfg.horizon, None, "none", g, pixels=True, stride=cfg.window_stride)
-               for g in samplers.values()]
-    held = mix.clip_source(None, "held_out", cfg.batch_size, cfg.horizon, None, "none", torch.Generator().manual_seed(cfg.seed + 1),
-                           pixels=True, stride=cfg.window_stride)
+    streams = [
+        mix.clip_source(None, "train", micro, cfg.horizon, None, "none", g, pixels=True, stride=cfg.window_stride)
+        for g in samplers.values()
+    ]
+    held = mix.clip_source(
+        None,
+        "held_out",
+        cfg.batch_size,
+        cfg.horizon,
+        None,
+        "none",
+        torch.Generator().manual_seed(cfg.seed + 1),
+        pixels=True,
+        stride=cfg.window_stride,
+    )
     val_batches = [held.sample() for _ in range(cfg.val_batches)]
     normalizer = make_normalizer(mix, cfg.norm_mode)
 
     # --- 2. network, loss, optimiser, run directory
     action_dim = int(store.meta.row_schema["action"][0][-1])
-    net = ReferencePolicyNet(ReferenceConfig(channels=list(cfg.channels), view_features=cfg.view_features, width=cfg.width,
-                                             layers=cfg.layers, action_dim=action_dim, proprio_dim=proprio_dim(cfg, mix),
-                                             resolution=store.meta.resolution)).to(device)
+    net = ReferencePolicyNet(
+        ReferenceConfig(
+            channels=list(cfg.channels),
+            view_features=cfg.view_features,
+            width=cfg.width,
+            layers=cfg.layers,
+            action_dim=action_dim,
+            proprio_dim=proprio_dim(cfg, mix),
+            resolution=store.meta.resolution,
+        )
+    ).to(device)
     loss_fn = BCLoss(net, normalizer)
     train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, net, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
     generators = {**samplers, **augment_generator(cfg, ranks)}
-    run, start, logger = open_run("reference", cfg, ranks, {"policy": net}, opt, sched, generators,
-                                  {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()})
+    run, start, logger = open_run(
+        "reference",
+        cfg,
+        ranks,
+        {"policy": net},
+        opt,
+        sched,
+        generators,
+        {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()},
+    )
 
     # --- 3. the loop
     try:
-        final = fit(TrainLoop("reference", cfg, net, "policy", loss_fn, train_loss, streams, val_batches, opt, sched, generators, run,
-                              start, logger, ranks, device, prepare=make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix)),
-                              after_log=evaluation.hook(run, net, normalizer, logger), save=FutureVLAPolicy(net, normalizer).save))
+        final = fit(
+            TrainLoop(
+                "reference",
+                cfg,
+                net,
+                "policy",
+                loss_fn,
+                train_loss,
+                streams,
+                val_batches,
+                opt,
+                sched,
+                generators,
+                run,
+                start,
+                logger,
+                ranks,
+                device,
+                prepare=make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix)),
+                after_log=evaluation.hook(run, net, normalizer, logger),
+                save=FutureVLAPolicy(net, normalizer).save,
+            )
+        )
     finally:
         evaluation.close()
     run_path = Path(cfg.run_root) / "reference" / cfg.name

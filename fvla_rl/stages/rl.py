@@ -55,13 +55,19 @@ from fvla_rl.collectors.evaluation import TEST_SEED
 
 log = logging.getLogger(__name__)
 
-RL_SEED = 300_000  # the workers' first scene seeds: disjoint from the store's (0..), evaluate's and align's validation seeds
+RL_SEED = (
+    300_000  # the workers' first scene seeds: disjoint from the store's (0..), evaluate's and align's validation seeds
+)
 
 
 @dataclass
 class RLConfig:
-    policy: str = "runs/pipeline/align/jvpm/model"  # a student model directory (align's model/; default: the README pipeline's)
-    store: str | None = "runs/pipeline/store"  # the student's training store: resolution and the seeds evaluation must avoid
+    policy: str = (
+        "runs/pipeline/align/jvpm/model"  # a student model directory (align's model/; default: the README pipeline's)
+    )
+    store: str | None = (
+        "runs/pipeline/store"  # the student's training store: resolution and the seeds evaluation must avoid
+    )
     task: str = "PushCube"
     name: str = "default"  # the run directory is <run_root>/rl/<name>
     run_root: str = "runs"
@@ -72,15 +78,21 @@ class RLConfig:
     # steps, ~1 min on 2 cores; 32 gave the critic too few samples to learn the return (negative explained variance)
     frames_per_batch: int = 128
     execute_steps: int = 8  # k: env steps of each chunk the env runs before the policy acts again
-    reward: str = "normalized_dense"  # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
-    max_steps: int | None = None  # episode limit in env steps, for training and both evaluations; None: the imitation limit
+    reward: str = (
+        "normalized_dense"  # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
+    )
+    max_steps: int | None = (
+        None  # episode limit in env steps, for training and both evaluations; None: the imitation limit
+    )
     resolution: int | None = None  # None: the store's
     gamma: float = 0.99  # per env step; a chunk of n steps bootstraps with gamma^n
     lmbda: float = 0.95  # GAE lambda over macro-steps
     epochs: int = 4
     minibatch_size: int = 32  # drawn without replacement: every chunk once per epoch
     lr: float | None = None  # the actor (student, head); null: the head's HEAD_DEFAULTS value
-    sigma_lr: float = 1e-3  # the noise scale's own group (log sigma / log std, no weight decay): at the actor's lr it never moved
+    sigma_lr: float = (
+        1e-3  # the noise scale's own group (log sigma / log std, no weight decay): at the actor's lr it never moved
+    )
     critic_lr: float = 3e-4
     weight_decay: float = 0.0
     grad_clip: float = 1.0  # max gradient norm, applied to the actor's and the critic's gradients separately
@@ -114,18 +126,38 @@ class RLConfig:
     def __post_init__(self):
         if self.reward not in ("normalized_dense", "sparse"):
             raise ValueError(f"reward must be normalized_dense or sparse, got {self.reward!r}")
-        if min(self.iterations, self.workers, self.frames_per_batch, self.execute_steps, self.epochs, self.minibatch_size,
-               self.checkpoint_every, self.num_envs) < 1:
-            raise ValueError("iterations, workers, frames_per_batch, execute_steps, epochs, minibatch_size, checkpoint_every "
-                             "and num_envs must be >= 1")
+        if (
+            min(
+                self.iterations,
+                self.workers,
+                self.frames_per_batch,
+                self.execute_steps,
+                self.epochs,
+                self.minibatch_size,
+                self.checkpoint_every,
+                self.num_envs,
+            )
+            < 1
+        ):
+            raise ValueError(
+                "iterations, workers, frames_per_batch, execute_steps, epochs, minibatch_size, checkpoint_every "
+                "and num_envs must be >= 1"
+            )
         if self.frames_per_batch % (self.num_envs if self.num_envs > 1 else self.workers):
-            raise ValueError(f"frames_per_batch={self.frames_per_batch} must be a multiple of the workers ({self.workers}) "
-                             f"or of num_envs ({self.num_envs}) so that every worker collects the same number of chunks")
+            raise ValueError(
+                f"frames_per_batch={self.frames_per_batch} must be a multiple of the workers ({self.workers}) "
+                f"or of num_envs ({self.num_envs}) so that every worker collects the same number of chunks"
+            )
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError("gamma must be in (0, 1] and lmbda in [0, 1]")
-        if any(v is not None and v <= 0 for v in (self.lr, self.init_std, self.clip_epsilon)) or min(self.sigma_lr, self.critic_lr) <= 0:
-            raise ValueError("lr, sigma_lr, critic_lr, init_std and clip_epsilon must be > 0 (lr, init_std, clip_epsilon: or "
-                             "null for the head's default)")
+        if (
+            any(v is not None and v <= 0 for v in (self.lr, self.init_std, self.clip_epsilon))
+            or min(self.sigma_lr, self.critic_lr) <= 0
+        ):
+            raise ValueError(
+                "lr, sigma_lr, critic_lr, init_std and clip_epsilon must be > 0 (lr, init_std, clip_epsilon: or "
+                "null for the head's default)"
+            )
         if min(self.entropy_coef, self.critic_coef, self.kl_coef, self.critic_warmup) < 0:
             raise ValueError("entropy_coef, critic_coef, kl_coef and critic_warmup must be >= 0")
         if self.eval_episodes < 0 or self.eval_workers < 0:
@@ -165,8 +197,12 @@ def head_settings(cfg: "RLConfig", head: str) -> HeadSettings:
     """``lr``, ``clip_epsilon``, ``init_std``: the config's where set, else ``HEAD_DEFAULTS[head]``. Resolved once
     per process, logged, never written back into the config."""
     default = HEAD_DEFAULTS[head]
-    return HeadSettings(**{f: getattr(default, f) if getattr(cfg, f) is None else float(getattr(cfg, f))
-                           for f in ("lr", "clip_epsilon", "init_std")})
+    return HeadSettings(
+        **{
+            f: getattr(default, f) if getattr(cfg, f) is None else float(getattr(cfg, f))
+            for f in ("lr", "clip_epsilon", "init_std")
+        }
+    )
 
 
 def noise_seed(seed: int, worker: int, iteration: int) -> int:
@@ -174,7 +210,10 @@ def noise_seed(seed: int, worker: int, iteration: int) -> int:
     (0 for a fresh run): distinct per worker and per resume point."""
     import numpy as np
 
-    return int(np.random.SeedSequence([RL_SEED, seed % 2**63, worker, iteration]).generate_state(2).view(np.uint64)[0]) >> 1
+    return (
+        int(np.random.SeedSequence([RL_SEED, seed % 2**63, worker, iteration]).generate_state(2).view(np.uint64)[0])
+        >> 1
+    )
 
 
 def make_optimizer(actor, cfg: "RLConfig", settings: HeadSettings):
@@ -186,11 +225,13 @@ def make_optimizer(actor, cfg: "RLConfig", settings: HeadSettings):
     critic = list(actor.value.parameters())
     skip = {id(scale)} | {id(p) for p in critic}
     student = [p for p in actor.parameters() if p.requires_grad and id(p) not in skip]
-    opt = torch.optim.AdamW([
-        {"name": "actor", "params": student, "lr": settings.lr, "weight_decay": cfg.weight_decay},
-        {"name": "sigma", "params": [scale], "lr": cfg.sigma_lr, "weight_decay": 0.0},
-        {"name": "critic", "params": critic, "lr": cfg.critic_lr, "weight_decay": cfg.weight_decay},
-    ])
+    opt = torch.optim.AdamW(
+        [
+            {"name": "actor", "params": student, "lr": settings.lr, "weight_decay": cfg.weight_decay},
+            {"name": "sigma", "params": [scale], "lr": cfg.sigma_lr, "weight_decay": 0.0},
+            {"name": "critic", "params": critic, "lr": cfg.critic_lr, "weight_decay": cfg.weight_decay},
+        ]
+    )
     return opt, {"actor": student + [scale], "critic": critic}
 
 
@@ -230,8 +271,10 @@ def load_actor(cfg: RLConfig, task: str):
 
     kind = read_config(cfg.policy).get("kind")
     if kind != "student":
-        raise CheckpointError(f"{cfg.policy} holds a {kind!r} model; RL fine-tunes a student VLA with an action head "
-                              "(the `align` stage's model/ directory, e.g. runs/align/default/model): run `fvla align` first")
+        raise CheckpointError(
+            f"{cfg.policy} holds a {kind!r} model; RL fine-tunes a student VLA with an action head "
+            "(the `align` stage's model/ directory, e.g. runs/align/default/model): run `fvla align` first"
+        )
     init_std = head_settings(cfg, policy_head(cfg.policy)).init_std
     return RLActor.from_policy_dir(cfg.policy, cfg.execute_steps, init_std, task=task)
 
@@ -307,8 +350,15 @@ class RLState:
     def save(self, checkpoints, iteration: int) -> None:
         from fvla_rl.runs import save_checkpoint
 
-        save_checkpoint(checkpoints, iteration, self.models(), self.optimizer, self.scheduler, self.generators(),
-                        extra={"rl": self.counters()})
+        save_checkpoint(
+            checkpoints,
+            iteration,
+            self.models(),
+            self.optimizer,
+            self.scheduler,
+            self.generators(),
+            extra={"rl": self.counters()},
+        )
         self.last_checkpoint = iteration
 
 
@@ -362,8 +412,9 @@ def evaluate(cfg: RLConfig, setup: TaskSetup, seeds: dict, run_dir: Path, policy
         import json
 
         return json.loads(path.read_text())
-    with PolicyEvaluator(seeds, setup.resolution, cfg.eval_workers, cfg.execute_steps, setup.limit, cfg.ray_address,
-                         **setup.render) as evaluator:
+    with PolicyEvaluator(
+        seeds, setup.resolution, cfg.eval_workers, cfg.execute_steps, setup.limit, cfg.ray_address, **setup.render
+    ) as evaluator:
         results = evaluator(policy_dir, progress=cfg.progress, desc=f"evaluate {which}")
     atomic_write_json(path, {"policy": str(policy_dir), **results})
     return results
@@ -380,9 +431,17 @@ def make_collector(cfg: RLConfig, setup: TaskSetup, actor, start: int, device: t
 
     # the store's camera model; its renderer too for the one-env workers (ManiSkill's batched GPU env, num_envs > 1,
     # keeps its GPU renderer: CPU rendering of a GPU sim is not a combination run here)
-    env_render = dict(setup.render) if cfg.num_envs == 1 else {"lite_wrist_camera": setup.render.get("lite_wrist_camera")}
-    env_kwargs = dict(execute_steps=cfg.execute_steps, gamma=cfg.gamma, reward_mode=cfg.reward, resolution=setup.resolution,
-                      max_episode_steps=setup.limit, **env_render)
+    env_render = (
+        dict(setup.render) if cfg.num_envs == 1 else {"lite_wrist_camera": setup.render.get("lite_wrist_camera")}
+    )
+    env_kwargs = dict(
+        execute_steps=cfg.execute_steps,
+        gamma=cfg.gamma,
+        reward_mode=cfg.reward,
+        resolution=setup.resolution,
+        max_episode_steps=setup.limit,
+        **env_render,
+    )
     scene_seed = RL_SEED + 10_000 * cfg.seed + start * max(cfg.workers, cfg.num_envs)
     total_frames = cfg.frames_per_batch * (cfg.iterations - start)
     if cfg.num_envs > 1:
@@ -390,17 +449,32 @@ def make_collector(cfg: RLConfig, setup: TaskSetup, actor, start: int, device: t
 
         actor.generator = torch.Generator(device=device).manual_seed(noise_seed(cfg.seed, 0, start))
         env = make_chunk_env(setup.task, num_envs=cfg.num_envs, device=str(device), seed=scene_seed, **env_kwargs)
-        return Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, trust_policy=True,
-                         track_policy_version=True)
+        return Collector(
+            env,
+            actor,
+            frames_per_batch=cfg.frames_per_batch,
+            total_frames=total_frames,
+            trust_policy=True,
+            track_policy_version=True,
+        )
     from fvla_rl.collectors.rollouts import make_ray_collector
 
-    env_fns = [functools.partial(make_chunk_env, setup.task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)]
+    env_fns = [
+        functools.partial(make_chunk_env, setup.task, seed=scene_seed + w, **env_kwargs) for w in range(cfg.workers)
+    ]
     # each worker builds its actor from the policy directory (as evaluation's workers do), with its own seeded noise
     # generator; the weights come next
     factories = [functools.partial(worker_actor, cfg, setup.task, w, start) for w in range(cfg.workers)]
-    return make_ray_collector(env_fns, policy_factory=factories, frames_per_batch=cfg.frames_per_batch, sync=cfg.sync,
-                              total_frames=total_frames, ray_address=cfg.ray_address, track_policy_version=True,
-                              trust_policy=True)
+    return make_ray_collector(
+        env_fns,
+        policy_factory=factories,
+        frames_per_batch=cfg.frames_per_batch,
+        sync=cfg.sync,
+        total_frames=total_frames,
+        ray_address=cfg.ray_address,
+        track_policy_version=True,
+        trust_policy=True,
+    )
 
 
 def push_weights(state: RLState, collector, cfg: RLConfig) -> None:
@@ -456,10 +530,23 @@ def ppo_update(state: RLState, batch, loss_fn, cfg: RLConfig, iteration: int, ac
     outs = []
     for _ in range(cfg.epochs):
         for mb in buffer:  # one pass: every chunk once
-            out, total, norms = train_step(loss, [mb], state.optimizer, state.scheduler, state.clip_groups, cfg.grad_clip,
-                                           iteration, state.last_checkpoint)
-            outs.append({**{name: float(v) for name, v in out.items()}, "loss": float(total),
-                         **{f"grad_norm_{name}": float(v) for name, v in norms.items()}})
+            out, total, norms = train_step(
+                loss,
+                [mb],
+                state.optimizer,
+                state.scheduler,
+                state.clip_groups,
+                cfg.grad_clip,
+                iteration,
+                state.last_checkpoint,
+            )
+            outs.append(
+                {
+                    **{name: float(v) for name, v in out.items()},
+                    "loss": float(total),
+                    **{f"grad_norm_{name}": float(v) for name, v in norms.items()},
+                }
+            )
     return {f"train/{name}": sum(o[name] for o in outs) / len(outs) for name in outs[0]}
 
 
@@ -472,15 +559,20 @@ def rollout_metrics(batch) -> dict:
     done = nxt[keys.DONE].squeeze(-1).bool()
     metrics = {}
     if done.any():
-        metrics.update({"rollout/return": float(nxt[keys.EPISODE_REWARD][done].mean()),
-                        "rollout/success_rate": float(nxt[keys.SUCCESS][done].float().mean()),
-                        "rollout/episode_length": float(nxt[keys.STEP_COUNT][done].float().mean())})
+        metrics.update(
+            {
+                "rollout/return": float(nxt[keys.EPISODE_REWARD][done].mean()),
+                "rollout/success_rate": float(nxt[keys.SUCCESS][done].float().mean()),
+                "rollout/episode_length": float(nxt[keys.STEP_COUNT][done].float().mean()),
+            }
+        )
     metrics.update({"rollout/episodes": int(done.sum()), "rollout/chunk_reward": float(nxt[keys.REWARD].mean())})
     return metrics
 
 
-def train_iteration(cfg: RLConfig, state: RLState, loss_fn, reference, batches, collector, settings: HeadSettings,
-                    iteration: int) -> dict:
+def train_iteration(
+    cfg: RLConfig, state: RLState, loss_fn, reference, batches, collector, settings: HeadSettings, iteration: int
+) -> dict:
     """Iteration ``iteration``: collect one batch from ``batches``, learn on it, push the new weights; its metrics."""
     from fvla_rl.envs.chunks import executed_steps
 
@@ -504,14 +596,28 @@ def train_iteration(cfg: RLConfig, state: RLState, loss_fn, reference, batches, 
     state.env_frames += frames
     state.episodes += rollout["rollout/episodes"]
     wall = time.perf_counter() - t0
-    return {**train, **rollout,
-            "rl/policy_version": state.policy_version, "rl/batch_policy_version": acted, "rl/stale_batches": state.stale_batches,
-            "rl/logprob_gap": scored["logprob_gap"], "train/sigma": state.actor.stochastic.noise_scale(),
-            "train/lr": settings.lr, "train/sigma_lr": cfg.sigma_lr, "train/clip_epsilon": settings.clip_epsilon,
-            "rl/explained_variance": scored["explained_variance"], "rl/advantage_std": scored["advantage_std"],
-            "rl/value_mean": float(state.actor.value.target_mean), "rl/value_std": float(state.actor.value.target_std),
-            "rl/actor_updates": int(actor_loss), "time/collect_s": t_collect, "time/learn_s": t_learn, "time/sync_s": t_sync,
-            "time/env_frames_per_s": frames / wall, "time/env_frames": state.env_frames}
+    return {
+        **train,
+        **rollout,
+        "rl/policy_version": state.policy_version,
+        "rl/batch_policy_version": acted,
+        "rl/stale_batches": state.stale_batches,
+        "rl/logprob_gap": scored["logprob_gap"],
+        "train/sigma": state.actor.stochastic.noise_scale(),
+        "train/lr": settings.lr,
+        "train/sigma_lr": cfg.sigma_lr,
+        "train/clip_epsilon": settings.clip_epsilon,
+        "rl/explained_variance": scored["explained_variance"],
+        "rl/advantage_std": scored["advantage_std"],
+        "rl/value_mean": float(state.actor.value.target_mean),
+        "rl/value_std": float(state.actor.value.target_std),
+        "rl/actor_updates": int(actor_loss),
+        "time/collect_s": t_collect,
+        "time/learn_s": t_learn,
+        "time/sync_s": t_sync,
+        "time/env_frames_per_s": frames / wall,
+        "time/env_frames": state.env_frames,
+    }
 
 
 def rl(cfg: RLConfig) -> RLResult:
@@ -533,21 +639,37 @@ def rl(cfg: RLConfig) -> RLResult:
     # --- 1. task, actor, learner (all checked before any worker starts)
     device = setup_device(cfg)
     if cfg.num_envs > 1 and device.type != "cuda":
-        raise ValueError(f"num_envs={cfg.num_envs} runs ManiSkill's batched GPU env, which needs CUDA; on the CPU use "
-                         "num_envs=1 and workers=N (one Ray worker per env)")
+        raise ValueError(
+            f"num_envs={cfg.num_envs} runs ManiSkill's batched GPU env, which needs CUDA; on the CPU use "
+            "num_envs=1 and workers=N (one Ray worker per env)"
+        )
     setup = make_task(cfg)
     actor = load_actor(cfg, setup.task).to(device)
     settings = head_settings(cfg, policy_head(cfg.policy))
-    log.info("rl: %s head, lr %g, clip_epsilon %g, init_std %g, sigma_lr %g", policy_head(cfg.policy), settings.lr,
-             settings.clip_epsilon, settings.init_std, cfg.sigma_lr)
+    log.info(
+        "rl: %s head, lr %g, clip_epsilon %g, init_std %g, sigma_lr %g",
+        policy_head(cfg.policy),
+        settings.lr,
+        settings.clip_epsilon,
+        settings.init_std,
+        cfg.sigma_lr,
+    )
     normalizers = normalizer_from_extra(read_config(cfg.policy, "student")["extra"])  # every store's, for model/
     # loaded after the actor: both draw their fresh value heads from the seeded global RNG, in this order
     reference = load_actor(cfg, setup.task).to(device).requires_grad_(False) if cfg.kl_coef > 0 else None
     seeds = eval_seeds(cfg, setup)
     state = make_state(cfg, actor, settings, device)
     loss_fn = ChunkPPOLoss(actor, settings.clip_epsilon, cfg.entropy_coef, cfg.critic_coef, cfg.kl_coef)
-    run, start, logger = open_run("rl", cfg, Ranks(), state.models(), state.optimizer, state.scheduler, state.generators(),
-                                  {"eval_seeds.json": seeds or {}})
+    run, start, logger = open_run(
+        "rl",
+        cfg,
+        Ranks(),
+        state.models(),
+        state.optimizer,
+        state.scheduler,
+        state.generators(),
+        {"eval_seeds.json": seeds or {}},
+    )
     state.resume(run.checkpoints, start)
 
     # --- 2. evaluation before, then the workers (Ray gets CPUs for the larger of the two groups)
@@ -564,14 +686,25 @@ def rl(cfg: RLConfig) -> RLResult:
     final, after = {}, None
     model_dir = run.path / "model"
     try:
-        bar = tqdm(total=cfg.iterations, initial=start, desc=f"rl {cfg.name}", unit="it", disable=not cfg.progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=cfg.iterations,
+            initial=start,
+            desc=f"rl {cfg.name}",
+            unit="it",
+            disable=not cfg.progress,
+            dynamic_ncols=True,
+        )
         try:
-            push_weights(state, collector, cfg)  # the driver's weights (a resumed run's, the value head's init) before any batch
+            push_weights(
+                state, collector, cfg
+            )  # the driver's weights (a resumed run's, the value head's init) before any batch
             batches = iter(collector)
             for it in range(start + 1, cfg.iterations + 1):
                 final = train_iteration(cfg, state, loss_fn, reference, batches, collector, settings, it)
                 logger.log(final, it)
-                bar.set_postfix(ret=f"{final.get('rollout/return', float('nan')):.2f}", fps=f"{final['time/env_frames_per_s']:.1f}")
+                bar.set_postfix(
+                    ret=f"{final.get('rollout/return', float('nan')):.2f}", fps=f"{final['time/env_frames_per_s']:.1f}"
+                )
                 bar.update(1)
                 if it % cfg.checkpoint_every == 0 or it == cfg.iterations:
                     state.save(run.checkpoints, it)
@@ -587,8 +720,10 @@ def rl(cfg: RLConfig) -> RLResult:
         logger.close()
         plot_metrics(run.read_metrics(), run.path / "plots")
     run.close()
-    print(f"rl {run.path}: {cfg.iterations} iterations, {state.env_frames} env steps, {state.episodes} episodes, "
-          f"{state.stale_batches} stale batches; model {model_dir}")
+    print(
+        f"rl {run.path}: {cfg.iterations} iterations, {state.env_frames} env steps, {state.episodes} episodes, "
+        f"{state.stale_batches} stale batches; model {model_dir}"
+    )
     return RLResult(run.path, model_dir, final, before, after)
 
 

@@ -55,7 +55,13 @@ from fvla_rl.data.clips import ClipSampler, frame_offsets, split_episodes, windo
 from fvla_rl.data.latents import LatentCache, build_store_cache, prune_replaced_caches
 from fvla_rl.data.store import EpisodeStore
 from fvla_rl.models.tokenizer import SPATIAL_FACTOR, TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames
-from fvla_rl.models.tokenizer_fit import fit_compact_vae, make_eval_clips, make_train_clips, reconstruct, reconstruction_psnr
+from fvla_rl.models.tokenizer_fit import (
+    fit_compact_vae,
+    make_eval_clips,
+    make_train_clips,
+    reconstruct,
+    reconstruction_psnr,
+)
 from fvla_rl.plots import save_loss_png, save_recon_png
 
 REPORT = "fit_report.json"  # written last: the commit point of a fit (its fit_config keys reuse)
@@ -103,15 +109,25 @@ class TokenizerStageConfig:
 
     def __post_init__(self):
         if self.preset not in ("compact", "wan2.2"):
-            raise ValueError(f"preset must be 'compact' (fit on the store) or 'wan2.2' (load pretrained_path), got {self.preset!r}.")
+            raise ValueError(
+                f"preset must be 'compact' (fit on the store) or 'wan2.2' (load pretrained_path), got {self.preset!r}."
+            )
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}.")
         n = len(frame_offsets(self.horizon, self.frames))  # validates horizon (4N+1) and frames
         if self.fit_frames is not None:
             check_clip_frames(self.fit_frames)
             if self.fit_frames > n:
-                raise ValueError(f"fit_frames={self.fit_frames} exceeds the {n} frames of a clip (horizon={self.horizon}, frames={self.frames}).")
-        if self.steps < 0 or self.batch_size < 1 or self.eval_clips < 1 or self.cache_stride < 1 or self.cache_batch_size < 1:
+                raise ValueError(
+                    f"fit_frames={self.fit_frames} exceeds the {n} frames of a clip (horizon={self.horizon}, frames={self.frames})."
+                )
+        if (
+            self.steps < 0
+            or self.batch_size < 1
+            or self.eval_clips < 1
+            or self.cache_stride < 1
+            or self.cache_batch_size < 1
+        ):
             raise ValueError("steps must be >= 0 and batch_size, eval_clips, cache_stride, cache_batch_size >= 1.")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}.")
@@ -120,9 +136,25 @@ class TokenizerStageConfig:
 
     def fit_key(self) -> dict:
         """The fields that determine the fitted weights (with the store's identity): equal keys -> reuse."""
-        names = ("preset", "horizon", "frames", "steps", "batch_size", "fit_frames", "lr", "lr_schedule", "warmup_steps",
-                 "object_weight", "kl_weight", "base_dim",
-                 "decoder_base_dim", "num_res_blocks", "holdout_fraction", "eval_clips", "seed")
+        names = (
+            "preset",
+            "horizon",
+            "frames",
+            "steps",
+            "batch_size",
+            "fit_frames",
+            "lr",
+            "lr_schedule",
+            "warmup_steps",
+            "object_weight",
+            "kl_weight",
+            "base_dim",
+            "decoder_base_dim",
+            "num_res_blocks",
+            "holdout_fraction",
+            "eval_clips",
+            "seed",
+        )
         return {k: getattr(self, k) for k in names}
 
 
@@ -144,9 +176,13 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
         torch.set_num_threads(cfg.threads)
     store = EpisodeStore.open(cfg.store)  # StoreError with what to do when missing or corrupted
     if store.meta.resolution % SPATIAL_FACTOR:
-        raise ValueError(f"the store at {store.path} has {store.meta.resolution}x{store.meta.resolution} frames; the VAE "
-                         f"downsamples {SPATIAL_FACTOR}x, so the resolution must be a multiple of {SPATIAL_FACTOR} (e.g. 64).")
-    sampler = ClipSampler(store, batch_size=1, horizon=cfg.horizon, frames=cfg.frames)  # gathers the clips of given starts
+        raise ValueError(
+            f"the store at {store.path} has {store.meta.resolution}x{store.meta.resolution} frames; the VAE "
+            f"downsamples {SPATIAL_FACTOR}x, so the resolution must be a multiple of {SPATIAL_FACTOR} (e.g. 64)."
+        )
+    sampler = ClipSampler(
+        store, batch_size=1, horizon=cfg.horizon, frames=cfg.frames
+    )  # gathers the clips of given starts
     out = Path(cfg.out) if cfg.out else Path(cfg.store) / "tokenizer" / cfg.preset
 
     # 1. held-out episodes: never trained on, the PSNR is measured on them
@@ -160,18 +196,36 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
     if cfg.preset == "compact":
         fitted, report = fit_compact(cfg, store, sampler, out, train_eps, held_eps, eval_clips)
     tok_dir = out if cfg.preset == "compact" else cfg.pretrained_path
-    tokenizer = build_tokenizer(TokenizerConfig(cfg.preset, pretrained_path=None if tok_dir is None else str(tok_dir),
-                                                clip_frames=len(sampler.offsets), recon_frame=cfg.recon_frame))
+    tokenizer = build_tokenizer(
+        TokenizerConfig(
+            cfg.preset,
+            pretrained_path=None if tok_dir is None else str(tok_dir),
+            clip_frames=len(sampler.offsets),
+            recon_frame=cfg.recon_frame,
+        )
+    )
     if cfg.preset == "wan2.2":
         report = evaluate_pretrained(cfg, tokenizer, out, held_eps, eval_clips)
 
     # 3. the latent cache pretraining reads instead of pixels
     cache, cache_built = None, False
     if cfg.build_cache:
-        info = {"tokenizer_dir": str(Path(tok_dir).resolve()) if tok_dir else None, "preset": cfg.preset,
-                "horizon": cfg.horizon, "frames": cfg.frames}
-        cache, cache_built = build_store_cache(store, sampler, tokenizer, stride=cfg.cache_stride, batch_size=cfg.cache_batch_size,
-                                               dtype=getattr(torch, cfg.cache_dtype), info=info, progress=cfg.progress)
+        info = {
+            "tokenizer_dir": str(Path(tok_dir).resolve()) if tok_dir else None,
+            "preset": cfg.preset,
+            "horizon": cfg.horizon,
+            "frames": cfg.frames,
+        }
+        cache, cache_built = build_store_cache(
+            store,
+            sampler,
+            tokenizer,
+            stride=cfg.cache_stride,
+            batch_size=cfg.cache_batch_size,
+            dtype=getattr(torch, cfg.cache_dtype),
+            info=info,
+            progress=cfg.progress,
+        )
         for old in prune_replaced_caches(cache) if cache_built else []:
             print(f"removed the latent cache of the tokenizer this one replaced: {old}")
 
@@ -180,20 +234,35 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
     return result
 
 
-def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSampler, out: Path, train_eps: list[int],
-                held_eps: list[int], eval_clips: list[torch.Tensor]) -> tuple[bool, dict]:
+def fit_compact(
+    cfg: TokenizerStageConfig,
+    store: EpisodeStore,
+    sampler: ClipSampler,
+    out: Path,
+    train_eps: list[int],
+    held_eps: list[int],
+    eval_clips: list[torch.Tensor],
+) -> tuple[bool, dict]:
     """Fit the compact VAE into ``out`` and write its reports, or reuse the fit there: ``(fitted, report)``."""
     from tqdm.auto import tqdm
 
-    fit_key = dict(cfg.fit_key(), store=str(store.path.resolve()), store_frames=store.num_frames, store_episodes=len(store),
-                   held_out_episodes=held_eps)
+    fit_key = dict(
+        cfg.fit_key(),
+        store=str(store.path.resolve()),
+        store_frames=store.num_frames,
+        store_episodes=len(store),
+        held_out_episodes=held_eps,
+    )
     previous = read_fit_report(out)
     if previous is not None and previous.get("fit_config") == fit_key and not cfg.force:
         print(f"reusing the compact tokenizer fitted with this config in {out} (force=true refits)")
         return False, previous
     if previous is not None and not cfg.force:
-        changed = {k: (previous.get("fit_config", {}).get(k), v) for k, v in fit_key.items()
-                   if previous.get("fit_config", {}).get(k) != v}
+        changed = {
+            k: (previous.get("fit_config", {}).get(k), v)
+            for k, v in fit_key.items()
+            if previous.get("fit_config", {}).get(k) != v
+        }
         print(f"refitting the tokenizer in {out}: its fit config differs (old, new): {changed}")
     out.mkdir(parents=True, exist_ok=True)
     (out / REPORT).unlink(missing_ok=True)  # the old weights are about to be replaced
@@ -212,22 +281,45 @@ def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSam
     def on_step(step: int, loss: float) -> None:
         nonlocal ema
         ema = loss if ema is None else 0.95 * ema + 0.05 * loss
-        metrics.write(json.dumps({"step": step + 1, "train/loss": loss, "time/s": round(time.perf_counter() - t0, 2)}) + "\n")
+        metrics.write(
+            json.dumps({"step": step + 1, "train/loss": loss, "time/s": round(time.perf_counter() - t0, 2)}) + "\n"
+        )
         bar.update(1)
         bar.set_postfix(loss=f"{ema:.4f}")
 
     t0 = time.perf_counter()
     try:
-        res = fit_compact_vae(clips(), cfg.steps, lr=cfg.lr, kl_weight=cfg.kl_weight, base_dim=cfg.base_dim,
-                              decoder_base_dim=cfg.decoder_base_dim, num_res_blocks=cfg.num_res_blocks,
-                              eval_batches=len(eval_clips), save_dir=out, seed=cfg.seed, on_step=on_step,
-                              lr_schedule=cfg.lr_schedule, warmup_steps=cfg.warmup_steps, object_weight=cfg.object_weight)
+        res = fit_compact_vae(
+            clips(),
+            cfg.steps,
+            lr=cfg.lr,
+            kl_weight=cfg.kl_weight,
+            base_dim=cfg.base_dim,
+            decoder_base_dim=cfg.decoder_base_dim,
+            num_res_blocks=cfg.num_res_blocks,
+            eval_batches=len(eval_clips),
+            save_dir=out,
+            seed=cfg.seed,
+            on_step=on_step,
+            lr_schedule=cfg.lr_schedule,
+            warmup_steps=cfg.warmup_steps,
+            object_weight=cfg.object_weight,
+        )
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
     train_psnr = reconstruction_psnr(res.vae, make_eval_clips(sampler, train_rows, cfg.eval_clips))
-    metrics.write(json.dumps({"step": len(res.losses), "eval/psnr_held_out_db": res.psnr,
-                              "eval/psnr_held_out_before_db": res.psnr_before, "eval/psnr_train_db": train_psnr}) + "\n")
+    metrics.write(
+        json.dumps(
+            {
+                "step": len(res.losses),
+                "eval/psnr_held_out_db": res.psnr,
+                "eval/psnr_held_out_before_db": res.psnr_before,
+                "eval/psnr_train_db": train_psnr,
+            }
+        )
+        + "\n"
+    )
     metrics.close()
     report = {
         "preset": "compact",
@@ -253,8 +345,16 @@ def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSam
     if cfg.probe:
         from fvla_rl.stages.probe import probe_section
 
-        report["probe"] = probe_section(store, VideoTokenizer(res.vae, len(sampler.offsets), cfg.recon_frame), train_eps,
-                                        held_eps, stride=cfg.probe_stride, seed=cfg.seed, out=out, plots=cfg.plots)
+        report["probe"] = probe_section(
+            store,
+            VideoTokenizer(res.vae, len(sampler.offsets), cfg.recon_frame),
+            train_eps,
+            held_eps,
+            stride=cfg.probe_stride,
+            seed=cfg.seed,
+            out=out,
+            plots=cfg.plots,
+        )
     if cfg.plots:
         save_loss_png(out / "loss.png", res.losses)
         save_recon_png(out / "recon.png", eval_clips, [reconstruct(res.vae, c) for c in eval_clips])
@@ -262,13 +362,21 @@ def fit_compact(cfg: TokenizerStageConfig, store: EpisodeStore, sampler: ClipSam
     return True, report
 
 
-def evaluate_pretrained(cfg: TokenizerStageConfig, tokenizer, out: Path, held_eps: list[int],
-                        eval_clips: list[torch.Tensor]) -> dict:
+def evaluate_pretrained(
+    cfg: TokenizerStageConfig, tokenizer, out: Path, held_eps: list[int], eval_clips: list[torch.Tensor]
+) -> dict:
     """wan2.2: nothing is fitted; write the held-out PSNR (``eval_report.json``) and ``recon.png`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     psnr = reconstruction_psnr(tokenizer.vae, eval_clips)
-    report = {"preset": "wan2.2", "pretrained_path": cfg.pretrained_path, "psnr_held_out_db": round(psnr, 3),
-              "held_out_episodes": held_eps, "eval_clips": len(eval_clips), "git": git_revision(), "config": asdict(cfg)}
+    report = {
+        "preset": "wan2.2",
+        "pretrained_path": cfg.pretrained_path,
+        "psnr_held_out_db": round(psnr, 3),
+        "held_out_episodes": held_eps,
+        "eval_clips": len(eval_clips),
+        "git": git_revision(),
+        "config": asdict(cfg),
+    }
     if cfg.plots:
         save_recon_png(out / "recon.png", eval_clips, [reconstruct(tokenizer.vae, c) for c in eval_clips])
     atomic_write_json(out / EVAL_REPORT, report)
@@ -287,8 +395,13 @@ def format_result(r: TokenizerStageResult) -> str:
     psnr = f"held-out PSNR {rep.get('psnr_held_out_db', float('nan')):.2f} dB"
     if "psnr_held_out_before_db" in rep:
         psnr += f" (before fit {rep['psnr_held_out_before_db']:.2f} dB, train {rep['psnr_train_db']:.2f} dB)"
-    how = (f"fitted {rep.get('steps')} steps in {rep.get('seconds')} s" if r.fitted
-           else "reused" if rep.get("preset") == "compact" else "pretrained")
+    how = (
+        f"fitted {rep.get('steps')} steps in {rep.get('seconds')} s"
+        if r.fitted
+        else "reused"
+        if rep.get("preset") == "compact"
+        else "pretrained"
+    )
     lines = [f"tokenizer {rep.get('preset')} in {r.out}: {how}; {psnr}; fingerprint {r.tokenizer.fingerprint()}"]
     if "r2_held_out" in rep.get("probe", {}):
         from fvla_rl.stages.probe import format_probe_table
@@ -300,10 +413,12 @@ def format_result(r: TokenizerStageResult) -> str:
         meta = r.cache.meta
         size = sum(f.stat().st_size for f in r.cache.path.iterdir() if f.is_file())
         shapes = meta["shapes"]
-        lines.append(f"latent cache {r.cache.path} ({'built' if r.cache_built else 'reused'}): {meta['windows']} windows "
-                     f"(cache_stride={meta.get('info', {}).get('stride')}), "
-                     f"{size / 2**20:.1f} MiB {meta['dtype']}, {keys.CLIP_TOKENS} [N, C] = {shapes.get(keys.CLIP_TOKENS)}, "
-                     f"{keys.RECON_TARGET} [N_t, C] = {shapes.get(keys.RECON_TARGET)}")
+        lines.append(
+            f"latent cache {r.cache.path} ({'built' if r.cache_built else 'reused'}): {meta['windows']} windows "
+            f"(cache_stride={meta.get('info', {}).get('stride')}), "
+            f"{size / 2**20:.1f} MiB {meta['dtype']}, {keys.CLIP_TOKENS} [N, C] = {shapes.get(keys.CLIP_TOKENS)}, "
+            f"{keys.RECON_TARGET} [N_t, C] = {shapes.get(keys.RECON_TARGET)}"
+        )
     return "\n".join(lines)
 
 
@@ -313,8 +428,12 @@ SCHEMA = TokenizerStageConfig  # what conf/tokenizer.yaml is checked against (te
 def main(argv: list[str] | None = None) -> None:
     from fvla_rl.config import run_stage
 
-    run_stage("tokenizer", tokenizer_stage, argv,
-              interrupted="interrupted: nothing was saved for an unfinished fit or cache; rerun the same command.")
+    run_stage(
+        "tokenizer",
+        tokenizer_stage,
+        argv,
+        interrupted="interrupted: nothing was saved for an unfinished fit or cache; rerun the same command.",
+    )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,9 @@ def models(tmp_path_factory):
     root = tmp_path_factory.mktemp("analysis")
     stores = []
     for name in ("store", "bare"):
-        store = EpisodeStore.create(root / name, StoreMeta(resolution=R, control_mode="pd_ee_delta_pose", max_frames=EPISODES * LENGTH))
+        store = EpisodeStore.create(
+            root / name, StoreMeta(resolution=R, control_mode="pd_ee_delta_pose", max_frames=EPISODES * LENGTH)
+        )
         for i in range(EPISODES):
             store.append_episode(smooth_episode(i), task="PickCube-v1", instruction="pick up the cube", seed=i)
         stores.append(EpisodeStore.open(root / name))
@@ -40,8 +42,17 @@ def models(tmp_path_factory):
     tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
     tok.vae.save_pretrained(root / "tok")
     tok = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(root / "tok"), clip_frames=5))
-    build_store_cache(store, ClipSampler(store, horizon=5, chunk=4), tok, stride=2, dtype=torch.float32, info={"tokenizer_dir": str(root / "tok")})
-    jvpm().save_pretrained(root / "teacher", extra={"store": str(store.path), "tokenizer_dir": str(root / "tok"), "recon_frame": "first"})
+    build_store_cache(
+        store,
+        ClipSampler(store, horizon=5, chunk=4),
+        tok,
+        stride=2,
+        dtype=torch.float32,
+        info={"tokenizer_dir": str(root / "tok")},
+    )
+    jvpm().save_pretrained(
+        root / "teacher", extra={"store": str(store.path), "tokenizer_dir": str(root / "tok"), "recon_frame": "first"}
+    )
     tiny_student("oft").save_pretrained(root / "student")  # no extra.store: the command needs --store
     return store.path, root / "teacher", root / "student", bare.path
 
@@ -57,8 +68,12 @@ def variants(models, tmp_path_factory):
 
     store, teacher, _, _ = models
     root = tmp_path_factory.mktemp("variants")
-    extra = {"store": str(store), "tokenizer_dir": str(teacher.parent / "tok"), "recon_frame": "first",
-             **normalizer_extra(Normalizer.from_stats(**store_statistics(EpisodeStore.open(store), "quantile")))}
+    extra = {
+        "store": str(store),
+        "tokenizer_dir": str(teacher.parent / "tok"),
+        "recon_frame": "first",
+        **normalizer_extra(Normalizer.from_stats(**store_statistics(EpisodeStore.open(store), "quantile"))),
+    }
     dirs = {}
     for ablation, head in (("motor_only", "oft"), ("split_no_gate", "oft"), ("full", "flow")):
         dirs[ablation] = root / ablation / "model"

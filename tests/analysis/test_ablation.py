@@ -7,7 +7,18 @@ import statistics
 import pytest
 
 from fvla_rl.collectors.evaluation import wilson_interval
-from fvla_rl.analysis.ablation import BASE, D, FULL, PAPER, WO_JVPM, build_table, format_markdown, load_trials, main, variant_of
+from fvla_rl.analysis.ablation import (
+    BASE,
+    D,
+    FULL,
+    PAPER,
+    WO_JVPM,
+    build_table,
+    format_markdown,
+    load_trials,
+    main,
+    variant_of,
+)
 from fvla_rl.stages.pipeline import PipelineConfig, make_summary
 
 TASKS = ("PickCube-v1", "PushCube-v1")
@@ -15,22 +26,32 @@ TASKS = ("PickCube-v1", "PushCube-v1")
 
 def result(counts: dict[str, tuple[int, int]], limit: int = 100) -> dict:
     """An evaluate result (``fvla_rl.collectors.evaluation.summarize``'s shape) with these per-task counts."""
+
     def cell(s, n):
-        return {"success_rate": s / n, "successes": s, "episodes": n, "ci95": list(wilson_interval(s, n)), "mean_length": 50.0}
+        return {
+            "success_rate": s / n,
+            "successes": s,
+            "episodes": n,
+            "ci95": list(wilson_interval(s, n)),
+            "mean_length": 50.0,
+        }
 
     tasks = {t: cell(*c) for t, c in counts.items()}
     s, n = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
     return {"tasks": tasks, "overall": cell(s, n), "max_steps": {t: limit for t in counts}}
 
 
-def trial(sweep, num: int, rows: dict | None, status: str = "ok", error: str | None = None, legacy: bool = False, **knobs):
+def trial(
+    sweep, num: int, rows: dict | None, status: str = "ok", error: str | None = None, legacy: bool = False, **knobs
+):
     """Job ``num`` of the sweep directory ``sweep`` (its ``hydra/`` and ``trial_<num>/``), a pipeline trial with ``knobs``
     (PipelineConfig fields) that evaluated ``rows`` ({row name: {task: (successes, episodes)}}); ``rows=None``: no
     summary (a failed or running trial). ``legacy``: a summary.json from before the pipeline recorded counts."""
     job, root = sweep / "hydra" / str(num), sweep / f"trial_{num}"
     (job / ".hydra").mkdir(parents=True)
     overrides = [f"root={sweep}/trial_${{hydra:job.num}}", "store=/data/store"] + [
-        f"{k}={'null' if v is None else str(v).lower() if isinstance(v, bool) else v}" for k, v in knobs.items()]
+        f"{k}={'null' if v is None else str(v).lower() if isinstance(v, bool) else v}" for k, v in knobs.items()
+    ]
     (job / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
     if status == "running":
         return
@@ -43,7 +64,9 @@ def trial(sweep, num: int, rows: dict | None, status: str = "ok", error: str | N
         del summary["counts"], summary["student"]
     root.mkdir(parents=True)
     (root / "summary.json").write_text(json.dumps(summary))
-    (job / "trial.json").write_text(json.dumps({"status": "ok", "objective": summary.get("objective"), "run_dir": str(root)}))
+    (job / "trial.json").write_text(
+        json.dumps({"status": "ok", "objective": summary.get("objective"), "run_dir": str(root)})
+    )
 
 
 def two(pick: int, push: int, n: int = 10) -> dict:
@@ -56,13 +79,28 @@ def gating(tmp_path):
     seeds 0-2 with (c, seed 2) failed and (d, seed 1) never started (no job directory)."""
     base, var = tmp_path / "gating_base", tmp_path / "gating"
     for i, seed in enumerate((0, 1, 2)):
-        trial(base, i, {"demonstrator": two(9, 10), "reference": two(0, 4 + seed), "wo_jvpm": two(0, seed)}, ablation="a", seed=seed)
+        trial(
+            base,
+            i,
+            {"demonstrator": two(9, 10), "reference": two(0, 4 + seed), "wo_jvpm": two(0, seed)},
+            ablation="a",
+            seed=seed,
+        )
     pushes = {"b": (2, 4, 3), "c": (1, 1, None), "d": (5, None, 7)}
     num = 0
     for letter, per_seed in pushes.items():
         for seed, push in enumerate(per_seed):
             if letter == "c" and seed == 2:
-                trial(var, num, None, error="RuntimeError: boom", ablation=letter, seed=seed, baseline=False, references=False)
+                trial(
+                    var,
+                    num,
+                    None,
+                    error="RuntimeError: boom",
+                    ablation=letter,
+                    seed=seed,
+                    baseline=False,
+                    references=False,
+                )
             elif push is not None:
                 trial(var, num, {"jvpm": two(0, push)}, ablation=letter, seed=seed, baseline=False, references=False)
             num += 1
@@ -73,24 +111,40 @@ def test_trials_group_by_variant_over_seeds_with_pooled_counts_wilson_intervals_
     t = build_table(load_trials(list(gating)))  # the table is inferred: the trials vary the ablation letter
     assert t["table"] == "gating" and t["seeds"] == [0, 1, 2] and t["tasks"] == list(TASKS)
     rows = {r["label"]: r for r in t["rows"]}
-    assert list(rows) == ["(a) no future guidance (wo/ JVPM)", "(b) motor tokens only", "(c) split + reconstruction, no gate",
-                          "(d) full JVPM (gated)", "demonstrator (ceiling)", "reference CNN"]
+    assert list(rows) == [
+        "(a) no future guidance (wo/ JVPM)",
+        "(b) motor tokens only",
+        "(c) split + reconstruction, no gate",
+        "(d) full JVPM (gated)",
+        "demonstrator (ceiling)",
+        "reference CNN",
+    ]
     b = rows["(b) motor tokens only"]
     assert b["seeds"] == [0, 1, 2]
     assert b["tasks"]["PushCube-v1"]["successes"] == 9 and b["tasks"]["PushCube-v1"]["episodes"] == 30
     assert b["tasks"]["PushCube-v1"]["ci95"] == list(wilson_interval(9, 30))
-    assert (b["overall"]["successes"], b["overall"]["episodes"]) == (9, 60) and b["overall"]["ci95"] == list(wilson_interval(9, 60))
+    assert (b["overall"]["successes"], b["overall"]["episodes"]) == (9, 60) and b["overall"]["ci95"] == list(
+        wilson_interval(9, 60)
+    )
     assert [v["success_rate"] for v in b["per_seed"].values()] == [2 / 20, 4 / 20, 3 / 20]
     assert b["spread"]["min"] == 0.1 and b["spread"]["max"] == 0.2
     assert b["spread"]["sd"] == pytest.approx(statistics.stdev([0.1, 0.2, 0.15]))
     assert b["max_steps"] == ["PickCube-v1: 100", "PushCube-v1: 100"]
     # variant (a) is the base sweep's wo/ JVPM students; the reference is trained per seed and pooled like a variant
     assert rows["(a) no future guidance (wo/ JVPM)"]["overall"]["successes"] == 0 + 1 + 2
-    assert rows["reference CNN"]["overall"]["successes"] == 4 + 5 + 6 and rows["reference CNN"]["overall"]["episodes"] == 60
+    assert (
+        rows["reference CNN"]["overall"]["successes"] == 4 + 5 + 6
+        and rows["reference CNN"]["overall"]["episodes"] == 60
+    )
     # the demonstrator is not trained: one evaluation of the test seeds, not three pooled copies
-    assert rows["demonstrator (ceiling)"]["overall"]["episodes"] == 20 and rows["demonstrator (ceiling)"]["spread"]["sd"] is None
+    assert (
+        rows["demonstrator (ceiling)"]["overall"]["episodes"] == 20
+        and rows["demonstrator (ceiling)"]["spread"]["sd"] is None
+    )
     # the paper's numbers beside ours: Tab. 5, per variant
-    assert rows["(d) full JVPM (gated)"]["paper"] == list(FULL) and rows["(a) no future guidance (wo/ JVPM)"]["paper"] == list(WO_JVPM)
+    assert rows["(d) full JVPM (gated)"]["paper"] == list(FULL) and rows["(a) no future guidance (wo/ JVPM)"][
+        "paper"
+    ] == list(WO_JVPM)
     assert rows["(b) motor tokens only"]["paper"][-1] == 58.4 and rows["reference CNN"]["paper"] is None
     assert t["paper"]["source"].startswith("Tab. 5") and "SimplerEnv WidowX" in t["paper"]["benchmark"]
 
@@ -119,7 +173,9 @@ def test_a_running_trial_is_reported_with_its_seed(tmp_path):
     t = build_table(load_trials([sweep / "hydra"]))  # the hydra directory itself works too
     assert t["table"] == "lambda" and t["seeds"] == [0, 1]
     missing = {(m["variant"], m["seed"]): m["reason"] for m in t["missing"]}
-    assert missing["lambda = 1.5", 1].startswith("running or killed") and missing["lambda = 0.5", 1].startswith("no trial")
+    assert missing["lambda = 1.5", 1].startswith("running or killed") and missing["lambda = 0.5", 1].startswith(
+        "no trial"
+    )
     assert ("lambda = 1", None) in missing  # the default variant the launcher trains: none here
     assert any("reference rows" in w for w in t["warnings"])
     assert {r["label"]: r["paper"] for r in t["rows"]}["lambda = 0.5"][-1] == 67.7
@@ -127,12 +183,29 @@ def test_a_running_trial_is_reported_with_its_seed(tmp_path):
 
 def test_summaries_without_counts_are_pooled_from_rates_and_a_duplicate_seed_is_kept_once(tmp_path):
     sweep = tmp_path / "lam"
-    trial(sweep, 0, {"jvpm": two(3, 4, n=5)}, legacy=True, recon_weight=0.5, seed=0, eval_episodes=5, baseline=False, references=False)
-    trial(sweep, 1, {"jvpm": two(0, 0, n=5)}, recon_weight=0.5, seed=0, eval_episodes=5, baseline=False, references=False)
-    trial(sweep, 2, {"jvpm": two(1, 1, n=8)}, recon_weight=1.5, seed=0, eval_episodes=8, baseline=False, references=False)
+    trial(
+        sweep,
+        0,
+        {"jvpm": two(3, 4, n=5)},
+        legacy=True,
+        recon_weight=0.5,
+        seed=0,
+        eval_episodes=5,
+        baseline=False,
+        references=False,
+    )
+    trial(
+        sweep, 1, {"jvpm": two(0, 0, n=5)}, recon_weight=0.5, seed=0, eval_episodes=5, baseline=False, references=False
+    )
+    trial(
+        sweep, 2, {"jvpm": two(1, 1, n=8)}, recon_weight=1.5, seed=0, eval_episodes=8, baseline=False, references=False
+    )
     t = build_table(load_trials([sweep]), "lambda")
     row = {r["label"]: r for r in t["rows"]}["lambda = 0.5"]
-    assert (row["overall"]["successes"], row["overall"]["episodes"]) == (7, 10)  # the first trial's rates x eval_episodes
+    assert (row["overall"]["successes"], row["overall"]["episodes"]) == (
+        7,
+        10,
+    )  # the first trial's rates x eval_episodes
     assert any("seed 0: a second evaluation" in w for w in t["warnings"])
     assert any("differ in eval_episodes" in w for w in t["warnings"])
 
@@ -154,7 +227,9 @@ def test_the_frames_table_labels_density_and_horizon_and_states_what_the_paper_g
     t = build_table(load_trials([sweep]))
     assert t["table"] == "frames"
     rows = {r["label"]: r for r in t["rows"]}
-    assert rows["horizon 17, all frames"]["overall"]["successes"] == 1 and rows["horizon 17, all frames"]["paper"] == list(FULL)
+    assert rows["horizon 17, all frames"]["overall"]["successes"] == 1 and rows["horizon 17, all frames"][
+        "paper"
+    ] == list(FULL)
     assert rows["horizon 17, 2 frames"]["paper"] is None and rows["horizon 9, all frames"]["seeds"] == [0]
     assert "17 > 9 > 5 > 2" in t["paper"]["claims"] and "not in the paper's source" in PAPER["frames"]["claims"]
 

@@ -61,7 +61,11 @@ def test_paac_kernel_uses_the_median_of_root_dtw_over_distinct_pairs():
     want = torch.tensor([[0, 1, 9, 36], [1, 0, 4, 25], [9, 4, 0, 9], [36, 25, 9, 0]], dtype=torch.float64)
     torch.testing.assert_close(d, want)
     # sqrt over i != j: 1, 3, 6, 2, 5, 3 (each twice) -> median 3
-    assert paac.median_bandwidth(d) == 3.0 == statistics.median(math.sqrt(x) for x in want[~torch.eye(4, dtype=torch.bool)].tolist())
+    assert (
+        paac.median_bandwidth(d)
+        == 3.0
+        == statistics.median(math.sqrt(x) for x in want[~torch.eye(4, dtype=torch.bool)].tolist())
+    )
     s = paac.paac_matrix(d)
     assert s[0, 1] == pytest.approx(math.exp(-1 / 18)) and s[0, 3] == pytest.approx(math.exp(-36 / 18))
     assert s[2, 3] == pytest.approx(math.exp(-9 / 18)) and torch.all(s.diagonal() == 1) and torch.equal(s, s.T)
@@ -117,11 +121,17 @@ def test_embeddings_equal_to_the_actions_have_more_consistent_neighbours_than_sh
 
 
 def test_neighbours_exclude_the_target_itself_and_excluded_pairs():
-    s = torch.tensor([[1.0, 0.9, 0.2, 0.1], [0.9, 1.0, 0.3, 0.4], [0.2, 0.3, 1.0, 0.5], [0.1, 0.4, 0.5, 1.0]], dtype=torch.float64)
+    s = torch.tensor(
+        [[1.0, 0.9, 0.2, 0.1], [0.9, 1.0, 0.3, 0.4], [0.2, 0.3, 1.0, 0.5], [0.1, 0.4, 0.5, 1.0]], dtype=torch.float64
+    )
     emb = torch.tensor([[1.0, 0.0], [0.99, 0.1], [0.0, 1.0], [0.1, 0.99]])
     # nearest by cosine, never itself: 0 -> 1, 1 -> 0, 2 -> 3, 3 -> 2
-    torch.testing.assert_close(paac.neighbour_consistency(emb, s, k=1), torch.tensor([0.9, 0.9, 0.5, 0.5], dtype=torch.float64))
-    pair = torch.tensor([[0, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 1], [1, 1, 1, 0]], dtype=torch.bool)  # 0-1 and 2-3 excluded
+    torch.testing.assert_close(
+        paac.neighbour_consistency(emb, s, k=1), torch.tensor([0.9, 0.9, 0.5, 0.5], dtype=torch.float64)
+    )
+    pair = torch.tensor(
+        [[0, 1, 1, 1], [1, 0, 1, 1], [1, 1, 0, 1], [1, 1, 1, 0]], dtype=torch.bool
+    )  # 0-1 and 2-3 excluded
     got = paac.neighbour_consistency(emb, s, k=1, exclude=~pair)
     torch.testing.assert_close(got, torch.tensor([0.9, 0.9, 0.5, 0.5], dtype=torch.float64))  # only one candidate each
     same = torch.tensor([[1, 1, 0, 0], [1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 1, 1]], dtype=torch.bool)  # two "episodes"
@@ -192,8 +202,27 @@ def test_paac_command_compares_teacher_and_student_on_the_same_held_out_windows(
     import json
 
     store, teacher, student, _ = models
-    rc, out, err = run([teacher, student, "--store", store, "--horizon", 5, "--windows", 24, "--holdout-fraction", 0.4,
-                        "--stride", 2, "--labels", "M_f,F_a", "--out", tmp_path], capsys)
+    rc, out, err = run(
+        [
+            teacher,
+            student,
+            "--store",
+            store,
+            "--horizon",
+            5,
+            "--windows",
+            24,
+            "--holdout-fraction",
+            0.4,
+            "--stride",
+            2,
+            "--labels",
+            "M_f,F_a",
+            "--out",
+            tmp_path,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     report = json.loads((tmp_path / "paac.json").read_text())
     assert report["command"].startswith("fvla analyze paac ") and "--windows 24" in report["command"]
@@ -220,8 +249,10 @@ def test_paac_command_errors_are_one_line_with_exit_2(models, tmp_path, capsys):
         ([teacher, "--store", bare, "--horizon", 5, "--out", tmp_path], "no latent cache .* `fvla tokenizer store="),
         # one held-out episode (the last), a window every 4 frames: 0, 4, .., 36
         ([teacher, "--horizon", 5, "--stride", 4, "--out", tmp_path], "only 10 held-out windows .* at least 16"),
-        ([teacher, "--horizon", 5, "--stride", 3, "--holdout-fraction", 0.4, "--out", tmp_path],
-         "lacks 12 of the 26 windows .* pass --stride 2"),  # 0, 3, .., 36 in two episodes; the cache holds the even ones
+        (
+            [teacher, "--horizon", 5, "--stride", 3, "--holdout-fraction", 0.4, "--out", tmp_path],
+            "lacks 12 of the 26 windows .* pass --stride 2",
+        ),  # 0, 3, .., 36 in two episodes; the cache holds the even ones
         ([teacher, student, "--labels", "one", "--out", tmp_path], "--labels names 1 models"),
     ]
     import re

@@ -51,7 +51,9 @@ def test_zero_strength_is_the_identity(name):
 
 
 def test_noise_has_the_asked_std_before_clipping():
-    x = torch.full((2, 5, 2, 3, 32, 32), 128, dtype=torch.uint8)  # mid-grey: 0.05 * 255 = 12.75 levels stay far from 0 and 255
+    x = torch.full(
+        (2, 5, 2, 3, 32, 32), 128, dtype=torch.uint8
+    )  # mid-grey: 0.05 * 255 = 12.75 levels stay far from 0 and 255
     for std in (0.02, 0.05):
         d = robustness.gaussian_noise(x, std, gen(1)).float() - 128.0
         assert d.min() > -127 and d.max() < 127  # nothing clipped
@@ -105,11 +107,15 @@ def test_an_identity_model_has_embedding_mse_zero_under_zero_perturbation_and_th
     identity = lambda c: c.float().flatten(2) / 255.0  # noqa: E731  an "encoder" that returns its input
     pred = torch.randn(4, 3, 2, generator=gen())
     target = torch.randn(4, 3, 2, generator=gen(1))
-    m = robustness.robustness_metrics(identity(x), identity(robustness.perturb("noise", x, ZERO["noise"], gen())), pred, pred, target)
+    m = robustness.robustness_metrics(
+        identity(x), identity(robustness.perturb("noise", x, ZERO["noise"], gen())), pred, pred, target
+    )
     assert m["embedding_mse"] == 0.0 and m["prediction_shift_mse"] == 0.0 and m["action_bias"] == 0.0
     assert m["origin_action_mse"] == m["noise_action_mse"] == pytest.approx(float((pred - target).pow(2).mean()))
     y = robustness.gaussian_noise(x, 0.05, gen())
-    assert robustness.embedding_mse(identity(x), identity(y)) == pytest.approx(float(((y.float() - x.float()) / 255).pow(2).mean()))
+    assert robustness.embedding_mse(identity(x), identity(y)) == pytest.approx(
+        float(((y.float() - x.float()) / 255).pow(2).mean())
+    )
 
 
 def test_action_metrics_by_hand_with_a_masked_step():
@@ -145,7 +151,9 @@ def test_embedding_mse_and_spread_by_hand():
     perturbed[0] = 1.0  # window 0 moves by 1 everywhere, window 1 not at all
     assert robustness.embedding_mse(clean, perturbed) == pytest.approx(0.5)
     assert robustness.embedding_spread(clean) == pytest.approx(4.0)  # the MSE between window 0 and window 1
-    m = robustness.robustness_metrics(clean, perturbed, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1), torch.zeros(2, 1, 1))
+    m = robustness.robustness_metrics(
+        clean, perturbed, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1), torch.zeros(2, 1, 1)
+    )
     assert m["embedding_mse_relative"] == pytest.approx(0.5 / 4.0) and m["embedding_mse_sem"] == pytest.approx(0.5)
     three = torch.randn(5, 6, generator=gen())
     pairs = [float((three[i] - three[j]).pow(2).mean()) for i in range(5) for j in range(5) if i != j]
@@ -154,7 +162,9 @@ def test_embedding_mse_and_spread_by_hand():
 
 def test_the_papers_action_bias_is_noise_minus_origin_action_mse():
     for column in robustness.PAPER_TABLE_14.values():
-        assert column["action_bias"] == pytest.approx(column["noise_action_mse"] - column["origin_action_mse"], abs=1e-9)
+        assert column["action_bias"] == pytest.approx(
+            column["noise_action_mse"] - column["origin_action_mse"], abs=1e-9
+        )
 
 
 # --- `fvla analyze robustness`
@@ -184,14 +194,27 @@ def test_robustness_command_gives_each_gating_variant_a_row_on_the_same_windows(
     assert [r["ablation"] for r in rows[::2]] == ["motor_only", "split_no_gate", "full"]
     assert [r["variant"][:3] for r in rows[::2]] == ["(b)", "(c)", "(d)"]
     for r in rows:
-        assert set(r) >= {"embedding_mse", "origin_action_mse", "noise_action_mse", "action_bias", "action_bias_sem",
-                          "prediction_shift_mse", "embedding_spread", "embedding_mse_relative", "windows", "normalizer",
-                          "mean_chunk_mse"}
+        assert set(r) >= {
+            "embedding_mse",
+            "origin_action_mse",
+            "noise_action_mse",
+            "action_bias",
+            "action_bias_sem",
+            "prediction_shift_mse",
+            "embedding_spread",
+            "embedding_mse_relative",
+            "windows",
+            "normalizer",
+            "mean_chunk_mse",
+        }
         # held out: episodes 2 and 4 (split_episodes 0.4), 20 starts each at stride 2, 24 drawn
         assert (r["windows"], r["windows_available"], r["held_out_episodes"], r["chunk"]) == (24, 40, 2, [4, 7])
         assert r["embedding_mse"] > 0 and r["prediction_shift_mse"] > 0 and r["normalizer"] == "config.json extra"
         assert r["action_bias"] == pytest.approx(r["noise_action_mse"] - r["origin_action_mse"], abs=1e-7)
-    assert rows[0]["embedding_shape"] == [16, 16] and rows[2]["embedding_shape"] == [8, 16]  # motor-only keeps all N tokens
+    assert rows[0]["embedding_shape"] == [16, 16] and rows[2]["embedding_shape"] == [
+        8,
+        16,
+    ]  # motor-only keeps all N tokens
     # the same windows for all three: the origin action MSE differs only by model, never by perturbation
     for i in (0, 2, 4):
         assert rows[i]["origin_action_mse"] == rows[i + 1]["origin_action_mse"]

@@ -18,5 +18,7 @@ def test_quick_run_prints_both_rates_and_the_ratio_for_the_same_episodes(capsys)
     ratio = float(re.search(r"ratio 2w/1w = ([\d.]+)", out).group(1))
     # the rates are printed to 3 decimals: at a few hundredths of an episode per second that alone moves the ratio ~3%
     assert ratio == pytest.approx(float(rates[1][1]) / float(rates[0][1]), rel=0.05)
-    steady = re.search(r"steady state .*: 1 worker ([\d.]+), 2 workers ([\d.]+) episodes/s; ratio 2w/1w = ([\d.]+)", out)
+    steady = re.search(
+        r"steady state .*: 1 worker ([\d.]+), 2 workers ([\d.]+) episodes/s; ratio 2w/1w = ([\d.]+)", out
+    )
     assert steady and float(steady.group(1)) > 0 and float(steady.group(2)) > 0

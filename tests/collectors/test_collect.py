@@ -33,17 +33,22 @@ def test_unknown_task_fails_before_any_work():
         CollectConfig(tasks=["PickCube", "NotATask"])
 
 
-@pytest.mark.parametrize("override, message", [
-    (dict(resolution=0), "resolution=0: it must be a positive multiple of 16"),
-    (dict(resolution=40), "resolution=40: it must be a positive multiple of 16"),
-    (dict(workers=100), rf"workers=100 but this machine can schedule {len(os.sched_getaffinity(0))} CPUs"),
-    (dict(tasks=["PickCube", "PickSingleYCB"]),
-     r"no demonstration source for PickSingleYCB-v1: .*PickCube-v1.*fvla import-lerobot.*EpisodeWorker.rollout"),
-    # empty work once made an empty store and reported success
-    (dict(tasks=[]), r"tasks=\[\]: name at least one task.*tasks=\[PickCube\]"),
-    (dict(episodes_per_task=0), "episodes_per_task=0: it must be >= 1"),
-    (dict(episodes_per_task=-1), "episodes_per_task=-1: it must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (dict(resolution=0), "resolution=0: it must be a positive multiple of 16"),
+        (dict(resolution=40), "resolution=40: it must be a positive multiple of 16"),
+        (dict(workers=100), rf"workers=100 but this machine can schedule {len(os.sched_getaffinity(0))} CPUs"),
+        (
+            dict(tasks=["PickCube", "PickSingleYCB"]),
+            r"no demonstration source for PickSingleYCB-v1: .*PickCube-v1.*fvla import-lerobot.*EpisodeWorker.rollout",
+        ),
+        # empty work once made an empty store and reported success
+        (dict(tasks=[]), r"tasks=\[\]: name at least one task.*tasks=\[PickCube\]"),
+        (dict(episodes_per_task=0), "episodes_per_task=0: it must be >= 1"),
+        (dict(episodes_per_task=-1), "episodes_per_task=-1: it must be >= 1"),
+    ],
+)
 def test_bad_config_is_refused_before_anything_is_created(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
         CollectConfig(**{"store": str(tmp_path / "store"), **override})
@@ -109,8 +114,13 @@ def test_store_content_depends_only_on_the_config_not_on_finishing_order(tmp_pat
     collect(CollectConfig(store=str(tmp_path / "in_order"), **kw))
     reference = _content(tmp_path / "in_order")
     assert [(t, s) for _, t, s, _, _ in reference[0]] == [
-        ("PickCube-v1", 0), ("PushCube-v1", 0), ("PushCube-v1", 1), ("PickCube-v1", 2), ("PickCube-v1", 3),
-        ("PushCube-v1", 3)]
+        ("PickCube-v1", 0),
+        ("PushCube-v1", 0),
+        ("PushCube-v1", 1),
+        ("PickCube-v1", 2),
+        ("PickCube-v1", 3),
+        ("PushCube-v1", 3),
+    ]
     assert reference[1] == {"PickCube-v1": [1], "PushCube-v1": [2]}
 
     monkeypatch.setattr(_OutOfOrderPool, "width", 3)
@@ -143,7 +153,11 @@ def test_a_demo_solved_at_reset_is_refused_recorded_and_not_retried(tmp_path, mo
     assert _content(tmp_path / "w1") == _content(tmp_path / "w3")
     store = EpisodeStore.open(tmp_path / "w1")
     assert [(e.task, e.seed) for e in store.meta.episodes] == [
-        ("PushCube-v1", 0), ("PickCube-v1", 2), ("PickCube-v1", 3), ("PushCube-v1", 3)]
+        ("PushCube-v1", 0),
+        ("PickCube-v1", 2),
+        ("PickCube-v1", 3),
+        ("PushCube-v1", 3),
+    ]
     assert min(e.length for e in store.meta.episodes) >= 5
     assert store.meta.refused_seeds == {"PickCube-v1": [0], "PushCube-v1": [1]}
     assert store.meta.failed_seeds == {"PickCube-v1": [1], "PushCube-v1": [2]}
@@ -181,10 +195,14 @@ def test_continuing_a_store_renders_as_it_was_rendered_or_is_refused_naming_both
     from fvla_rl.data.store import StoreError
 
     monkeypatch.setattr(pool, "WorkerPool", _OutOfOrderPool)
-    kw = dict(tasks=["PushCube"], episodes_per_task=1, workers=0, resolution=16, progress=False, store=str(tmp_path / "s"))
+    kw = dict(
+        tasks=["PushCube"], episodes_per_task=1, workers=0, resolution=16, progress=False, store=str(tmp_path / "s")
+    )
     collect(CollectConfig(lite_wrist_camera=False, **kw))
     more = {**kw, "episodes_per_task": 2}
-    with pytest.raises(StoreError, match="rendered with lite_wrist_camera=False but this command asks for lite_wrist_camera=True"):
+    with pytest.raises(
+        StoreError, match="rendered with lite_wrist_camera=False but this command asks for lite_wrist_camera=True"
+    ):
         collect(CollectConfig(lite_wrist_camera=True, **more))
     collect(CollectConfig(**more))  # unset: the store's setting, whatever this machine's default
     assert _OutOfOrderPool.worker_kwargs["lite_wrist_camera"] is False
@@ -194,7 +212,9 @@ def test_continuing_a_store_renders_as_it_was_rendered_or_is_refused_naming_both
     m = json.loads(meta.read_text())
     meta.write_text(json.dumps({**m, "render": {"lite_wrist_camera": False, "render_backend": "sapien_cuda"}}))
     monkeypatch.setattr(ms, "software_rendering", lambda: True)  # this machine: no CUDA
-    with pytest.raises(StoreError, match="rendered on a GPU \\(render_backend=sapien_cuda\\) and this machine has no CUDA"):
+    with pytest.raises(
+        StoreError, match="rendered on a GPU \\(render_backend=sapien_cuda\\) and this machine has no CUDA"
+    ):
         collect(CollectConfig(**{**kw, "episodes_per_task": 3}))
     assert len(EpisodeStore.open(tmp_path / "s")) == 2
 
@@ -204,7 +224,9 @@ def test_continuing_a_store_renders_as_it_was_rendered_or_is_refused_naming_both
     assert len(s) == 3 and s.meta.render is None  # its older episodes' settings stay unknown, not claimed
 
 
-def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_new_one_records_its_fields(tmp_path, monkeypatch, make_episode):
+def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_new_one_records_its_fields(
+    tmp_path, monkeypatch, make_episode
+):
     """Stores collected before the task goal was appended hold 18-d proprio: continuing one would fail at the first
     commit, so collect refuses it upfront naming both widths; a new store records what each entry is."""
     import fvla_rl.collectors.pool as pool
@@ -257,8 +279,14 @@ def test_seeds_are_planned_per_task_and_skip_stored_and_failed(tmp_path, make_ep
 
 @pytest.mark.slow
 def test_demos_of_two_tasks_with_two_ray_workers_end_to_end(tmp_path):
-    cfg = CollectConfig(tasks=["PickCube", "PushCube"], episodes_per_task=1, workers=2, resolution=32,
-                        store=str(tmp_path / "store"), progress=False)
+    cfg = CollectConfig(
+        tasks=["PickCube", "PushCube"],
+        episodes_per_task=1,
+        workers=2,
+        resolution=32,
+        store=str(tmp_path / "store"),
+        progress=False,
+    )
     collect(cfg)
     store = EpisodeStore.open(tmp_path / "store")
     assert sorted(e.task for e in store.meta.episodes) == ["PickCube-v1", "PushCube-v1"]
@@ -311,12 +339,24 @@ def _ray_worker_pids(driver_pid):
 
 def _run_collect(store_path, episodes, log_file, tmp_path, during):
     """``fvla collect`` of PickCube in a subprocess with 2 Ray workers; ``during(proc)`` acts on it while it runs."""
-    args = [sys.executable, "-m", "fvla_rl.stages.collect", "tasks=[PickCube]", f"episodes_per_task={episodes}",
-            "workers=2", "resolution=32", f"store={store_path}", "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    args = [
+        sys.executable,
+        "-m",
+        "fvla_rl.stages.collect",
+        "tasks=[PickCube]",
+        f"episodes_per_task={episodes}",
+        "workers=2",
+        "resolution=32",
+        f"store={store_path}",
+        "progress=false",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    ]
     with open(log_file, "w") as log:
         # unbuffered: Hydra logs to stdout, which a file makes block-buffered; a log line must reach the file when
         # it is logged, not when the run ends
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        proc = subprocess.Popen(
+            args, stdout=log, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+        )
         try:
             during(proc)
             proc.wait(timeout=600)
@@ -360,8 +400,16 @@ def test_killed_worker_and_ctrl_c_leave_whole_episodes_and_resume(tmp_path):
     seeds_before = [e.seed for e in store.meta.episodes]
     assert 14 <= n_before < 100
     # resume: continued (in-process worker this time; two more episodes), no duplicates
-    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=n_before + 2, workers=0, resolution=32,
-                          store=str(store_path), progress=False))
+    collect(
+        CollectConfig(
+            tasks=["PickCube"],
+            episodes_per_task=n_before + 2,
+            workers=0,
+            resolution=32,
+            store=str(store_path),
+            progress=False,
+        )
+    )
     store = EpisodeStore.open(store_path)
     assert len(store) == n_before + 2
     _assert_consistent(store)

@@ -26,8 +26,9 @@ def test_ray_collector_streams_batches_from_two_workers_with_pushed_weights():
     from fvla_rl.collectors.rollouts import make_ray_collector, maniskill_env_fns
 
     policy = constant_policy()  # the workers get a copy with value 0
-    collector = make_ray_collector(maniskill_env_fns("PickCube", 2, resolution=32), policy, frames_per_batch=16,
-                                   total_frames=32)
+    collector = make_ray_collector(
+        maniskill_env_fns("PickCube", 2, resolution=32), policy, frames_per_batch=16, total_frames=32
+    )
     try:
         with torch.no_grad():
             policy.module.value.fill_(0.3)
@@ -58,11 +59,25 @@ def _trajectory(length, terminated_at=None):
     term = torch.zeros(length, 1, dtype=torch.bool)
     if terminated_at is not None:
         term[terminated_at] = True
-    nxt = TensorDict({keys.DONE: term.clone(), keys.TERMINATED: term, keys.TRUNCATED: torch.zeros_like(term),
-                      keys.SUCCESS: term.clone(), keys.REWARD: torch.zeros(length, 1)}, [length])
-    return TensorDict({keys.PIXELS: torch.zeros(length, 2, 3, 8, 8, dtype=torch.uint8),
-                       keys.PROPRIO: torch.zeros(length, 18), keys.ACTION: torch.zeros(length, 7),
-                       keys.NEXT: nxt}, [length])
+    nxt = TensorDict(
+        {
+            keys.DONE: term.clone(),
+            keys.TERMINATED: term,
+            keys.TRUNCATED: torch.zeros_like(term),
+            keys.SUCCESS: term.clone(),
+            keys.REWARD: torch.zeros(length, 1),
+        },
+        [length],
+    )
+    return TensorDict(
+        {
+            keys.PIXELS: torch.zeros(length, 2, 3, 8, 8, dtype=torch.uint8),
+            keys.PROPRIO: torch.zeros(length, 18),
+            keys.ACTION: torch.zeros(length, 7),
+            keys.NEXT: nxt,
+        },
+        [length],
+    )
 
 
 def test_rollout_cut_at_max_steps_is_truncated_and_done_is_terminated_or_truncated():

@@ -13,8 +13,11 @@ import pytest
 @contextlib.contextmanager
 def _mounted_tmpfs(where: Path, size_kb: int):
     where.mkdir(parents=True, exist_ok=True)
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", f"fvla-test-{uuid.uuid4().hex[:8]}",
-                          str(where)], capture_output=True, text=True)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", f"fvla-test-{uuid.uuid4().hex[:8]}", str(where)],
+        capture_output=True,
+        text=True,
+    )
     if res.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({res.stderr.strip() or 'not permitted'})")
     try:

@@ -75,11 +75,21 @@ def _features(cams: list[str], h: int, w: int, fps: float, image: bool, v3: bool
         ft = {"dtype": "image" if image else "video", "shape": [h, w, 3], "names": ["height", "width", "channels"]}
         if not image:
             ft["info"] = {
-                "video.fps": float(fps), "video.height": h, "video.width": w, "video.channels": 3,
-                "video.codec": "mp4v", "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "has_audio": False,
+                "video.fps": float(fps),
+                "video.height": h,
+                "video.width": w,
+                "video.channels": 3,
+                "video.codec": "mp4v",
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "has_audio": False,
             }
         feats[k] = ft
-    feats["observation.state"] = {"dtype": "float32", "shape": [STATE_DIM], "names": [f"s{i}" for i in range(STATE_DIM)]}
+    feats["observation.state"] = {
+        "dtype": "float32",
+        "shape": [STATE_DIM],
+        "names": [f"s{i}" for i in range(STATE_DIM)],
+    }
     feats["action"] = {"dtype": "float32", "shape": [ACTION_DIM], "names": [f"a{i}" for i in range(ACTION_DIM)]}
     for k in ("timestamp",):
         feats[k] = {"dtype": "float32", "shape": [1], "names": None}
@@ -142,14 +152,26 @@ def write_v21(
         if not image:
             for k in cams:
                 write_mp4(root / f"videos/chunk-000/{k}/episode_{ep:06d}.mp4", out.frames[ep, k], fps)
-    _write_info(root, {
-        "codebase_version": "v2.1", "robot_type": "panda", "total_episodes": len(lengths),
-        "total_frames": int(sum(lengths)), "total_tasks": 2, "total_videos": 0 if image else len(lengths) * len(cams),
-        "total_chunks": 1, "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{len(lengths)}"},
-        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "video_path": None if image else "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-        "features": _features(cams, h, w, fps, image, v3=False),
-    })
+    _write_info(
+        root,
+        {
+            "codebase_version": "v2.1",
+            "robot_type": "panda",
+            "total_episodes": len(lengths),
+            "total_frames": int(sum(lengths)),
+            "total_tasks": 2,
+            "total_videos": 0 if image else len(lengths) * len(cams),
+            "total_chunks": 1,
+            "chunks_size": 1000,
+            "fps": fps,
+            "splits": {"train": f"0:{len(lengths)}"},
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": None
+            if image
+            else "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+            "features": _features(cams, h, w, fps, image, v3=False),
+        },
+    )
     with open(root / "meta/episodes.jsonl", "w") as f:
         for ep, L in enumerate(lengths):
             f.write(json.dumps({"episode_index": ep, "tasks": [out.task_of[ep]], "length": L}) + "\n")
@@ -163,12 +185,20 @@ def _tasks_parquet(path: Path, index_name: str | None) -> None:
     """As pandas writes ``DataFrame({"task_index": ...}, index=tasks)``: the index becomes a column."""
     col = index_name or "__index_level_0__"
     pandas_meta = {
-        "index_columns": [col], "column_indexes": [],
+        "index_columns": [col],
+        "column_indexes": [],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
             {"name": index_name, "field_name": col, "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
         ],
-        "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3",
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
     }
     table = pa.table({"task_index": pa.array(range(len(TASKS)), pa.int64()), col: pa.array(list(TASKS))})
     table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
@@ -203,9 +233,13 @@ def write_v30(
     for ep, L in enumerate(lengths):
         tables.setdefault(data_file[ep], []).append(_frame_table(out, ep, index, fps, ep % 2, []))
         row = {
-            "episode_index": ep, "tasks": [out.task_of[ep]], "length": L,
-            "data/chunk_index": 0, "data/file_index": data_file[ep],
-            "dataset_from_index": index, "dataset_to_index": index + L,
+            "episode_index": ep,
+            "tasks": [out.task_of[ep]],
+            "length": L,
+            "data/chunk_index": 0,
+            "data/file_index": data_file[ep],
+            "dataset_from_index": index,
+            "dataset_to_index": index + L,
         }
         index += L
         ep_rows.append(row)
@@ -223,8 +257,9 @@ def write_v30(
                 ep_rows[ep][f"videos/{k}/from_timestamp"] = t
                 t += lengths[ep] / fps
                 ep_rows[ep][f"videos/{k}/to_timestamp"] = t
-            write_mp4(root / f"videos/{k}/chunk-000/file-{fi:03d}.mp4",
-                      np.concatenate([out.frames[ep, k] for ep in eps]), fps)
+            write_mp4(
+                root / f"videos/{k}/chunk-000/file-{fi:03d}.mp4", np.concatenate([out.frames[ep, k] for ep in eps]), fps
+            )
     for ep, row in enumerate(ep_rows):
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
@@ -233,12 +268,22 @@ def write_v30(
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(ep_rows), path)
     _tasks_parquet(root / "meta/tasks.parquet", tasks_index_name)
-    _write_info(root, {
-        "codebase_version": "v3.0", "robot_type": "panda", "total_episodes": n, "total_frames": int(sum(lengths)),
-        "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
-        "fps": int(fps), "splits": {"train": f"0:{n}"},
-        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-        "features": _features(cams, h, w, fps, image=False, v3=True),
-    })
+    _write_info(
+        root,
+        {
+            "codebase_version": "v3.0",
+            "robot_type": "panda",
+            "total_episodes": n,
+            "total_frames": int(sum(lengths)),
+            "total_tasks": 2,
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200,
+            "fps": int(fps),
+            "splits": {"train": f"0:{n}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": _features(cams, h, w, fps, image=False, v3=True),
+        },
+    )
     return out

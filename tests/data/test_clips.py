@@ -13,8 +13,12 @@ LENGTHS = [40, 18, 25, 10]
 def store(tmp_path, make_episode):
     s = EpisodeStore.create(tmp_path / "s", StoreMeta(resolution=8, control_mode="pd_ee_delta_pose", max_frames=400))
     for i, length in enumerate(LENGTHS):  # the 10-frame episode is shorter than 17
-        s.append_episode(make_episode(length, resolution=8, seed=i), task=("PickCube-v1", "PushCube-v1")[i % 2],
-                         instruction=("pick", "push")[i % 2], seed=i)
+        s.append_episode(
+            make_episode(length, resolution=8, seed=i),
+            task=("PickCube-v1", "PushCube-v1")[i % 2],
+            instruction=("pick", "push")[i % 2],
+            seed=i,
+        )
     return EpisodeStore.open(tmp_path / "s")
 
 
@@ -61,7 +65,9 @@ def test_an_episode_shorter_than_the_horizon_yields_windows(store):
 
 
 def test_starts_are_uniform_over_frames_and_reproducible(store):
-    draw = lambda seed: ClipSampler(store, batch_size=20000, horizon=17, generator=torch.Generator().manual_seed(seed)).sample_starts()
+    draw = lambda seed: ClipSampler(
+        store, batch_size=20000, horizon=17, generator=torch.Generator().manual_seed(seed)
+    ).sample_starts()
     starts = draw(0)
     assert torch.equal(starts, draw(0)) and not torch.equal(starts, draw(1))
     counts = torch.bincount(starts, minlength=store.num_frames).float()
@@ -72,7 +78,9 @@ def test_starts_are_uniform_over_frames_and_reproducible(store):
 
 
 def test_episode_selection_keeps_other_episodes_out(store):
-    sampler = ClipSampler(store, batch_size=2000, horizon=9, episodes=[0, 2], generator=torch.Generator().manual_seed(0))
+    sampler = ClipSampler(
+        store, batch_size=2000, horizon=9, episodes=[0, 2], generator=torch.Generator().manual_seed(0)
+    )
     assert set(sampler.sample()[keys.EPISODE].tolist()) == {0, 2}
     assert sampler.starts.tolist() == list(range(0, 40)) + list(range(58, 83))
     with pytest.raises(StoreError, match="not in the store"):
@@ -121,8 +129,10 @@ def test_instruction_follows_task(store):
         assert instr == ("pick", "push")[tid]
 
 
-@pytest.mark.parametrize("frames,expected", [
-    (2, [0, 0, 16, 16, 16]), (5, [0, 5, 9, 13, 16]), (9, list(range(0, 17, 2))), (17, list(range(17)))])
+@pytest.mark.parametrize(
+    "frames,expected",
+    [(2, [0, 0, 16, 16, 16]), (5, [0, 5, 9, 13, 16]), (9, list(range(0, 17, 2))), (17, list(range(17)))],
+)
 def test_paper_frame_index_strategies(frames, expected):
     assert frame_offsets(17, frames) == expected
 

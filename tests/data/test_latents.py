@@ -46,13 +46,17 @@ def test_float16_cache_is_close_and_reopens_from_disk(tokenizer, tmp_path):
 def test_changed_tokenizer_invalidates_the_cache(tokenizer, tmp_path):
     LatentCache(tmp_path, tokenizer.fingerprint()).build(batches(1), tokenizer)
     torch.manual_seed(1)
-    other = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
+    other = build_tokenizer(
+        TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    )
     stale = LatentCache(tmp_path, other.fingerprint())
     assert not stale.exists
     with pytest.raises(ValueError, match="fingerprint"):
         stale.build(batches(1), tokenizer)
     stale.build(batches(1), other)
-    assert stale.exists and LatentCache(tmp_path, tokenizer.fingerprint()).exists  # nothing deleted behind the caller's back
+    assert (
+        stale.exists and LatentCache(tmp_path, tokenizer.fingerprint()).exists
+    )  # nothing deleted behind the caller's back
 
 
 def test_unknown_window_id_is_a_clear_error(tokenizer, tmp_path):
@@ -101,11 +105,18 @@ def test_store_cache_is_reused_only_when_it_covers_the_requested_stride(store, t
 def test_cached_sampler_serves_the_tokens_of_snapped_windows(store, tokenizer):
     pix = pixel_sampler(store)
     cache, _ = build_store_cache(store, pix, tokenizer, stride=2, batch_size=3, dtype=torch.float32)
-    sampler = CachedClipSampler(ClipSampler(store, batch_size=64, horizon=5, chunk=4, pixels=False,
-                                            generator=torch.Generator().manual_seed(0)), cache, store)
+    sampler = CachedClipSampler(
+        ClipSampler(store, batch_size=64, horizon=5, chunk=4, pixels=False, generator=torch.Generator().manual_seed(0)),
+        cache,
+        store,
+    )
     assert sampler.stride == 2  # read from the cache
     td = sampler.sample()
-    assert keys.CLIP_PIXELS not in td.keys() and td[keys.CLIP_TOKENS].shape == (64, 4, 48)  # 2 views x 2 latent frames x 1x1
+    assert keys.CLIP_PIXELS not in td.keys() and td[keys.CLIP_TOKENS].shape == (
+        64,
+        4,
+        48,
+    )  # 2 views x 2 latent frames x 1x1
     assert set(td[keys.STEP].tolist()) == {0, 2, 4, 6, 8}  # steps on the grid of both episodes
     assert sampler.snap(torch.tensor([1, 3, 10, 11, 8])).tolist() == [0, 2, 9, 11, 8]
     starts = torch.tensor([store.meta.episodes[e].start for e in td[keys.EPISODE].tolist()]) + td[keys.STEP]
@@ -118,8 +129,11 @@ def test_cached_sampler_serves_the_tokens_of_snapped_windows(store, tokenizer):
 
 def test_cached_sampler_names_the_stride_and_the_rebuild_command_when_windows_are_missing(store, tokenizer):
     cache, _ = build_store_cache(store, pixel_sampler(store), tokenizer, stride=4, dtype=torch.float32)
-    with pytest.raises(KeyError, match=f"built with cache_stride=4 .* lacks 8 of the 12 windows .* "
-                                       f"`fvla tokenizer store={store.path} cache_stride=1`"):
+    with pytest.raises(
+        KeyError,
+        match=f"built with cache_stride=4 .* lacks 8 of the 12 windows .* "
+        f"`fvla tokenizer store={store.path} cache_stride=1`",
+    ):
         CachedClipSampler(ClipSampler(store, horizon=5, pixels=False), cache, store, stride=1)
 
 
@@ -127,7 +141,9 @@ def test_prune_removes_only_caches_of_replaced_weights_from_the_same_directory(s
     pix = pixel_sampler(store)
     old, _ = build_store_cache(store, pix, tokenizer, stride=4, info={"tokenizer_dir": "/tok/a"})
     torch.manual_seed(1)
-    refit = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
+    refit = build_tokenizer(
+        TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    )
     other_dir, _ = build_store_cache(store, pix, refit, stride=4, info={"tokenizer_dir": "/tok/b"})
     new, built = build_store_cache(store, pix, refit, stride=4, info={"tokenizer_dir": "/tok/a"})
     assert not built and new.path == other_dir.path  # same weights and options: one cache (its info names /tok/b)

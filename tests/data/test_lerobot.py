@@ -206,14 +206,32 @@ def test_error_frame_count_mismatch_v30(v30, tmp_path):
     ts[0] -= 0.3  # 3 frames short at 10 fps
     table = table.set_column(table.column_names.index(col), col, pa.array(ts))
     pq.write_table(table, meta)
-    with pytest.raises(LeRobotFormatError, match=rf"frame count mismatch .*spans {v30.lengths[0] - 3} frames .*"
-                                                 rf"has {v30.lengths[0]} rows"):
+    with pytest.raises(
+        LeRobotFormatError,
+        match=rf"frame count mismatch .*spans {v30.lengths[0] - 3} frames .*"
+        rf"has {v30.lengths[0]} rows",
+    ):
         _import(root, tmp_path / "store")
 
 
 def test_cli(v30, tmp_path, capsys):
-    assert main([str(v30.root), str(tmp_path / "store"), "--resolution", str(R), "--max-episodes", "2",
-                 "--views", BASE, WRIST, "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                str(v30.root),
+                str(tmp_path / "store"),
+                "--resolution",
+                str(R),
+                "--max-episodes",
+                "2",
+                "--views",
+                BASE,
+                WRIST,
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "2 episodes" in capsys.readouterr().out
     assert len(EpisodeStore.open(tmp_path / "store")) == 2
     assert main([str(tmp_path / "nowhere"), str(tmp_path / "store2"), "--no-progress"]) == 2
@@ -233,8 +251,26 @@ def _reencode_av1(written):
     enc = _av1_encoder()
     for mp4 in sorted((written.root / "videos").rglob("*.mp4")):
         tmp = mp4.with_name("av1.mp4")
-        subprocess.run([ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-y", "-i", str(mp4), "-c:v", enc,
-                        "-crf", "20", "-pix_fmt", "yuv420p", str(tmp)], check=True, capture_output=True)
+        subprocess.run(
+            [
+                ffmpeg_exe(),
+                "-hide_banner",
+                "-loglevel",
+                "error",
+                "-y",
+                "-i",
+                str(mp4),
+                "-c:v",
+                enc,
+                "-crf",
+                "20",
+                "-pix_fmt",
+                "yuv420p",
+                str(tmp),
+            ],
+            check=True,
+            capture_output=True,
+        )
         tmp.replace(mp4)
     info_path = written.root / "meta/info.json"
     info = json.loads(info_path.read_text())
@@ -244,7 +280,9 @@ def _reencode_av1(written):
     return written
 
 
-needs_av1 = pytest.mark.skipif(_av1_encoder() is None, reason="needs an ffmpeg with an AV1 encoder (pip imageio-ffmpeg)")
+needs_av1 = pytest.mark.skipif(
+    _av1_encoder() is None, reason="needs an ffmpeg with an AV1 encoder (pip imageio-ffmpeg)"
+)
 
 
 @needs_av1
@@ -266,16 +304,21 @@ def test_corrupted_av1_video_is_fatal_and_names_file_and_frames(tmp_path):
     mid = (mdat + moov) // 2
     data[mid : mid + 300] = bytes(300)
     victim.write_bytes(bytes(data))
-    with pytest.raises(LeRobotFormatError, match=rf"{victim} is damaged .*ffmpeg stopped at frame \d+ while "
-                                                 r"decoding frames 0\.\.24"):
+    with pytest.raises(
+        LeRobotFormatError,
+        match=rf"{victim} is damaged .*ffmpeg stopped at frame \d+ while "
+        r"decoding frames 0\.\.24",
+    ):
         _import(written.root, tmp_path / "store")
     store = EpisodeStore.open(tmp_path / "store")
     assert [e.seed for e in store.meta.episodes] == [0]
 
 
 def test_full_store_hint_names_the_imports_own_option(v21, tmp_path, capsys):
-    assert main([str(v21.root), str(tmp_path / "store"), "--resolution", str(R), "--max-frames", "10",
-                 "--no-progress"]) == 2
+    assert (
+        main([str(v21.root), str(tmp_path / "store"), "--resolution", str(R), "--max-frames", "10", "--no-progress"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "is full" in err and "fixed when a store is created" in err and "--max-frames N" in err
     assert "store_max_frames" not in err
@@ -290,7 +333,8 @@ def test_next_success_and_reward_columns_are_used(v21, tmp_path):
     table = pq.read_table(path)
     L = table.num_rows
     table = table.append_column("next.success", pa.array([False] * L)).append_column(
-        "next.reward", pa.array(np.linspace(0, 0.5, L, dtype=np.float32)))
+        "next.reward", pa.array(np.linspace(0, 0.5, L, dtype=np.float32))
+    )
     pq.write_table(table, path)
     store = _import(root, tmp_path / "store", max_episodes=2)
     failed, demo = store.episode(0), store.episode(1)

@@ -94,15 +94,23 @@ def test_one_store_is_the_plain_clip_sampler_with_the_same_draws(two):
     mix = StoreMixture.open(store_specs(str(two[0]), []), holdout_fraction=0.25)
     src = mix.clip_source(None, "train", 8, 5, None, "none", torch.Generator().manual_seed(0))
     store = EpisodeStore.open(two[0])
-    plain = ClipSampler(store, batch_size=8, horizon=5, pixels=False, generator=torch.Generator().manual_seed(0),
-                        episodes=split_episodes(store, 0.25)[0])
+    plain = ClipSampler(
+        store,
+        batch_size=8,
+        horizon=5,
+        pixels=False,
+        generator=torch.Generator().manual_seed(0),
+        episodes=split_episodes(store, 0.25)[0],
+    )
     assert type(src) is ClipSampler
     a, b = src.sample(), plain.sample()
     assert keys.STORE_INDEX not in a.keys() and torch.equal(a[keys.ACTION_CHUNK], b[keys.ACTION_CHUNK])
     assert mix.split_record() == {"train_episodes": plain.episodes, "held_out_episodes": split_episodes(store, 0.25)[1]}
 
 
-@pytest.mark.parametrize("kw, says", [(dict(resolution=32), "resolution 16 vs 32"), (dict(action_dim=6), "action_dim 7 vs 6")])
+@pytest.mark.parametrize(
+    "kw, says", [(dict(resolution=32), "resolution 16 vs 32"), (dict(action_dim=6), "action_dim 7 vs 6")]
+)
 def test_stores_of_another_geometry_are_refused_saying_what_differs(two, tmp_path, kw, says):
     make_store(tmp_path / "other", **kw)
     with pytest.raises(StoreError, match=says) as e:

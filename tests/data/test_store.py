@@ -8,8 +8,11 @@ from fvla_rl.data.store import EpisodeStore, StoreError, StoreMeta
 
 
 def _new(tmp_path, **kw):
-    return EpisodeStore.create(tmp_path / "store", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose",
-                                                              max_frames=kw.pop("max_frames", 500)), **kw)
+    return EpisodeStore.create(
+        tmp_path / "store",
+        StoreMeta(resolution=16, control_mode="pd_ee_delta_pose", max_frames=kw.pop("max_frames", 500)),
+        **kw,
+    )
 
 
 def test_episodes_round_trip_across_processes(tmp_path, make_episode):
@@ -129,7 +132,9 @@ def test_layout_mismatch_and_full_store_are_refused(tmp_path, make_episode):
 def test_incompatible_reopen_is_refused(tmp_path, make_episode):
     _new(tmp_path).append_episode(make_episode(5), task="PickCube-v1")
     with pytest.raises(StoreError, match="resolution=16 but 64"):
-        EpisodeStore.create(tmp_path / "store", StoreMeta(resolution=64, control_mode="pd_ee_delta_pose"), exist_ok=True)
+        EpisodeStore.create(
+            tmp_path / "store", StoreMeta(resolution=64, control_mode="pd_ee_delta_pose"), exist_ok=True
+        )
 
 
 def test_read_only_store_refuses_writes(tmp_path, make_episode):
@@ -216,8 +221,11 @@ def test_meta_that_disagrees_with_the_frames_is_refused(tmp_path, make_episode):
     meta["episodes"][-1]["length"] += 100
     meta["num_frames"] += 100
     (path / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(StoreError, match=r"row 67 should be step 25 of episode 2, the frames hold step 0 of "
-                                         r"episode 0 \(100 of 167 committed rows disagree\)"):
+    with pytest.raises(
+        StoreError,
+        match=r"row 67 should be step 25 of episode 2, the frames hold step 0 of "
+        r"episode 0 \(100 of 167 committed rows disagree\)",
+    ):
         EpisodeStore.open(path)
 
 
@@ -234,9 +242,15 @@ def test_second_writer_is_refused_with_the_holders_pid_and_readers_need_no_lock(
 
     path, _ = _filled(tmp_path, make_episode)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from fvla_rl.data.store import EpisodeStore; "
-         f"s = EpisodeStore.open({str(path)!r}, writable=True); print('locked', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from fvla_rl.data.store import EpisodeStore; "
+            f"s = EpisodeStore.open({str(path)!r}, writable=True); print('locked', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(StoreError, match=rf"being written by process {holder.pid} "):
@@ -278,8 +292,9 @@ def test_full_disk_is_an_error_and_committed_episodes_stay_intact(small_fs, tmp_
     import sys
 
     mnt = small_fs(4096)
-    res = subprocess.run([sys.executable, "-c", _FILL_UNTIL_FULL, str(mnt / "s")], capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-c", _FILL_UNTIL_FULL, str(mnt / "s")], capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"disk full: 0.6 MB needed at {mnt / 's' / 'frames'}, " in res.stdout and " MB free" in res.stdout
     n = int(res.stdout.split("EPISODES")[1])
@@ -313,8 +328,10 @@ def test_invalid_settings_create_nothing(tmp_path):
 
 def test_a_store_path_that_is_a_file_is_refused(tmp_path):
     (tmp_path / "f").write_text("x")
-    for call in (lambda: EpisodeStore.open(tmp_path / "f"),
-                 lambda: EpisodeStore.create(tmp_path / "f", StoreMeta(resolution=8, control_mode="m"))):
+    for call in (
+        lambda: EpisodeStore.open(tmp_path / "f"),
+        lambda: EpisodeStore.create(tmp_path / "f", StoreMeta(resolution=8, control_mode="m")),
+    ):
         with pytest.raises(StoreError, match="is a file, not a store directory"):
             call()
 
@@ -359,6 +376,8 @@ def test_kill_9_of_a_writer_at_random_moments_always_leaves_an_openable_store(tm
             assert rec.seed == i
         if len(r):
             last = r.meta.episodes[-1]
-            assert torch.equal(r.episode(len(r) - 1)[keys.PIXELS],
-                               make_episode(last.length, resolution=32, seed=last.seed)[keys.PIXELS])
+            assert torch.equal(
+                r.episode(len(r) - 1)[keys.PIXELS],
+                make_episode(last.length, resolution=32, seed=last.seed)[keys.PIXELS],
+            )
     assert len(EpisodeStore.open(path)) > 0

@@ -38,7 +38,9 @@ def test_cache_holds_the_teachers_embedding_of_every_latent_window(latents):
     assert torch.equal(cache.ids(), ids) and cache.info["stride"] == 2
     want = teacher(latents.get(ids)[keys.CLIP_TOKENS])
     assert want.shape == (7, 2, 16)
-    torch.testing.assert_close(cache.get(ids)[keys.TEACHER_EMBEDDING], want, atol=1e-6, rtol=1e-6)  # float32: batching only
+    torch.testing.assert_close(
+        cache.get(ids)[keys.TEACHER_EMBEDDING], want, atol=1e-6, rtol=1e-6
+    )  # float32: batching only
     again, built = build_teacher_cache(teacher, latents, torch.float32)
     assert not built and again.path == cache.path
     half, built = build_teacher_cache(teacher, latents, torch.float16)  # another dtype: rebuilt
@@ -47,7 +49,9 @@ def test_cache_holds_the_teachers_embedding_of_every_latent_window(latents):
     torch.testing.assert_close(half.get(ids)[keys.TEACHER_EMBEDDING], want, atol=1e-3, rtol=2**-11)
 
 
-def test_fingerprint_changes_with_the_weights_the_target_tokens_and_the_latent_cache(store, tokenizer, latents, tmp_path):  # noqa: F811
+def test_fingerprint_changes_with_the_weights_the_target_tokens_and_the_latent_cache(
+    store, tokenizer, latents, tmp_path
+):  # noqa: F811
     fp = open_teacher_cache(make_teacher(), latents).fingerprint
     assert open_teacher_cache(make_teacher(), latents).fingerprint == fp  # same weights, same key
     assert open_teacher_cache(make_teacher(seed=1), latents).fingerprint != fp  # retrained teacher
@@ -74,23 +78,33 @@ def test_a_stale_cache_is_never_reused(store, tokenizer, latents):  # noqa: F811
     old, _ = build_teacher_cache(make_teacher(), latents, torch.float32)
     new, built = build_teacher_cache(make_teacher(seed=1), latents, torch.float32)
     assert built and new.path != old.path
-    assert not torch.allclose(new.get(latents.ids())[keys.TEACHER_EMBEDDING], old.get(latents.ids())[keys.TEACHER_EMBEDDING])
+    assert not torch.allclose(
+        new.get(latents.ids())[keys.TEACHER_EMBEDDING], old.get(latents.ids())[keys.TEACHER_EMBEDDING]
+    )
     finer, _ = build_store_cache(store, pixel_sampler(store), tokenizer, stride=1, dtype=torch.float16)
     rebuilt, built = build_teacher_cache(make_teacher(), finer, torch.float32)
     assert built and rebuilt.path != old.path and len(rebuilt) == 12 and len(old) == 7
 
 
-@pytest.mark.parametrize("damage, why", [
-    (lambda c: (c.path / "shard-00000.pt").write_bytes((c.path / "shard-00000.pt").read_bytes()[:100]), "shard-00000.pt has 100 bytes"),
-    (lambda c: (c.path / "ids.pt").unlink(), "ids.pt is missing"),
-    (lambda c: (c.path / "meta.json").write_text("{not json"), "meta.json unreadable"),
-])
+@pytest.mark.parametrize(
+    "damage, why",
+    [
+        (
+            lambda c: (c.path / "shard-00000.pt").write_bytes((c.path / "shard-00000.pt").read_bytes()[:100]),
+            "shard-00000.pt has 100 bytes",
+        ),
+        (lambda c: (c.path / "ids.pt").unlink(), "ids.pt is missing"),
+        (lambda c: (c.path / "meta.json").write_text("{not json"), "meta.json unreadable"),
+    ],
+)
 def test_a_damaged_cache_is_a_clear_error_and_the_builder_rebuilds_it(latents, damage, why):
     teacher = make_teacher()
     cache, _ = build_teacher_cache(teacher, latents, torch.float32)
     damage(cache)
     reader = TeacherCache(cache.root, cache.fingerprint, torch.float32)
-    with pytest.raises(CacheError, match=rf"teacher-embedding cache .* is damaged \({why}.*\): delete it \(`rm -r {reader.path}`\)"):
+    with pytest.raises(
+        CacheError, match=rf"teacher-embedding cache .* is damaged \({why}.*\): delete it \(`rm -r {reader.path}`\)"
+    ):
         reader.get(latents.ids()[:2])
     rebuilt, built = build_teacher_cache(teacher, latents, torch.float32)
     assert built and len(TeacherCache(cache.root, cache.fingerprint, torch.float32)) == 7
@@ -102,7 +116,9 @@ def test_a_shard_of_other_shapes_is_a_clear_error(latents):
     meta["shapes"][keys.TEACHER_EMBEDDING] = [3, 16]  # meta.json promises another shape than the shard holds
     (cache.path / "meta.json").write_text(json.dumps(meta))
     reader = TeacherCache(cache.root, cache.fingerprint, torch.float32)
-    with pytest.raises(CacheError, match=r"shard-00000.pt: teacher_embedding is \[7, 2, 16\], meta.json records \[7, 3, 16\]"):
+    with pytest.raises(
+        CacheError, match=r"shard-00000.pt: teacher_embedding is \[7, 2, 16\], meta.json records \[7, 3, 16\]"
+    ):
         reader.get(latents.ids()[:1])
 
 
@@ -131,9 +147,16 @@ def test_a_sampler_over_the_teacher_cache_draws_the_windows_of_the_latent_one(st
     cache, _ = build_teacher_cache(teacher, latents, torch.float32)
 
     def sampler(c):
-        return CachedClipSampler(ClipSampler(store, batch_size=16, horizon=5, chunk=4, pixels=False,
-                                             generator=torch.Generator().manual_seed(3)), c, store)
+        return CachedClipSampler(
+            ClipSampler(
+                store, batch_size=16, horizon=5, chunk=4, pixels=False, generator=torch.Generator().manual_seed(3)
+            ),
+            c,
+            store,
+        )
 
     with_tokens, with_m_f = sampler(latents).sample(), sampler(cache).sample()
     assert keys.CLIP_TOKENS not in with_m_f.keys() and torch.equal(with_tokens[keys.STEP], with_m_f[keys.STEP])
-    torch.testing.assert_close(with_m_f[keys.TEACHER_EMBEDDING], teacher(with_tokens[keys.CLIP_TOKENS]), atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(
+        with_m_f[keys.TEACHER_EMBEDDING], teacher(with_tokens[keys.CLIP_TOKENS]), atol=1e-6, rtol=1e-6
+    )

@@ -21,9 +21,15 @@ def test_unknown_reward_mode_and_bad_chunk_settings_are_refused_before_building_
 def _macro_batch(step_counts, next_counts, done):
     n = len(step_counts)
     col = lambda v, dt: torch.tensor(v, dtype=dt).view(n, 1)  # noqa: E731
-    return TensorDict({keys.STEP_COUNT: col(step_counts, torch.int64),
-                       keys.NEXT: TensorDict({keys.STEP_COUNT: col(next_counts, torch.int64),
-                                              keys.DONE: col(done, torch.bool)}, [n])}, [n])
+    return TensorDict(
+        {
+            keys.STEP_COUNT: col(step_counts, torch.int64),
+            keys.NEXT: TensorDict(
+                {keys.STEP_COUNT: col(next_counts, torch.int64), keys.DONE: col(done, torch.bool)}, [n]
+            ),
+        },
+        [n],
+    )
 
 
 def test_executed_steps_are_the_step_count_differences_and_a_short_chunk_must_end_its_episode():
@@ -56,14 +62,16 @@ def test_chunk_rewards_are_the_discounted_sums_of_the_steps_they_ran_and_truncat
     td = env.reset(seed=seed)
     outs = []
     for c in range(3):
-        td = env.step(td.set(keys.ACTION_CHUNK, actions[c * k: (c + 1) * k]))
+        td = env.step(td.set(keys.ACTION_CHUNK, actions[c * k : (c + 1) * k]))
         outs.append(td.clone())
         td = env.step_mdp(td)
     env.close()
     traj = torch.stack(outs)
     assert executed_steps(traj, k).tolist() == [4, 4, 2]
-    expected = [sum(gamma ** i * r for i, r in enumerate(rewards[c * k: min((c + 1) * k, limit)])) for c in range(3)]
+    expected = [sum(gamma**i * r for i, r in enumerate(rewards[c * k : min((c + 1) * k, limit)])) for c in range(3)]
     assert traj[keys.NEXT, keys.REWARD].squeeze(-1).tolist() == pytest.approx(expected, rel=1e-5)
     assert traj[keys.NEXT, keys.TRUNCATED].squeeze(-1).tolist() == [False, False, True]
     assert not traj[keys.NEXT, keys.TERMINATED].any()
-    assert float(traj[keys.NEXT, keys.EPISODE_REWARD][-1]) == pytest.approx(sum(rewards), rel=1e-5)  # undiscounted, for logs
+    assert float(traj[keys.NEXT, keys.EPISODE_REWARD][-1]) == pytest.approx(
+        sum(rewards), rel=1e-5
+    )  # undiscounted, for logs

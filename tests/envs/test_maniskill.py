@@ -76,7 +76,9 @@ def test_a_task_whose_goal_the_cameras_see_gets_zeros_in_the_goal_slot():
     try:
         obs, _ = e.reset(seed=0)
         _, proprio = two_views(obs, torch)
-        assert proprio.shape[-1] == 21 and proprio[..., -GOAL_DIM:].abs().sum() == 0 and proprio[..., :18].abs().sum() > 0
+        assert (
+            proprio.shape[-1] == 21 and proprio[..., -GOAL_DIM:].abs().sum() == 0 and proprio[..., :18].abs().sum() > 0
+        )
     finally:
         e.close()
 

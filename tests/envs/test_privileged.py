@@ -28,16 +28,20 @@ def test_state_round_trips_through_collect_and_the_store(tmp_path):
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.stages.collect import CollectConfig, collect
 
-    collect(CollectConfig(tasks=["PickCube"], episodes_per_task=1, workers=0, resolution=32,
-                          store=str(tmp_path / "s"), progress=False))
+    collect(
+        CollectConfig(
+            tasks=["PickCube"], episodes_per_task=1, workers=0, resolution=32, store=str(tmp_path / "s"), progress=False
+        )
+    )
     store = EpisodeStore.open(tmp_path / "s")
     layout = store.privileged_layout()["PickCube-v1"]
     assert store.meta.row_schema[keys.PRIVILEGED_STATE] == [[STATE_DIM], "float32"]
     ep = store.episode(0)
     state = ep[keys.PRIVILEGED_STATE]
     rec = store.meta.episodes[0]
-    torch.testing.assert_close(store.privileged_state(torch.arange(rec.start, rec.start + rec.length)), state,
-                               rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(
+        store.privileged_state(torch.arange(rec.start, rec.start + rec.length)), state, rtol=0, atol=0, equal_nan=True
+    )
     assert torch.isnan(state[:, 21:]).all() and not torch.isnan(state[:, :21]).any()
     cube = state[:, slice(*layout["cube"])]
     goal = state[:, slice(*layout["goal"])]

@@ -21,8 +21,13 @@ def run(tmp_path, table: str, *overrides: str, env: dict | None = None) -> list[
     stub.write_text(STUB.format(log=str(log)))
     stub.chmod(0o755)
     full_env = {**os.environ, "FVLA_PYTHON": str(stub), "SWEEP_ROOT": str(tmp_path / "sweeps"), **(env or {})}
-    out = subprocess.run([str(REPO / "launchers" / f"ablate_{table}.sh"), str(store), *overrides], capture_output=True, text=True,
-                         env=full_env, timeout=60)
+    out = subprocess.run(
+        [str(REPO / "launchers" / f"ablate_{table}.sh"), str(store), *overrides],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     return [line.split("\x1f")[:-1] for line in log.read_text().splitlines()]
 
@@ -43,7 +48,9 @@ def test_gating_runs_the_base_with_the_reference_rows_then_b_c_d_over_three_seed
     assert value(base, "root") == f"{sweeps}/gating_base/trial_${{hydra:job.num}}" and value(base, "seed") == "0,1,2"
     assert value(variants, "ablation") == "b,c,d" and value(variants, "seed") == "0,1,2"
     assert value(variants, "baseline") == "false" and value(variants, "references") == "false"
-    assert all(value(c, "store") == str(tmp_path / "store") and value(c, "pretrain_steps") == "7" for c in (base, variants))
+    assert all(
+        value(c, "store") == str(tmp_path / "store") and value(c, "pretrain_steps") == "7" for c in (base, variants)
+    )
     table = calls[-1]
     assert table[:3] == ["-m", "fvla_rl.cli", "ablation-table"]
     assert table[3:] == [f"{sweeps}/gating_base", f"{sweeps}/gating", "--table", "gating", "--out", f"{sweeps}/gating"]
@@ -62,22 +69,47 @@ def test_recon_frame_builds_the_last_frame_cache_from_the_stores_weights_without
     calls = run(tmp_path, "recon_frame")
     (cache,) = [c for c in calls if c[:2] == ["-m", "fvla_rl.stages.tokenizer"]]
     assert calls.index(cache) == 0  # before any trial reads it
-    assert {"preset=wan2.2", f"pretrained_path={tmp_path}/store/tokenizer/compact", "horizon=17", "recon_frame=last",
-            "cache_stride=4", "probe=false"} <= set(cache)
+    assert {
+        "preset=wan2.2",
+        f"pretrained_path={tmp_path}/store/tokenizer/compact",
+        "horizon=17",
+        "recon_frame=last",
+        "cache_stride=4",
+        "probe=false",
+    } <= set(cache)
     assert value(cache, "frames") is None and value(cache, "steps") is None  # every frame; nothing is fitted
     # Hydra's record goes into the tokenizer's output directory (its hydra.run.dir), not elsewhere
-    assert value(cache, "out") == f"{tmp_path}/store/tokenizer/ablate_h17_fall_last" and value(cache, "hydra.run.dir") is None
+    assert (
+        value(cache, "out") == f"{tmp_path}/store/tokenizer/ablate_h17_fall_last"
+        and value(cache, "hydra.run.dir") is None
+    )
     assert value(multiruns(calls)[1], "recon_frame") == "first,last"
 
 
 def test_frames_builds_six_caches_then_the_density_and_horizon_sweeps(tmp_path):
     calls = run(tmp_path, "frames", "window_stride=2")
-    caches = [(value(c, "horizon"), value(c, "frames"), value(c, "cache_stride")) for c in calls if "fvla_rl.stages.tokenizer" in c]
-    assert caches == [("17", "2", "2"), ("17", "5", "2"), ("17", "9", "2"), ("9", None, "2"), ("13", None, "2"), ("21", None, "2")]
+    caches = [
+        (value(c, "horizon"), value(c, "frames"), value(c, "cache_stride"))
+        for c in calls
+        if "fvla_rl.stages.tokenizer" in c
+    ]
+    assert caches == [
+        ("17", "2", "2"),
+        ("17", "5", "2"),
+        ("17", "9", "2"),
+        ("9", None, "2"),
+        ("13", None, "2"),
+        ("21", None, "2"),
+    ]
     base, density, horizon = multiruns(calls)
     assert value(density, "frames") == "2,5,9,17" and value(density, "horizon") is None
     assert value(horizon, "horizon") == "9,13,21" and value(horizon, "frames") is None
-    assert calls[-1][3:7] == [f"{tmp_path}/sweeps/frames_base", f"{tmp_path}/sweeps/frames", f"{tmp_path}/sweeps/frames_horizon", "--table"]
+    assert calls[-1][3:7] == [
+        f"{tmp_path}/sweeps/frames_base",
+        f"{tmp_path}/sweeps/frames",
+        f"{tmp_path}/sweeps/frames_horizon",
+        "--table",
+    ]
 
 
 def test_paper_scale_caches_come_from_the_wan22_vae(tmp_path):
@@ -87,8 +119,13 @@ def test_paper_scale_caches_come_from_the_wan22_vae(tmp_path):
 
 
 def test_a_store_without_a_tokenizer_is_refused_before_anything_runs(tmp_path):
-    out = subprocess.run([str(REPO / "launchers" / "ablate_gating.sh"), str(tmp_path / "nowhere")], capture_output=True, text=True,
-                         env={**os.environ, "FVLA_PYTHON": "false"}, timeout=60)
+    out = subprocess.run(
+        [str(REPO / "launchers" / "ablate_gating.sh"), str(tmp_path / "nowhere")],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "FVLA_PYTHON": "false"},
+        timeout=60,
+    )
     assert out.returncode == 2 and "fvla tokenizer store=" in out.stderr
 
 
@@ -105,9 +142,20 @@ def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_
     log, stub = tmp_path / "calls.jsonl", tmp_path / "python"
     stub.write_text(STUB.format(log=str(log)))
     stub.chmod(0o755)
-    env = {**os.environ, "FVLA_PYTHON": str(stub), "SWEEP_ROOT": str(tmp_path / "sweeps"), "LONG_ROOT": str(tmp_path / "long"),
-           "EPISODES": "7"}
-    out = subprocess.run([str(REPO / "launchers" / "long_recipe.sh"), "align_steps=5"], capture_output=True, text=True, env=env, timeout=60)
+    env = {
+        **os.environ,
+        "FVLA_PYTHON": str(stub),
+        "SWEEP_ROOT": str(tmp_path / "sweeps"),
+        "LONG_ROOT": str(tmp_path / "long"),
+        "EPISODES": "7",
+    }
+    out = subprocess.run(
+        [str(REPO / "launchers" / "long_recipe.sh"), "align_steps=5"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     calls = [line.split("\x1f")[:-1] for line in log.read_text().splitlines()]
     store = f"{tmp_path}/long/store"
@@ -117,6 +165,8 @@ def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_
     assert tokenizer[:2] == ["-m", "fvla_rl.stages.tokenizer"] and value(tokenizer, "store") == store
     assert value(tokenizer, "cache_stride") == "4" and value(tokenizer, "probe") == "false"
     (trials,) = multiruns(calls)
-    assert value(trials, "store") == store and value(trials, "seed") == "0,1,2" and value(trials, "references") == "true"
+    assert (
+        value(trials, "store") == store and value(trials, "seed") == "0,1,2" and value(trials, "references") == "true"
+    )
     assert value(trials, "eval_episodes") == "50" and trials[-1] == "align_steps=5"  # the caller's overrides come last
     assert calls[-1][:3] == ["-m", "fvla_rl.cli", "ablation-table"] and calls[-1][3] == f"{tmp_path}/sweeps/long"

@@ -23,9 +23,11 @@ ENC = GatedEncoderConfig(width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, vis
 
 def jvpm(ablation="full", head="oft", **enc) -> JVPModel:
     torch.manual_seed(0)
-    cfg = JVPMConfig(encoder=GatedEncoderConfig(**{**ENC.__dict__, "ablation": ablation, **enc}),
-                     decoder=ReconstructionConfig(heads=2, layers=1),
-                     head=head_config(head, width=16, heads=2, horizon=4, action_dim=7, **({"depth": 1} if head == "flow" else {})))
+    cfg = JVPMConfig(
+        encoder=GatedEncoderConfig(**{**ENC.__dict__, "ablation": ablation, **enc}),
+        decoder=ReconstructionConfig(heads=2, layers=1),
+        head=head_config(head, width=16, heads=2, horizon=4, action_dim=7, **({"depth": 1} if head == "flow" else {})),
+    )
     return JVPModel(cfg, LAYOUT, 48)
 
 
@@ -46,7 +48,9 @@ def batch(b=2) -> TensorDict:
 def tiny_student_config(head="oft", layers=2, align_layer=1, **backbone) -> StudentConfig:
     extra = {"depth": 1} if head == "flow" else {"reads": "queries"}
     return StudentConfig(
-        backbone=BackboneConfig(preset="tiny", image_size=64, tiny_hidden_size=32, tiny_layers=layers, align_layer=align_layer, **backbone),
+        backbone=BackboneConfig(
+            preset="tiny", image_size=64, tiny_hidden_size=32, tiny_layers=layers, align_layer=align_layer, **backbone
+        ),
         adapter=AdapterConfig(width=16, out_dim=16, num_queries=6, layers=1, heads=2),
         head=head_config(head, width=16, heads=2, horizon=4, action_dim=7, **extra),
     )
@@ -62,8 +66,14 @@ def current_pixels(b=2, seed=0) -> torch.Tensor:
 
 
 def student_batch(b=2) -> TensorDict:
-    td = TensorDict({keys.PIXELS: current_pixels(b), keys.ACTION_CHUNK: torch.randn(b, 4, 7, generator=torch.Generator().manual_seed(1)),
-                     keys.ACTION_MASK: torch.ones(b, 4, dtype=torch.bool)}, batch_size=[b])
+    td = TensorDict(
+        {
+            keys.PIXELS: current_pixels(b),
+            keys.ACTION_CHUNK: torch.randn(b, 4, 7, generator=torch.Generator().manual_seed(1)),
+            keys.ACTION_MASK: torch.ones(b, 4, dtype=torch.bool),
+        },
+        batch_size=[b],
+    )
     td[keys.INSTRUCTION] = ["pick up the cube", "push it"][:b] + ["lift"] * max(0, b - 2)
     return td
 

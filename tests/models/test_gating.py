@@ -7,7 +7,9 @@ from tests.models.conftest import LAYOUT
 
 def tiny_encoder(ablation="full", **kw):
     torch.manual_seed(0)
-    cfg = GatedEncoderConfig(width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, visual_layers=1, motor_iterations=3, ablation=ablation, **kw)
+    cfg = GatedEncoderConfig(
+        width=16, heads=2, mlp_ratio=2.0, encoder_layers=1, visual_layers=1, motor_iterations=3, ablation=ablation, **kw
+    )
     return JointVisuomotorEncoder(cfg, LAYOUT, token_dim=8)
 
 
@@ -70,7 +72,10 @@ def test_gated_update_adds_sigma_r_times_the_cross_attention_each_iteration():
 def test_shared_iterations_reuse_one_layer_one_cross_attention_and_one_r():
     enc = tiny_encoder(share_iterations=True).eval()
     assert len(enc.motor_self) == len(enc.motor_cross) == 1 and enc.gate_logits.shape == (1,)
-    shared, per_iteration = sum(p.numel() for p in enc.parameters()), sum(p.numel() for p in tiny_encoder().parameters())
+    shared, per_iteration = (
+        sum(p.numel() for p in enc.parameters()),
+        sum(p.numel() for p in tiny_encoder().parameters()),
+    )
     assert shared < per_iteration
     _with_probes(enc, cross_value=1.0)
     with torch.no_grad():

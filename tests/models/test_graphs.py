@@ -14,7 +14,11 @@ def test_pretrain_graph_from_cached_tokens_keys():
     assert g.in_keys == [keys.CLIP_TOKENS]
     assert g.out_keys == [keys.VISUAL_EMBEDDING, keys.JOINT_EMBEDDING, keys.RECON, keys.ACTION_PRED]
     out = g(batch())
-    assert out[keys.RECON].shape == (2, 8, 48) and out[keys.ACTION_PRED].shape == (2, 4, 7) and out[keys.JOINT_EMBEDDING].shape == (2, 8, 16)
+    assert (
+        out[keys.RECON].shape == (2, 8, 48)
+        and out[keys.ACTION_PRED].shape == (2, 4, 7)
+        and out[keys.JOINT_EMBEDDING].shape == (2, 8, 16)
+    )
 
 
 def test_vae_in_the_loop_graph_equals_the_cached_token_graph():
@@ -58,10 +62,18 @@ def test_jvpm_round_trip_restores_every_output(tmp_path):
     model.save_pretrained(tmp_path)
     again = JVPModel.from_pretrained(tmp_path).eval()
     assert again.layout == model.layout and again.config == model.config
-    a, b = graphs.make_pretrain_representation(model.encoder, model.decoder)(batch()), graphs.make_pretrain_representation(again.encoder, again.decoder)(batch())
+    a, b = (
+        graphs.make_pretrain_representation(model.encoder, model.decoder)(batch()),
+        graphs.make_pretrain_representation(again.encoder, again.decoder)(batch()),
+    )
     torch.testing.assert_close(a[keys.RECON], b[keys.RECON], rtol=0, atol=0)
     noise = torch.randn(2, 4, 7)
-    torch.testing.assert_close(model.head.sample(a[keys.JOINT_EMBEDDING], noise=noise), again.head.sample(b[keys.JOINT_EMBEDDING], noise=noise), rtol=0, atol=0)
+    torch.testing.assert_close(
+        model.head.sample(a[keys.JOINT_EMBEDDING], noise=noise),
+        again.head.sample(b[keys.JOINT_EMBEDDING], noise=noise),
+        rtol=0,
+        atol=0,
+    )
 
 
 def test_pool_tokens_averages_contiguous_groups():

@@ -1,8 +1,15 @@
-
 import pytest
 import torch
 
-from fvla_rl.models.heads import FlowHeadConfig, FlowMatchingHead, OFTHead, OFTHeadConfig, build_action_head, head_config, masked_mean
+from fvla_rl.models.heads import (
+    FlowHeadConfig,
+    FlowMatchingHead,
+    OFTHead,
+    OFTHeadConfig,
+    build_action_head,
+    head_config,
+    masked_mean,
+)
 
 
 def flow_head(**kw):

@@ -7,11 +7,17 @@ from tests.models.conftest import batch
 
 
 def quantile_norm():
-    return Normalizer.from_stats("quantile", {"low": [-2.0, 0.0, 1.0], "high": [2.0, 0.0, 5.0]},
-                                 {"mean": [1.0, -1.0], "std": [2.0, 0.0]}, control_frequency_hz=20.0)
+    return Normalizer.from_stats(
+        "quantile",
+        {"low": [-2.0, 0.0, 1.0], "high": [2.0, 0.0, 5.0]},
+        {"mean": [1.0, -1.0], "std": [2.0, 0.0]},
+        control_frequency_hz=20.0,
+    )
 
 
-@pytest.mark.parametrize("norm", [quantile_norm(), Normalizer.from_stats("mean_std", {"mean": [0.5, 1.0, -3.0], "std": [2.0, 1e-9, 0.5]})])
+@pytest.mark.parametrize(
+    "norm", [quantile_norm(), Normalizer.from_stats("mean_std", {"mean": [0.5, 1.0, -3.0], "std": [2.0, 1e-9, 0.5]})]
+)
 def test_normalise_then_denormalise_is_the_identity(norm):
     a = torch.randn(4, 16, 3) * 3
     torch.testing.assert_close(norm.denormalize_actions(norm.normalize_actions(a)), a, atol=1e-5, rtol=1e-5)
@@ -54,9 +60,19 @@ def test_unknown_mode_is_refused():
 def two_store_normalizers(weights=(0.7, 0.3)):
     from fvla_rl.models.normalizer import StoreNormalizers
 
-    a = Normalizer.from_stats("quantile", {"low": [-1.0, -1.0, -1.0], "high": [1.0, 1.0, 1.0]}, {"mean": [0.0, 0.0], "std": [1.0, 1.0]})
-    b = Normalizer.from_stats("quantile", {"low": [0.0, 10.0, 100.0], "high": [4.0, 30.0, 300.0]}, {"mean": [5.0, 5.0], "std": [2.0, 2.0]})
-    return StoreNormalizers([a, b], ["maniskill", "libero"], list(weights), [["PickCube-v1", "shared"], ["pick_up", "shared"]]), a, b
+    a = Normalizer.from_stats(
+        "quantile", {"low": [-1.0, -1.0, -1.0], "high": [1.0, 1.0, 1.0]}, {"mean": [0.0, 0.0], "std": [1.0, 1.0]}
+    )
+    b = Normalizer.from_stats(
+        "quantile", {"low": [0.0, 10.0, 100.0], "high": [4.0, 30.0, 300.0]}, {"mean": [5.0, 5.0], "std": [2.0, 2.0]}
+    )
+    return (
+        StoreNormalizers(
+            [a, b], ["maniskill", "libero"], list(weights), [["PickCube-v1", "shared"], ["pick_up", "shared"]]
+        ),
+        a,
+        b,
+    )
 
 
 def test_each_sample_of_a_mixture_batch_is_normalised_with_its_own_stores_statistics():
@@ -65,8 +81,15 @@ def test_each_sample_of_a_mixture_batch_is_normalised_with_its_own_stores_statis
     norms, a, b = two_store_normalizers()
     chunk = torch.tensor([2.0, 20.0, 200.0]).expand(4, 3, 3).clone()
     mask = torch.tensor([[True, True, False]] * 4)
-    td = TensorDict({keys.ACTION_CHUNK: chunk.clone(), keys.ACTION_MASK: mask, keys.PROPRIO: torch.full((4, 2), 7.0),
-                     keys.STORE_INDEX: torch.tensor([1, 0, 1, 0])}, batch_size=[4])
+    td = TensorDict(
+        {
+            keys.ACTION_CHUNK: chunk.clone(),
+            keys.ACTION_MASK: mask,
+            keys.PROPRIO: torch.full((4, 2), 7.0),
+            keys.STORE_INDEX: torch.tensor([1, 0, 1, 0]),
+        },
+        batch_size=[4],
+    )
     norms.normalize_batch(td)
     out = td[keys.ACTION_CHUNK]
     # store B's q01/q99 map (2, 20, 200) to the middle of its range: 0; store A's range is [-1, 1]: unscaled, unshifted
@@ -99,7 +122,9 @@ def test_store_normalizers_round_trip_and_old_single_normalizer_extras_still_loa
     again = normalizer_from_extra(json.loads(json.dumps(normalizer_extra(norms))))
     assert isinstance(again, StoreNormalizers) and again.names == norms.names and again.tasks == norms.tasks
     x = torch.randn(5, 3) * 50
-    torch.testing.assert_close(again.for_task("pick_up").normalize_actions(x), norms.for_task("pick_up").normalize_actions(x))
+    torch.testing.assert_close(
+        again.for_task("pick_up").normalize_actions(x), norms.for_task("pick_up").normalize_actions(x)
+    )
     old = {"normalizer": quantile_norm().to_dict()}  # what every model directory held before mixtures
     assert normalizer_extra(quantile_norm()).keys() == old.keys()
     assert isinstance(normalizer_from_extra(old), Normalizer) and normalizer_from_extra({}) is None

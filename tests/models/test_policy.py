@@ -58,7 +58,9 @@ def test_multi_action_executes_k_policy_steps_as_one_macro_step_on_maniskill():
     policy = FutureVLAPolicy(constant_student(0.0), norm, execute_steps=3)
     env = make_env("PushCube", resolution=64)
     env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))
-    elapsed = lambda: int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])  # ManiSkill's counter
+    elapsed = lambda: int(
+        torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0]
+    )  # ManiSkill's counter
     try:
         td = env.reset(seed=0)
         before = elapsed()
@@ -95,10 +97,16 @@ def test_a_mixture_policy_acts_with_the_statistics_of_the_store_holding_the_task
     norms = StoreNormalizers([norm_a, norm_b], ["ms", "lerobot"], [0.7, 0.3], [["PushCube-v1"], ["pick_up_the_cube"]])
     FutureVLAPolicy(constant_student(0.5), norms).save(tmp_path / "model")  # align saves it without a task
     obs = student_batch().select(keys.PIXELS, keys.INSTRUCTION)
-    chunk_b = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="pick_up_the_cube")(obs.clone())["vla_action", "chunk"]
+    chunk_b = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="pick_up_the_cube")(obs.clone())[
+        "vla_action", "chunk"
+    ]
     torch.testing.assert_close(chunk_b, torch.full((2, 4, 7), 5.0 + 0.5 * 2.0))
-    chunk_a = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="PushCube-v1")(obs.clone())["vla_action", "chunk"]
-    torch.testing.assert_close(chunk_a, (mean_a + 0.5 * torch.tensor([0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 1.0])).expand(2, 4, 7))
+    chunk_a = FutureVLAPolicy.from_pretrained(tmp_path / "model", task="PushCube-v1")(obs.clone())[
+        "vla_action", "chunk"
+    ]
+    torch.testing.assert_close(
+        chunk_a, (mean_a + 0.5 * torch.tensor([0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 1.0])).expand(2, 4, 7)
+    )
     with pytest.raises(ValueError, match="task="):
         FutureVLAPolicy.from_pretrained(tmp_path / "model")(obs.clone())
     with pytest.raises(ValueError, match="in none of the stores"):

@@ -19,6 +19,8 @@ def test_query_pool_of_identical_tokens_returns_that_token():
 
 def test_decoder_output_matches_first_frame_target_shape():
     lay = TokenLayout.from_clip(17, 64)
-    dec = ReconstructionDecoder(ReconstructionConfig(heads=2, layers=3), width=16, token_dim=48, num_target_tokens=lay.num_target_tokens)
+    dec = ReconstructionDecoder(
+        ReconstructionConfig(heads=2, layers=3), width=16, token_dim=48, num_target_tokens=lay.num_target_tokens
+    )
     out = dec(torch.randn(2, lay.num_tokens // 2, 16))
     assert out.shape == (2, lay.num_target_tokens, 48) == (2, 32, 48)

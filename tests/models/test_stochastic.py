@@ -78,7 +78,9 @@ def test_recomputed_log_probs_equal_the_recorded_ones_and_depend_only_on_the_ste
     if kind == "flow":  # the chunk steps the env never runs (k..H-1), anywhere in the chain, are not scored
         moved = td.clone()
         moved[keys.ACTION_SAMPLE][:, 1:, K:] += 3.0
-        torch.testing.assert_close(actor.get_dist(moved).log_prob(moved[keys.ACTION_SAMPLE]), recorded, atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            actor.get_dist(moved).log_prob(moved[keys.ACTION_SAMPLE]), recorded, atol=1e-5, rtol=0
+        )
     else:  # only the k executed steps are sampled and stored at all
         assert td[keys.ACTION_SAMPLE].shape == (3, K, A)
     # macro-steps that ran n = 1, 2, K steps (the episode ended inside the first two chunks): only those steps
@@ -92,7 +94,7 @@ def test_recomputed_log_probs_equal_the_recorded_ones_and_depend_only_on_the_ste
     moved = td.clone()  # the executed actions of the steps n..k-1 that did not run leave the log-prob alone
     sample = moved[keys.ACTION_SAMPLE]
     for b in range(3):
-        (sample[b, -1] if kind == "flow" else sample[b])[n[b]:K] += 3.0
+        (sample[b, -1] if kind == "flow" else sample[b])[n[b] : K] += 3.0
     torch.testing.assert_close(actor.get_dist(moved).log_prob(sample), (steps * ran).sum(-1), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="1..3"):
         actor.get_dist(td.set(keys.EXECUTED_STEPS, torch.tensor([0, 1, 2])))
@@ -146,7 +148,9 @@ def test_flow_log_prob_and_entropy_match_the_gaussian_transitions_in_closed_form
     torch.testing.assert_close(dist.entropy(), entropy.view(1))
     # a chunk cut after 2 steps: its 2 steps only, log-prob and entropy alike
     cut = head.dist(cond, valid, executed=torch.tensor([2]))
-    expected_cut = (-0.5 * z[..., :2, :] ** 2 - log_sigma.view(1, steps, 1, 1) - 0.5 * math.log(2 * math.pi)).sum() / steps
+    expected_cut = (
+        -0.5 * z[..., :2, :] ** 2 - log_sigma.view(1, steps, 1, 1) - 0.5 * math.log(2 * math.pi)
+    ).sum() / steps
     torch.testing.assert_close(cut.log_prob(chain), expected_cut.view(1), atol=1e-4, rtol=1e-6)
     torch.testing.assert_close(cut.entropy(), entropy.view(1) * 2 / K)
     # the sampler injects noise only into the executed steps: the others follow the velocity exactly
@@ -273,7 +277,11 @@ def test_forward_on_an_unbatched_env_observation_matches_the_batched_one(kind):
     single.set_non_tensor(keys.INSTRUCTION, "pick up the cube")
     actor.generator = torch.Generator().manual_seed(0)
     one = actor(single)
-    assert one[keys.ACTION_CHUNK].shape == (K, A) and one[keys.SAMPLE_LOG_PROB].shape == () and one[keys.STATE_VALUE].shape == (1,)
+    assert (
+        one[keys.ACTION_CHUNK].shape == (K, A)
+        and one[keys.SAMPLE_LOG_PROB].shape == ()
+        and one[keys.STATE_VALUE].shape == (1,)
+    )
     batched = TensorDict({keys.PIXELS: current_pixels(1)}, batch_size=[1])
     batched[keys.INSTRUCTION] = ["pick up the cube"]
     actor.generator = torch.Generator().manual_seed(0)
@@ -305,7 +313,9 @@ def test_actor_loads_from_a_policy_directory_and_a_mixture_needs_its_task(tmp_pa
     FutureVLAPolicy(student, mix).save(tmp_path / "mix")
     with pytest.raises(ValueError, match="task="):
         RLActor.from_policy_dir(tmp_path / "mix", K)
-    chunk_b = RLActor.from_policy_dir(tmp_path / "mix", K, init_std=1e-3, task="pick_up_the_cube")(observation(2))[keys.ACTION_CHUNK]
+    chunk_b = RLActor.from_policy_dir(tmp_path / "mix", K, init_std=1e-3, task="pick_up_the_cube")(observation(2))[
+        keys.ACTION_CHUNK
+    ]
     torch.testing.assert_close(chunk_b, torch.full((2, K, A), 5.0 + 0.5 * 2.0), atol=0.05, rtol=0)
     with pytest.raises(TypeError, match="for_task"):
         RLActor(student, mix, K)

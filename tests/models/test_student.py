@@ -9,7 +9,15 @@ from tests.models.conftest import current_pixels, tiny_student, tiny_student_con
 def test_patchify_matches_qwen_image_processor_without_torchvision():
     from transformers import Qwen2VLImageProcessorPil
 
-    proc = Qwen2VLImageProcessorPil(patch_size=16, merge_size=2, temporal_patch_size=2, min_pixels=64 * 64, max_pixels=64 * 64, image_mean=[0.5] * 3, image_std=[0.5] * 3)
+    proc = Qwen2VLImageProcessorPil(
+        patch_size=16,
+        merge_size=2,
+        temporal_patch_size=2,
+        min_pixels=64 * 64,
+        max_pixels=64 * 64,
+        image_mean=[0.5] * 3,
+        image_std=[0.5] * 3,
+    )
     img = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     ref = proc(images=[img], return_tensors="pt")
     x = (torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255 - 0.5) / 0.5
@@ -41,7 +49,9 @@ def test_action_queries_do_not_change_the_prompt_states(oft_student, flow_studen
 
 def test_padding_does_not_change_a_samples_states(flow_student):
     alone, *_ = flow_student.backbone(current_pixels(1), ["push"])
-    batched, *_ = flow_student.backbone(torch.cat([current_pixels(1), current_pixels(1, seed=1)]), ["push", "a much longer instruction"])
+    batched, *_ = flow_student.backbone(
+        torch.cat([current_pixels(1), current_pixels(1, seed=1)]), ["push", "a much longer instruction"]
+    )
     torch.testing.assert_close(batched[0, : alone.shape[1]], alone[0], atol=1e-5, rtol=1e-4)
 
 
@@ -71,8 +81,14 @@ def test_align_layer_selects_the_hidden_states_the_adapter_reads():
     bb = student.backbone
     pv, grid = bb.preprocess_images(current_pixels(1))
     ids, mask, _ = bb.build_input_ids(["push"], 2)
-    ref = bb.vlm.model(input_ids=ids, attention_mask=mask, pixel_values=pv, image_grid_thw=grid,
-                       mm_token_type_ids=(ids == bb.vlm.config.image_token_id).long(), output_hidden_states=True)
+    ref = bb.vlm.model(
+        input_ids=ids,
+        attention_mask=mask,
+        pixel_values=pv,
+        image_grid_thw=grid,
+        mm_token_type_ids=(ids == bb.vlm.config.image_token_id).long(),
+        output_hidden_states=True,
+    )
     states, _, last = bb(current_pixels(1), ["push"])
     torch.testing.assert_close(states, ref.hidden_states[1])
     torch.testing.assert_close(last, ref.last_hidden_state)
@@ -121,7 +137,9 @@ def test_the_conv_stem_sees_the_whole_view_in_qwens_patch_order():
     imgs = torch.randn(3, 3, 64, 64)
     rows, _ = patchify_images(imgs, 8, 2, 2)
     stem = ConvPatchStem(32, 8, 2, 2, grid=8)
-    want = stem.conv(imgs).view(3, 32, 4, 2, 4, 2).permute(0, 2, 4, 3, 5, 1).reshape(-1, 32)  # image, block h/w, merge h/w
+    want = (
+        stem.conv(imgs).view(3, 32, 4, 2, 4, 2).permute(0, 2, 4, 3, 5, 1).reshape(-1, 32)
+    )  # image, block h/w, merge h/w
     assert torch.allclose(stem(rows), want, atol=1e-6)
     with pytest.raises(ValueError, match="power of 2"):
         ConvPatchStem(32, 6, 2, 2, grid=8)
@@ -162,4 +180,6 @@ def test_the_image_readout_adds_every_image_token_to_the_action_queries_and_need
     assert not torch.allclose(student.backbone(px, ["push"])[3], base)  # the readout contributed
     flow = presets.get_preset("cpu", head="flow")
     with pytest.raises(ValueError, match="head=oft"):
-        presets.build_student(replace(flow, student=replace(flow.student, backbone=replace(flow.student.backbone, image_readout=True))))
+        presets.build_student(
+            replace(flow, student=replace(flow.student, backbone=replace(flow.student.backbone, image_readout=True)))
+        )

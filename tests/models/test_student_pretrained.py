@@ -12,12 +12,22 @@ from fvla_rl.models.heads import head_config
 from fvla_rl.models.student import AdapterConfig, BackboneConfig, StudentConfig, StudentVLA, tiny_qwen3_vl_config
 from tests.models.conftest import current_pixels
 
-SPECIAL = {"<|im_start|>": 504, "<|im_end|>": 505, "<pad>": 506, "<unk>": 507, "<|image_pad|>": 508, "<|video_pad|>": 509,
-           "<|vision_start|>": 510, "<|vision_end|>": 511}
+SPECIAL = {
+    "<|im_start|>": 504,
+    "<|im_end|>": 505,
+    "<pad>": 506,
+    "<unk>": 507,
+    "<|image_pad|>": 508,
+    "<|video_pad|>": 509,
+    "<|vision_start|>": 510,
+    "<|vision_end|>": 511,
+}
 # Qwen-VL's template, reduced to what a user turn with images and text renders
-TEMPLATE = ("{% for m in messages %}<|im_start|>{{ m['role'] }}\n{% for c in m['content'] %}{% if c['type'] == 'image' %}"
-            "<|vision_start|><|image_pad|><|vision_end|>{% else %}{{ c['text'] }}{% endif %}{% endfor %}<|im_end|>\n"
-            "{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}")
+TEMPLATE = (
+    "{% for m in messages %}<|im_start|>{{ m['role'] }}\n{% for c in m['content'] %}{% if c['type'] == 'image' %}"
+    "<|vision_start|><|image_pad|><|vision_end|>{% else %}{{ c['text'] }}{% endif %}{% endfor %}<|im_end|>\n"
+    "{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,18 +41,23 @@ def model_dir(tmp_path_factory):
     vocab = {chr(c): i for i, c in enumerate(range(32, 127))} | {"\n": 95} | SPECIAL
     tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.Split(Regex("."), "isolated")
-    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>",
-                                   additional_special_tokens=list(SPECIAL))
+    fast = PreTrainedTokenizerFast(
+        tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>", additional_special_tokens=list(SPECIAL)
+    )
     fast.chat_template = TEMPLATE
     fast.save_pretrained(d)
-    (d / "preprocessor_config.json").write_text(json.dumps({"image_mean": [0.4, 0.5, 0.6], "image_std": [0.2, 0.25, 0.3]}))
+    (d / "preprocessor_config.json").write_text(
+        json.dumps({"image_mean": [0.4, 0.5, 0.6], "image_std": [0.2, 0.25, 0.3]})
+    )
     return d
 
 
 def config(model_dir):
-    return StudentConfig(backbone=BackboneConfig(preset="tiny", pretrained_path=str(model_dir), image_size=64, align_layer=1),
-                         adapter=AdapterConfig(width=16, out_dim=16, num_queries=6, layers=1, heads=2),
-                         head=head_config("flow", width=16, heads=2, horizon=4, depth=1))
+    return StudentConfig(
+        backbone=BackboneConfig(preset="tiny", pretrained_path=str(model_dir), image_size=64, align_layer=1),
+        adapter=AdapterConfig(width=16, out_dim=16, num_queries=6, layers=1, heads=2),
+        head=head_config("flow", width=16, heads=2, horizon=4, depth=1),
+    )
 
 
 def test_pretrained_path_prompts_through_the_models_chat_template(model_dir):

@@ -1,7 +1,14 @@
 import pytest
 import torch
 
-from fvla_rl.models.tokenizer import TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames, load_vae, wan_vae_config
+from fvla_rl.models.tokenizer import (
+    TokenizerConfig,
+    VideoTokenizer,
+    build_tokenizer,
+    check_clip_frames,
+    load_vae,
+    wan_vae_config,
+)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +54,9 @@ def test_first_frame_target_equals_encoding_the_first_frame_alone(tokenizer):
 
 def test_last_frame_target_is_the_last_frame_encoded_alone():
     torch.manual_seed(0)
-    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=5, recon_frame="last", allow_random=True, base_dim=8, decoder_base_dim=8))
+    tok = build_tokenizer(
+        TokenizerConfig("compact", clip_frames=5, recon_frame="last", allow_random=True, base_dim=8, decoder_base_dim=8)
+    )
     x = clips()
     _, target = tok(x)
     last = tok.to_unit_range(x[:, -1:].permute(0, 2, 3, 1, 4, 5).reshape(4, 3, 1, 32, 32))
@@ -88,7 +97,14 @@ def test_latents_are_normalised_with_config_mean_and_std():
 
 def test_wan22_preset_matches_the_published_geometry():
     cfg = wan_vae_config("wan2.2")
-    assert (cfg["z_dim"], cfg["base_dim"], cfg["decoder_base_dim"], cfg["patch_size"], cfg["scale_factor_spatial"], cfg["scale_factor_temporal"]) == (48, 160, 256, 2, 16, 4)
+    assert (
+        cfg["z_dim"],
+        cfg["base_dim"],
+        cfg["decoder_base_dim"],
+        cfg["patch_size"],
+        cfg["scale_factor_spatial"],
+        cfg["scale_factor_temporal"],
+    ) == (48, 160, 256, 2, 16, 4)
 
 
 def test_missing_wan22_weights_error_names_what_to_download(tmp_path, monkeypatch):
@@ -102,7 +118,9 @@ def test_missing_wan22_weights_error_names_what_to_download(tmp_path, monkeypatc
 
 def test_tokenizer_round_trips_through_diffusers_format(tokenizer, tmp_path):
     tokenizer.vae.save_pretrained(tmp_path / "vae")
-    again = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(tmp_path), clip_frames=5))  # pipeline-style parent dir
+    again = build_tokenizer(
+        TokenizerConfig("compact", pretrained_path=str(tmp_path), clip_frames=5)
+    )  # pipeline-style parent dir
     x = clips()
     torch.testing.assert_close(again(x), tokenizer(x), rtol=0, atol=0)
     assert again.fingerprint() == tokenizer.fingerprint()
@@ -113,7 +131,9 @@ def test_fingerprint_changes_with_weights_and_options(tokenizer):
     other = VideoTokenizer(tokenizer.vae, clip_frames=5, recon_frame="last")
     assert other.fingerprint() != fp and other.weights_fingerprint() == tokenizer.weights_fingerprint()
     torch.manual_seed(1)
-    reseeded = build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8))
+    reseeded = build_tokenizer(
+        TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+    )
     assert reseeded.weights_fingerprint() != tokenizer.weights_fingerprint()
 
 
@@ -133,15 +153,28 @@ def test_fingerprint_hashes_the_weights_once_and_sees_in_place_edits(monkeypatch
     with torch.no_grad():
         next(tok.vae.parameters()).add_(1.0)  # in place: same storage, new version
     assert tok.fingerprint() != fp
-    tok.vae.load_state_dict(build_tokenizer(TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8,
-                                                            decoder_base_dim=8)).vae.state_dict())
+    tok.vae.load_state_dict(
+        build_tokenizer(
+            TokenizerConfig("compact", clip_frames=5, allow_random=True, base_dim=8, decoder_base_dim=8)
+        ).vae.state_dict()
+    )
     assert tok.fingerprint() != fp  # another random init loaded into the same tensors
 
 
 def test_build_tokenizer_takes_its_config():
     torch.manual_seed(0)
-    tok = build_tokenizer(TokenizerConfig("compact", clip_frames=9, recon_frame="last", num_views=1, allow_random=True,
-                                          base_dim=8, decoder_base_dim=8, num_res_blocks=2))
+    tok = build_tokenizer(
+        TokenizerConfig(
+            "compact",
+            clip_frames=9,
+            recon_frame="last",
+            num_views=1,
+            allow_random=True,
+            base_dim=8,
+            decoder_base_dim=8,
+            num_res_blocks=2,
+        )
+    )
     assert (tok.clip_frames, tok.recon_frame, tok.num_views) == (9, "last", 1)
     assert (tok.vae.config.base_dim, tok.vae.config.num_res_blocks) == (8, 2)
     with pytest.raises(ValueError, match="recon_frame"):

@@ -18,7 +18,9 @@ def _smooth_clips(frames, side, batch=1):
 
 
 def test_fit_compact_vae_saves_a_vae_the_tokenizer_loads(tmp_path):
-    res = fit_compact_vae(_smooth_clips(1, 16), steps=2, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
+    res = fit_compact_vae(
+        _smooth_clips(1, 16), steps=2, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path
+    )
     assert len(res.losses) == 2 and not (tmp_path / "fit_report.json").exists()  # the stage writes reports
     tok = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(tmp_path), clip_frames=1))
     assert tok.vae.config.latents_std != [1.0] * 48  # fitted statistics travel with the weights
@@ -29,7 +31,9 @@ def test_fit_compact_vae_saves_a_vae_the_tokenizer_loads(tmp_path):
 
 @pytest.mark.slow
 def test_fit_compact_vae_improves_psnr(tmp_path):
-    res = fit_compact_vae(_smooth_clips(5, 32, 2), steps=25, lr=2e-3, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path)
+    res = fit_compact_vae(
+        _smooth_clips(5, 32, 2), steps=25, lr=2e-3, base_dim=8, decoder_base_dim=8, eval_batches=1, save_dir=tmp_path
+    )
     assert res.psnr > res.psnr_before + 3
 
 

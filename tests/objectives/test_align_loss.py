@@ -62,7 +62,9 @@ def test_beta_zero_is_the_wo_jvpm_baseline_and_skips_the_teacher(setup):
         def forward(self, *a, **k):
             raise AssertionError("teacher must not run when beta = 0")
 
-    loss = AlignLoss.from_student(student, Exploding(torch.nn.Identity(), [keys.CLIP_TOKENS], [keys.TEACHER_EMBEDDING]), 1.0)
+    loss = AlignLoss.from_student(
+        student, Exploding(torch.nn.Identity(), [keys.CLIP_TOKENS], [keys.TEACHER_EMBEDDING]), 1.0
+    )
     loss.align_weight = 0.0
     out = loss(align_batch().exclude(keys.CLIP_TOKENS))
     assert out["loss_align"] == 0 and out["loss_action"] > 0

@@ -38,8 +38,15 @@ def test_a_time_limit_inside_a_chunk_bootstraps_from_the_value_and_a_termination
     term = torch.tensor([[False], [False], [terminated]])
     adv, target = macro_gae(rewards, executed, v, nv, done, term, G, L)
     R, disc = chunk_returns(rewards, executed, G)
-    want = reference_gae(R.tolist(), disc.tolist(), v[:, 0].tolist(), nv[:, 0].tolist(), done[:, 0].float().tolist(),
-                         term[:, 0].float().tolist(), L)
+    want = reference_gae(
+        R.tolist(),
+        disc.tolist(),
+        v[:, 0].tolist(),
+        nv[:, 0].tolist(),
+        done[:, 0].float().tolist(),
+        term[:, 0].float().tolist(),
+        L,
+    )
     assert adv[:, 0].tolist() == pytest.approx(want, abs=1e-6)
     assert target[:, 0].tolist() == pytest.approx((adv + v)[:, 0].tolist(), abs=1e-6)
     last = R[2].item() + (0.0 if terminated else G**2 * 5.0) - 0.8  # gamma^2: the chunk ran 2 steps

@@ -66,10 +66,24 @@ def batch(values, next_values, done, terminated, rewards=None):
     t = len(values)
     pix = lambda v: torch.tensor(v, dtype=torch.uint8).view(t, 1, 1, 1, 1).expand(t, 1, 1, 2, 2).clone()  # noqa: E731
     flags = lambda v: torch.tensor(v).view(t, 1)  # noqa: E731
-    nxt = TensorDict({keys.PIXELS: pix(next_values), keys.DONE: flags(done), keys.TERMINATED: flags(terminated),
-                      keys.REWARD: torch.tensor(rewards or [1.0] * t).view(t, 1)}, [t])
-    td = TensorDict({keys.PIXELS: pix(values), keys.NEXT: nxt, keys.ACTION_SAMPLE: torch.zeros(t, 2),
-                     keys.SAMPLE_LOG_PROB: torch.zeros(t)}, [t])
+    nxt = TensorDict(
+        {
+            keys.PIXELS: pix(next_values),
+            keys.DONE: flags(done),
+            keys.TERMINATED: flags(terminated),
+            keys.REWARD: torch.tensor(rewards or [1.0] * t).view(t, 1),
+        },
+        [t],
+    )
+    td = TensorDict(
+        {
+            keys.PIXELS: pix(values),
+            keys.NEXT: nxt,
+            keys.ACTION_SAMPLE: torch.zeros(t, 2),
+            keys.SAMPLE_LOG_PROB: torch.zeros(t),
+        },
+        [t],
+    )
     td[keys.INSTRUCTION] = ["push"] * t
     return td.unsqueeze(0)  # [W = 1, T]
 
@@ -101,7 +115,7 @@ def test_advantages_use_the_chunk_discount_gamma_to_the_steps_run():
     add_advantages(b, executed, gamma=0.9, lmbda=1.0, chunk_length=4)
     # step 1: R + gamma^2 V(cut) - V = 0.25 + 0.81 * 9 - 2; step 0: R + gamma^4 (R_1 + gamma^2 V(cut)) - V(s_0)
     a1 = 0.25 + 0.81 * 9 - 2
-    a0 = 0.5 + 0.9 ** 4 * (0.25 + 0.81 * 9) - 1
+    a0 = 0.5 + 0.9**4 * (0.25 + 0.81 * 9) - 1
     assert b[keys.ADVANTAGE].flatten().tolist() == pytest.approx([a0, a1], rel=1e-5)
     assert b[keys.VALUE_TARGET].flatten().tolist() == pytest.approx([a0 + 1, a1 + 2], rel=1e-5)
 
@@ -131,7 +145,9 @@ def test_advantages_are_standardised_over_the_whole_batch_and_minibatches_use_th
     stats = add_advantages(b, torch.full((1, 6), 4), gamma=0.9, lmbda=0.95, chunk_length=4, normalize=True)
     adv = b[keys.ADVANTAGE]
     assert float(adv.mean()) == pytest.approx(0.0, abs=1e-6) and float(adv.std()) == pytest.approx(1.0, rel=1e-5)
-    torch.testing.assert_close(adv, (raw[keys.ADVANTAGE] - stats["advantage_mean"]) / stats["advantage_std"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        adv, (raw[keys.ADVANTAGE] - stats["advantage_mean"]) / stats["advantage_std"], atol=1e-5, rtol=0
+    )
     torch.testing.assert_close(b[keys.VALUE_TARGET], raw[keys.VALUE_TARGET])  # targets stay in return units
     # a minibatch of the two largest advantages: with ratio 1 the objective is minus their batch-standardised mean
     # (per-minibatch normalisation would have re-centred them to 0)
@@ -187,8 +203,13 @@ def recorded_rollout(kind="flow", t=4):
     actor.generator = torch.Generator().manual_seed(0)
     td = actor(student_batch(t).select(keys.PIXELS, keys.INSTRUCTION))
     nxt = td.select(keys.PIXELS, keys.INSTRUCTION).clone()
-    nxt.update({keys.DONE: torch.zeros(t, 1, dtype=torch.bool), keys.TERMINATED: torch.zeros(t, 1, dtype=torch.bool),
-                keys.REWARD: torch.ones(t, 1)})
+    nxt.update(
+        {
+            keys.DONE: torch.zeros(t, 1, dtype=torch.bool),
+            keys.TERMINATED: torch.zeros(t, 1, dtype=torch.bool),
+            keys.REWARD: torch.ones(t, 1),
+        }
+    )
     td.set(keys.NEXT, nxt)
     return actor, td.unsqueeze(0)
 
@@ -219,6 +240,8 @@ def test_the_critic_loss_compares_normalised_values_with_normalised_targets():
     flat = b.reshape(-1).exclude(keys.NEXT)
     flat[keys.VALUE_TARGET] = actor.value(flat[keys.VLM_OUTPUT], flat[keys.VLM_MASK]).detach()
     loss = ChunkPPOLoss(actor)
-    assert float(loss(flat, actor_loss=False)["loss_critic"].detach()) < 1e-6  # the targets are what the critic predicts
+    assert (
+        float(loss(flat, actor_loss=False)["loss_critic"].detach()) < 1e-6
+    )  # the targets are what the critic predicts
     flat[keys.VALUE_TARGET] = flat[keys.VALUE_TARGET] + actor.value.target_std  # one std off
     torch.testing.assert_close(loss(flat, actor_loss=False)["loss_critic"], torch.tensor(0.5), atol=1e-4, rtol=0)

@@ -20,7 +20,9 @@ def test_pretrain_loss_returns_weighted_terms_separately():
     rep = graphs.make_pretrain_representation(enc, dec)(td.copy())
     mse = (rep[keys.RECON] - rep[keys.RECON_TARGET]).pow(2).mean()
     torch.testing.assert_close(out["loss_recon"], 0.5 * mse)
-    torch.testing.assert_close(out["loss_action"], (head(rep[keys.JOINT_EMBEDDING]) - td[keys.ACTION_CHUNK]).abs().mean())
+    torch.testing.assert_close(
+        out["loss_action"], (head(rep[keys.JOINT_EMBEDDING]) - td[keys.ACTION_CHUNK]).abs().mean()
+    )
     assert set(loss_fn.in_keys) == {keys.CLIP_TOKENS, keys.RECON_TARGET, keys.ACTION_CHUNK, keys.ACTION_MASK}
 
 
@@ -65,5 +67,8 @@ def test_the_action_loss_is_computed_in_normalised_units():
     with_norm = PretrainLoss(graphs.make_pretrain_representation(enc, dec), head, normalizer=norm)(td)
     manual = td.clone()
     manual[keys.ACTION_CHUNK] = (td[keys.ACTION_CHUNK] - 1.0) / 4.0
-    torch.testing.assert_close(with_norm["loss_action"], PretrainLoss(graphs.make_pretrain_representation(enc, dec), head)(manual)["loss_action"])
+    torch.testing.assert_close(
+        with_norm["loss_action"],
+        PretrainLoss(graphs.make_pretrain_representation(enc, dec), head)(manual)["loss_action"],
+    )
     assert torch.equal(td[keys.ACTION_CHUNK], batch()[keys.ACTION_CHUNK])  # the caller's batch is untouched

@@ -17,11 +17,13 @@ def results(success: float, n: int = 4) -> dict:
 
 def saver(saved: list, step: int):
     """A ``save(directory)`` that writes a model directory whose weights are all ``step`` and records the call."""
+
     def save(directory):
         saved.append(step)
         module = torch.nn.Linear(2, 2, bias=False)
         torch.nn.init.constant_(module.weight, float(step))
         save_model(directory, "student", {"step": step}, module)
+
     return save
 
 

@@ -152,9 +152,13 @@ def test_a_run_directory_has_one_writer_and_refuses_another_config(tmp_path):
     with pytest.raises(RunError, match="being written by pid"):
         RunDir(tmp_path / "run", {"lr": 1e-3, "steps": 10})
     run.close()
-    with pytest.raises(RunError, match=r"another config \(lr 0.001 -> 0.01\): .*old values \(lr=0.001\).*name=<new name>") as refused:
+    with pytest.raises(
+        RunError, match=r"another config \(lr 0.001 -> 0.01\): .*old values \(lr=0.001\).*name=<new name>"
+    ) as refused:
         RunDir(tmp_path / "run", {"lr": 1e-2, "steps": 10})
-    with pytest.raises(RunError, match="another config"):  # not "being written": the refusal (still referenced) let go of the lock
+    with pytest.raises(
+        RunError, match="another config"
+    ):  # not "being written": the refusal (still referenced) let go of the lock
         RunDir(tmp_path / "run", {"lr": 1e-2, "steps": 10})
     assert refused.tb is not None
     again = RunDir(tmp_path / "run", {"lr": 1e-3, "steps": 20})  # more steps: a continuation

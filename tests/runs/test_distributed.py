@@ -20,8 +20,18 @@ from tests.stages.test_align_stage import teacher  # noqa: F401  (a small pretra
 from tests.stages.test_pretrain_stage import cfg, losses, store  # noqa: F401  (the module's small store fixture)
 
 REPO = Path(__file__).resolve().parents[2]
-ARGS = ["horizon=5", "batch_size=4", "warmup_steps=2", "val_every=4", "val_batches=1", "checkpoint_every=4", "log_every=2",
-        "logger=none", "progress=false", "threads=1"]
+ARGS = [
+    "horizon=5",
+    "batch_size=4",
+    "warmup_steps=2",
+    "val_every=4",
+    "val_batches=1",
+    "checkpoint_every=4",
+    "log_every=2",
+    "logger=none",
+    "progress=false",
+    "threads=1",
+]
 
 
 def test_the_global_batch_splits_over_ranks_and_micro_batches_or_says_what_divides_it():
@@ -35,8 +45,17 @@ def test_the_global_batch_splits_over_ranks_and_micro_batches_or_says_what_divid
 
 
 def launch(nproc, store, run_root, *extra, stage="pretrain", **popen):
-    cmd = ["bash", str(REPO / "launchers" / "train.sh"), str(nproc), stage, f"store={store}", f"run_root={run_root}",
-           f"hydra.run.dir={run_root}/hydra", *ARGS, *extra]
+    cmd = [
+        "bash",
+        str(REPO / "launchers" / "train.sh"),
+        str(nproc),
+        stage,
+        f"store={store}",
+        f"run_root={run_root}",
+        f"hydra.run.dir={run_root}/hydra",
+        *ARGS,
+        *extra,
+    ]
     env = {**os.environ, "FVLA_PYTHON": sys.executable, "PYTHONPATH": str(REPO)}
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 
@@ -111,8 +130,19 @@ def test_ray_train_runs_align_on_two_workers_and_evaluate_loads_its_model(store,
     rows = [json.loads(l) for l in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4] and res.final["train/loss"] == rows[-1]["train/loss"]
     assert json.loads((res.run_dir / "checkpoints" / "latest.json").read_text())["step"] == 4
-    out = evaluate(EvaluateConfig(policy=str(res.model_dir), store=str(store), tasks=["PickCube"], episodes_per_task=1,
-                                  max_steps=8, workers=0, videos_per_task=0, run_root=str(tmp_path), progress=False))
+    out = evaluate(
+        EvaluateConfig(
+            policy=str(res.model_dir),
+            store=str(store),
+            tasks=["PickCube"],
+            episodes_per_task=1,
+            max_steps=8,
+            workers=0,
+            videos_per_task=0,
+            run_root=str(tmp_path),
+            progress=False,
+        )
+    )
     assert out["overall"]["episodes"] == 1
 
 
@@ -154,7 +184,9 @@ def test_fsdp_pretrains_with_ddps_losses_saves_the_same_model_and_resumes_exactl
     ddp, fsdp = (tmp_path / n / "pretrain" / "default" for n in ("ddp", "fsdp"))
     assert_same_training(ddp, fsdp)
     # rank 0 wrote the model from the gathered shards: the usual directory, the pretrain loader reads it
-    assert_same_weights(JVPModel.from_pretrained(ddp / "model").state_dict(), JVPModel.from_pretrained(fsdp / "model").state_dict())
+    assert_same_weights(
+        JVPModel.from_pretrained(ddp / "model").state_dict(), JVPModel.from_pretrained(fsdp / "model").state_dict()
+    )
     # the checkpoint's gathered optimiser state puts every rank back on its shards: the losses repeat exactly
     assert kill_after_a_checkpoint_and_rerun(store, tmp_path / "again", *args, "parallel=fsdp") == losses(fsdp)
 
@@ -163,13 +195,19 @@ def test_fsdp_pretrains_with_ddps_losses_saves_the_same_model_and_resumes_exactl
 def test_fsdp_aligns_the_student_with_ddps_losses_and_saves_the_policy_ddp_saves(store, teacher, tmp_path):  # noqa: F811
     from fvla_rl.models.policy import FutureVLAPolicy
 
-    runs = {"ddp": [f"teacher={teacher}"], "fsdp": [f"teacher={teacher}", "parallel=fsdp"], "base": ["align_weight=0", "parallel=fsdp"]}
+    runs = {
+        "ddp": [f"teacher={teacher}"],
+        "fsdp": [f"teacher={teacher}", "parallel=fsdp"],
+        "base": ["align_weight=0", "parallel=fsdp"],
+    }
     for name, extra in runs.items():
         proc = launch(2, store, tmp_path, "steps=4", "head=oft", f"name={name}", *extra, stage="align")
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err[-3000:]
     assert_same_training(tmp_path / "align" / "ddp", tmp_path / "align" / "fsdp")
-    weights = {n: FutureVLAPolicy.from_pretrained(tmp_path / "align" / n / "model").model.state_dict() for n in ("ddp", "fsdp")}
+    weights = {
+        n: FutureVLAPolicy.from_pretrained(tmp_path / "align" / n / "model").model.state_dict() for n in ("ddp", "fsdp")
+    }
     assert_same_weights(weights["ddp"], weights["fsdp"])  # tied embedding / output head stored once, as DDP's file
     base = metric_rows(tmp_path / "align" / "base")  # the baseline never runs the adapter (an FSDP unit) and trains
     assert [r["step"] for r in base] == [2, 4] and all(r["train/loss_align"] == 0 < r["train/loss"] for r in base)
@@ -185,7 +223,9 @@ def test_fsdp_units_are_the_students_blocks_backbone_and_adapter_each_holding_on
     from fvla_rl.models.student import Adapter, VLMBackbone
 
     p = presets.get_preset("cpu", head="flow")
-    student = presets.build_student(replace(p, student=replace(p.student, backbone=replace(p.student.backbone, dtype="bfloat16"))))
+    student = presets.build_student(
+        replace(p, student=replace(p.student, backbone=replace(p.student.backbone, dtype="bfloat16")))
+    )
     units = shard_units(student, FSDP_UNITS)
     kinds = [type(u).__name__ for u in units]
     assert kinds.count("Qwen3VLTextDecoderLayer") == len(student.backbone.vlm.model.language_model.layers)
@@ -217,7 +257,9 @@ def test_fsdp_trains_the_student_in_bf16_on_two_gpus_and_saves_fp32_weights(stor
     rows = metric_rows(tmp_path / "align" / "default")
     assert [r["step"] for r in rows] == [2, 4] and all(0 < r["train/loss"] < 1e3 for r in rows)
     weights = FutureVLAPolicy.from_pretrained(tmp_path / "align" / "default" / "model").model.state_dict()
-    assert {w.dtype for w in weights.values() if w.is_floating_point()} == {torch.float32}  # the tiny student's own dtype
+    assert {w.dtype for w in weights.values() if w.is_floating_point()} == {
+        torch.float32
+    }  # the tiny student's own dtype
 
 
 def test_an_unknown_parallel_choice_is_refused_with_the_choices():

@@ -13,13 +13,34 @@ from fvla_rl.runs.sweeps import format_summary, plot_summary, summarize
 from tests.stages.test_pretrain_stage import store  # noqa: F401  (the module's small store fixture)
 
 REPO = Path(__file__).resolve().parents[2]
-TINY = ["horizon=5", "batch_size=4", "steps=4", "warmup_steps=1", "val_every=2", "val_batches=1", "checkpoint_every=4",
-        "log_every=2", "logger=none", "progress=false", "threads=1"]
+TINY = [
+    "horizon=5",
+    "batch_size=4",
+    "steps=4",
+    "warmup_steps=1",
+    "val_every=2",
+    "val_batches=1",
+    "checkpoint_every=4",
+    "log_every=2",
+    "logger=none",
+    "progress=false",
+    "threads=1",
+]
 
 
 def sweep(store, tmp_path, *overrides):
-    cmd = [sys.executable, "-m", "fvla_rl.stages.pretrain", "-m", f"store={store}", f"run_root={tmp_path / 'runs'}",
-           "name=trial_${hydra:job.num}", f"hydra.sweep.dir={tmp_path / 'sweep'}", *TINY, *overrides]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fvla_rl.stages.pretrain",
+        "-m",
+        f"store={store}",
+        f"run_root={tmp_path / 'runs'}",
+        "name=trial_${hydra:job.num}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        *TINY,
+        *overrides,
+    ]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
 
@@ -42,8 +63,12 @@ def test_a_lambda_sweep_runs_every_trial_reports_the_failed_one_and_summarises(s
     assert len(table.splitlines()) == 2 + 3 and "failed: NonFiniteLossError" in table
     png = plot_summary(rows, tmp_path / "sweep.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
-    cli = subprocess.run([sys.executable, "-m", "fvla_rl.cli", "sweep-summary", str(tmp_path / "sweep")], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    cli = subprocess.run(
+        [sys.executable, "-m", "fvla_rl.cli", "sweep-summary", str(tmp_path / "sweep")],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert cli.returncode == 0 and "| recon_weight |" in cli.stdout.replace("| trial | recon_weight", "| recon_weight")
 
 
@@ -54,15 +79,24 @@ def test_a_partial_sweep_shows_unfinished_trials_and_an_empty_directory_says_wha
     (tmp_path / "1" / ".hydra").mkdir(parents=True)
     (tmp_path / "1" / ".hydra" / "overrides.yaml").write_text("- recon_weight=1.0\n")
     rows = summarize(tmp_path)
-    assert [(r["swept"]["recon_weight"], r["status"], r["objective"]) for r in rows] == [("0.5", "ok", 0.25), ("1.0", "running or killed", None)]
+    assert [(r["swept"]["recon_weight"], r["status"], r["objective"]) for r in rows] == [
+        ("0.5", "ok", 0.25),
+        ("1.0", "running or killed", None),
+    ]
     with pytest.raises(FileNotFoundError, match="hydra.sweep.dir"):
         summarize(tmp_path / "0")
 
 
 @pytest.mark.slow  # 2 trials on a private local Ray (~60 s)
 def test_the_ray_launcher_runs_the_trials_as_ray_tasks(store, tmp_path):
-    out = sweep(store, tmp_path, "recon_weight=0.5,1.5", "hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2",
-                "+hydra.launcher.ray.remote.num_cpus=1")
+    out = sweep(
+        store,
+        tmp_path,
+        "recon_weight=0.5,1.5",
+        "hydra/launcher=ray",
+        "+hydra.launcher.ray.init.num_cpus=2",
+        "+hydra.launcher.ray.remote.num_cpus=1",
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     rows = summarize(tmp_path / "sweep")
     assert [r["status"] for r in rows] == ["ok", "ok"] and all(Path(r["run_dir"]).is_dir() for r in rows)
@@ -70,8 +104,16 @@ def test_the_ray_launcher_runs_the_trials_as_ray_tasks(store, tmp_path):
 
 @pytest.mark.slow  # 2 TPE trials (~40 s)
 def test_an_optuna_study_searches_lambda_and_gets_each_trials_objective(store, tmp_path):
-    out = sweep(store, tmp_path, "hydra/sweeper=optuna", "hydra.sweeper.n_trials=2", "hydra.sweeper.n_jobs=1",
-                "hydra.sweeper.direction=minimize", "hydra.sweeper.sampler.seed=3", "recon_weight=interval(0.25,2.0)")
+    out = sweep(
+        store,
+        tmp_path,
+        "hydra/sweeper=optuna",
+        "hydra.sweeper.n_trials=2",
+        "hydra.sweeper.n_jobs=1",
+        "hydra.sweeper.direction=minimize",
+        "hydra.sweeper.sampler.seed=3",
+        "recon_weight=interval(0.25,2.0)",
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     rows = summarize(tmp_path / "sweep")
     assert len(rows) == 2 and all(r["status"] == "ok" and r["objective"] > 0 for r in rows)

@@ -69,10 +69,30 @@ def test_fit_emits_a_span_for_each_phase_of_each_step(tmp_path):
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1.0)
     run = RunDir(tmp_path / "test" / "default", {})
     with SpanRecorder() as rec:
-        fit(TrainLoop("test", cfg, net, "model", loss, loss, [_Stream()], [_Stream().sample()], opt, sched, {}, run, 0,
-                      _Logger(), Ranks(), torch.device("cpu")))
+        fit(
+            TrainLoop(
+                "test",
+                cfg,
+                net,
+                "model",
+                loss,
+                loss,
+                [_Stream()],
+                [_Stream().sample()],
+                opt,
+                sched,
+                {},
+                run,
+                0,
+                _Logger(),
+                Ranks(),
+                torch.device("cpu"),
+            )
+        )
     names = [n for n, _, _ in rec.spans]
-    assert names.count("sampling") == names.count("train_step") == names.count("forward") == names.count("grad_clip") == 4
+    assert (
+        names.count("sampling") == names.count("train_step") == names.count("forward") == names.count("grad_clip") == 4
+    )
     assert names.count("step_metrics") == names.count("log") == names.count("checkpoint") == 2
     assert names.count("validation") == 1
     # a step's forward and clipping end inside its train_step span, which ends after its batch was drawn

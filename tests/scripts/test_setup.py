@@ -34,8 +34,9 @@ def _plan(tmp_path, *, mesa=None, libvulkan="1.3.239-1", nvidia_smi=None, vulkan
     if dev_nvidia:
         (dev_dir / "nvidia0").write_text("")
     env = dict(os.environ, PATH=f"{bin_dir}:/usr/bin:/bin", FVLA_DEV_DIR=str(dev_dir))
-    out = subprocess.run(["bash", "-c", f"source {SETUP}; vulkan_plan"], env=env, capture_output=True, text=True,
-                         check=True)
+    out = subprocess.run(
+        ["bash", "-c", f"source {SETUP}; vulkan_plan"], env=env, capture_output=True, text=True, check=True
+    )
     return out.stdout.strip()
 
 
@@ -56,8 +57,13 @@ def test_new_mesa_without_the_vulkan_loader_is_installed(tmp_path):
 
 
 def test_gpu_is_found_by_its_device(tmp_path):
-    for i, kw in enumerate([dict(nvidia_smi="GPU 0: NVIDIA H100 80GB HBM3 (UUID: GPU-1)"), dict(dev_nvidia=True),
-                            dict(vulkan_summary="deviceType = PHYSICAL_DEVICE_TYPE_DISCRETE_GPU")]):
+    for i, kw in enumerate(
+        [
+            dict(nvidia_smi="GPU 0: NVIDIA H100 80GB HBM3 (UUID: GPU-1)"),
+            dict(dev_nvidia=True),
+            dict(vulkan_summary="deviceType = PHYSICAL_DEVICE_TYPE_DISCRETE_GPU"),
+        ]
+    ):
         (tmp_path / str(i)).mkdir()
         assert _plan(tmp_path / str(i), mesa="22.3.6", **kw).startswith("gpu: ")
 

@@ -22,8 +22,22 @@ def teacher(store, tmp_path_factory):  # noqa: F811
 
 
 def cfg(store, teacher, run_root, **kw):
-    base = dict(store=str(store), teacher=str(teacher), run_root=str(run_root), horizon=5, steps=6, batch_size=2, warmup_steps=1,
-                val_every=3, val_batches=1, checkpoint_every=3, log_every=1, logger="none", progress=False, threads=1)
+    base = dict(
+        store=str(store),
+        teacher=str(teacher),
+        run_root=str(run_root),
+        horizon=5,
+        steps=6,
+        batch_size=2,
+        warmup_steps=1,
+        val_every=3,
+        val_batches=1,
+        checkpoint_every=3,
+        log_every=1,
+        logger="none",
+        progress=False,
+        threads=1,
+    )
     return AlignConfig(**{**base, **kw})
 
 
@@ -33,7 +47,11 @@ def rows(run_dir):
 
 def observation(b=2):
     """An env-like observation of the stores' layout: current views, instruction, ManiSkill-wide proprio."""
-    td = __import__("tests.models.conftest", fromlist=["student_batch"]).student_batch(b).select(keys.PIXELS, keys.INSTRUCTION)
+    td = (
+        __import__("tests.models.conftest", fromlist=["student_batch"])
+        .student_batch(b)
+        .select(keys.PIXELS, keys.INSTRUCTION)
+    )
     td.set(keys.PROPRIO, torch.randn(b, PROPRIO_DIM, generator=torch.Generator().manual_seed(2)))
     return td
 
@@ -57,7 +75,11 @@ def test_align_trains_the_student_against_a_frozen_teacher_with_a_decaying_beta(
     assert all(x["train/align_mse"] > 0 for x in r) and "val/loss_action" in r[-1]  # every step aligned
     policy = FutureVLAPolicy.from_pretrained(res.model_dir, execute_steps=4)
     td = observation()
-    assert policy.use_state and policy(td)["vla_action", "chunk"].shape == (2, 4, 7)  # the head reads proprio (on by default)
+    assert policy.use_state and policy(td)["vla_action", "chunk"].shape == (
+        2,
+        4,
+        7,
+    )  # the head reads proprio (on by default)
     with pytest.raises(KeyError, match="proprio"):
         policy(td.exclude(keys.PROPRIO))
 
@@ -65,7 +87,9 @@ def test_align_trains_the_student_against_a_frozen_teacher_with_a_decaying_beta(
 def test_beta_zero_is_the_baseline_with_the_same_data_and_no_teacher(store, teacher, tmp_path, monkeypatch):  # noqa: F811
     from fvla_rl.models import teacher as teacher_mod
 
-    monkeypatch.setattr(teacher_mod.Teacher, "from_pretrained", classmethod(lambda *a, **k: pytest.fail("no teacher at beta = 0")))
+    monkeypatch.setattr(
+        teacher_mod.Teacher, "from_pretrained", classmethod(lambda *a, **k: pytest.fail("no teacher at beta = 0"))
+    )
     res = align(cfg(store, tmp_path / "no_such_teacher", tmp_path, align_weight=0.0))
     r = rows(res.run_dir)
     assert all(x["train/loss_align"] == 0 and x["train/beta"] == 0 for x in r)
@@ -78,22 +102,30 @@ def test_a_teacher_of_another_width_is_refused_with_what_to_do(store, teacher, t
         align(cfg(store, teacher, tmp_path, model="paper"))
 
 
-def test_cached_teacher_embeddings_give_the_losses_of_the_teacher_in_the_loop_without_calling_it(store, teacher, tmp_path, monkeypatch):  # noqa: F811
+def test_cached_teacher_embeddings_give_the_losses_of_the_teacher_in_the_loop_without_calling_it(
+    store, teacher, tmp_path, monkeypatch
+):  # noqa: F811
     from fvla_rl.models import teacher as teacher_mod
 
     loop = rows(align(cfg(store, teacher, tmp_path / "loop", teacher_cache=False)).run_dir)
     calls = []
     real = teacher_mod.Teacher.forward
     monkeypatch.setattr(teacher_mod.Teacher, "forward", lambda self, t: calls.append(1) or real(self, t))
-    built = rows(align(cfg(store, teacher, tmp_path / "build", teacher_cache=True, teacher_cache_dtype="float32")).run_dir)
+    built = rows(
+        align(cfg(store, teacher, tmp_path / "build", teacher_cache=True, teacher_cache_dtype="float32")).run_dir
+    )
     assert calls and (store / "teacher_cache").is_dir()  # the build ran the teacher
     calls.clear()
-    cached = rows(align(cfg(store, teacher, tmp_path / "cached", teacher_cache=True, teacher_cache_dtype="float32")).run_dir)
+    cached = rows(
+        align(cfg(store, teacher, tmp_path / "cached", teacher_cache=True, teacher_cache_dtype="float32")).run_dir
+    )
     assert not calls  # reused: the teacher never ran
     terms = ("train/loss_align", "train/loss_action", "train/align_mse", "val/loss_align", "val/loss_action")
     for a, b, c in zip(loop, built, cached):
         for k in (t for t in terms if t in a):
-            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7) and c[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7), (a["step"], k)
+            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-7) and c[k] == pytest.approx(
+                a[k], rel=1e-5, abs=1e-7
+            ), (a["step"], k)
     half = rows(align(cfg(store, teacher, tmp_path / "half", teacher_cache=True)).run_dir)  # float16 M_f
     for a, h in zip(loop, half):  # 2^-11 relative error on M_f; the 6 steps keep the runs within 1%
         for k in (t for t in terms if t in a):
@@ -107,9 +139,12 @@ def test_the_teacher_cache_is_ignored_with_pixels_and_by_the_baseline(store, tea
     before = caches()
     align(cfg(store, teacher, tmp_path / "pixels", tokens="pixels", steps=2, teacher_cache=True))
     assert "teacher_cache=true is ignored with tokens=pixels" in capsys.readouterr().out
-    base = rows(align(cfg(store, tmp_path / "no_such_teacher", tmp_path / "base", align_weight=0.0, teacher_cache=True)).run_dir)
+    base = rows(
+        align(cfg(store, tmp_path / "no_such_teacher", tmp_path / "base", align_weight=0.0, teacher_cache=True)).run_dir
+    )
     assert all(x["train/loss_align"] == 0 for x in base)
     assert caches() == before  # neither built one
+
 
 def eval_rows(run_dir):
     return [x for x in rows(run_dir) if "eval/success_rate" in x]
@@ -127,8 +162,9 @@ def test_eval_seeds_in_evaluates_test_range_are_refused():
     AlignConfig(eval_seed=100_000)  # evaluation off: the unused seed is not checked
 
 
-def test_eval_every_renders_as_the_store_records_and_refuses_a_gpu_rendered_store_without_cuda(tmp_path, make_episode,
-                                                                                               monkeypatch):
+def test_eval_every_renders_as_the_store_records_and_refuses_a_gpu_rendered_store_without_cuda(
+    tmp_path, make_episode, monkeypatch
+):
     import fvla_rl.envs.maniskill as ms
     from fvla_rl.collectors.evaluation import RenderMismatchError
     from fvla_rl.data.store import EpisodeStore, StoreMeta
@@ -136,7 +172,9 @@ def test_eval_every_renders_as_the_store_records_and_refuses_a_gpu_rendered_stor
     from fvla_rl.stages.policy_training import PeriodicEvaluation
 
     def store_rendered(name, render):
-        s = EpisodeStore.create(tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=50))
+        s = EpisodeStore.create(
+            tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=50)
+        )
         s.meta.render = render
         s.append_episode(make_episode(5, resolution=32), task="PushCube-v1", seed=0)
         s.close()
@@ -151,7 +189,9 @@ def test_eval_every_renders_as_the_store_records_and_refuses_a_gpu_rendered_stor
     gpu = store_rendered("gpu", {"lite_wrist_camera": False, "render_backend": "sapien_cuda"})
     with pytest.raises(RenderMismatchError, match="sapien_cuda.*sapien_cpu.*eval_allow_render_mismatch=true"):
         PeriodicEvaluation(AlignConfig(eval_every=2, eval_workers=0), gpu, Ranks())
-    allowed = PeriodicEvaluation(AlignConfig(eval_every=2, eval_workers=0, eval_allow_render_mismatch=True), gpu, Ranks())
+    allowed = PeriodicEvaluation(
+        AlignConfig(eval_every=2, eval_workers=0, eval_allow_render_mismatch=True), gpu, Ranks()
+    )
     assert allowed.evaluator.render == cpu
 
 
@@ -172,7 +212,9 @@ def test_eval_every_logs_success_at_its_steps_keeps_the_best_and_resumes_exactly
         assert 0 < x["eval/mean_length"] <= 8 and x["eval/ci95_low"] <= x["eval/success_rate"] <= x["eval/ci95_high"]
     best = json.loads((straight.run_dir / "best.json").read_text())
     top = max(x["eval/success_rate"] for x in evals)
-    assert best["step"] == min(x["step"] for x in evals if x["eval/success_rate"] == top)  # the max; ties keep the earlier
+    assert best["step"] == min(
+        x["step"] for x in evals if x["eval/success_rate"] == top
+    )  # the max; ties keep the earlier
     assert best["success_rate"] == top and best == straight.best
     assert best["evals"] == [{"step": x["step"], "success_rate": x["eval/success_rate"]} for x in evals]
     model_best = straight.run_dir / "model_best"
@@ -180,8 +222,19 @@ def test_eval_every_logs_success_at_its_steps_keeps_the_best_and_resumes_exactly
     assert (read_config(model_best)["weights"] == read_config(straight.model_dir)["weights"]) == (best["step"] == 7)
     assert (straight.run_dir / "plots" / "eval.png").exists()
     # `fvla evaluate policy=<run>/model_best` on evaluate's own test seeds
-    res = evaluate(EvaluateConfig(policy=str(model_best), store=str(store), episodes_per_task=1, execute_steps=4, max_steps=8,
-                                  workers=0, videos_per_task=0, run_root=str(tmp_path / "ev"), progress=False))
+    res = evaluate(
+        EvaluateConfig(
+            policy=str(model_best),
+            store=str(store),
+            episodes_per_task=1,
+            execute_steps=4,
+            max_steps=8,
+            workers=0,
+            videos_per_task=0,
+            run_root=str(tmp_path / "ev"),
+            progress=False,
+        )
+    )
     assert res["tasks"]["PickCube-v1"]["runs"][0]["seed"] == 100_000
 
     # a run that stops after its step-3 checkpoint resumes with the same losses and repeats the same evaluations
@@ -209,17 +262,25 @@ def test_eval_every_logs_success_at_its_steps_keeps_the_best_and_resumes_exactly
     assert untimed(resumed.run_dir) == untimed(straight.run_dir)
     assert resumed.best == best  # the same step, success and weights file (named by the weights' content hash)
 
-def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_statistics(store, lerobot_store, tmp_path):  # noqa: F811
+
+def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_statistics(
+    store, lerobot_store, tmp_path
+):  # noqa: F811
     from fvla_rl.data.store import EpisodeStore
     from tests.stages.test_pretrain_stage import mixed
 
     stores = [{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}]
     teacher_dir = pretrain(mixed(store, lerobot_store, tmp_path / "pre", steps=4)).model_dir
-    with pytest.raises(ValueError, match="proprio of different widths.*proprio=false"):  # 21-d ManiSkill vs 8-d LeRobot proprio
+    with pytest.raises(
+        ValueError, match="proprio of different widths.*proprio=false"
+    ):  # 21-d ManiSkill vs 8-d LeRobot proprio
         align(cfg(store, teacher_dir, tmp_path / "refused", stores=stores))
     res = align(cfg(store, teacher_dir, tmp_path, stores=stores, proprio=False))
     r = rows(res.run_dir)
-    assert all(x["train/mix_store"] + x["train/mix_lerobot"] == pytest.approx(1.0) for x in r) and r[-1]["train/align_mse"] > 0
+    assert (
+        all(x["train/mix_store"] + x["train/mix_lerobot"] == pytest.approx(1.0) for x in r)
+        and r[-1]["train/align_mse"] > 0
+    )
     td = observation()
     lerobot_task = EpisodeStore.open(lerobot_store).meta.tasks[0]
     a = FutureVLAPolicy.from_pretrained(res.model_dir, task="PickCube-v1", generator=torch.Generator().manual_seed(0))
@@ -228,5 +289,7 @@ def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_
     # the same student and noise give one normalised chunk, in two stores' units (ManiSkill-like actions count
     # 1..14, LeRobot's lie in [-1, 1])
     chunk_a, chunk_b = a(td.clone())["vla_action", "chunk"], b(td.clone())["vla_action", "chunk"]
-    torch.testing.assert_close(a.normalizer.normalize_actions(chunk_a), b.normalizer.normalize_actions(chunk_b), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(
+        a.normalizer.normalize_actions(chunk_a), b.normalizer.normalize_actions(chunk_b), atol=1e-4, rtol=1e-4
+    )
     assert (chunk_a - chunk_b).abs().mean() > 1

@@ -21,8 +21,19 @@ def policy_dir(tmp_path_factory):
 
 
 def cfg(policy_dir, run_root, **kw):
-    base = dict(policy=str(policy_dir), store=None, tasks=["PushCube"], resolution=32, episodes_per_task=2, execute_steps=4,
-                max_steps=12, workers=0, videos_per_task=1, run_root=str(run_root), progress=False)
+    base = dict(
+        policy=str(policy_dir),
+        store=None,
+        tasks=["PushCube"],
+        resolution=32,
+        episodes_per_task=2,
+        execute_steps=4,
+        max_steps=12,
+        workers=0,
+        videos_per_task=1,
+        run_root=str(run_root),
+        progress=False,
+    )
     return EvaluateConfig(**{**base, **kw})
 
 
@@ -49,7 +60,9 @@ def test_evaluation_is_reproducible_and_writes_results_and_videos(policy_dir, tm
 
 
 def test_seeds_of_the_training_store_are_refused_unless_asked_for(policy_dir, tmp_path, make_episode):
-    store = EpisodeStore.create(tmp_path / "store", StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=100))
+    store = EpisodeStore.create(
+        tmp_path / "store", StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=100)
+    )
     store.append_episode(make_episode(10, resolution=32), task="PushCube-v1", seed=100001)
     store.close()
     with pytest.raises(ValueError, match="overlap.*100001"):
@@ -71,12 +84,16 @@ def mixture_policy_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("mixpolicy") / "model"
     norm, *_ = env_units()
     other = Normalizer.from_stats("mean_std", {"mean": [50.0] * 7, "std": [1.0] * 7})
-    norms = StoreNormalizers([norm, other], ["maniskill", "libero"], [0.7, 0.3], [["PushCube-v1"], ["pick_up_the_cube"]])
+    norms = StoreNormalizers(
+        [norm, other], ["maniskill", "libero"], [0.7, 0.3], [["PushCube-v1"], ["pick_up_the_cube"]]
+    )
     FutureVLAPolicy(tiny_student("flow").eval(), norms).save(d)
     return d
 
 
-def test_a_mixture_policy_on_a_task_of_none_of_its_stores_is_refused_before_any_worker_starts(mixture_policy_dir, tmp_path):
+def test_a_mixture_policy_on_a_task_of_none_of_its_stores_is_refused_before_any_worker_starts(
+    mixture_policy_dir, tmp_path
+):
     with pytest.raises(ValueError, match="PullCube-v1.*in none of the stores.*normalizer_store="):
         evaluate(cfg(mixture_policy_dir, tmp_path, tasks=["PullCube"]))
 
@@ -86,9 +103,13 @@ def test_a_mixture_policy_acts_with_the_statistics_of_the_tasks_store(mixture_po
     # PushCube is the ManiSkill store's task, so the episode is the one with that store's statistics forced, and
     # not the one with libero's (a mean of 50 moves the arm elsewhere)
     a = evaluate(cfg(mixture_policy_dir, tmp_path / "a", episodes_per_task=1, videos_per_task=0))
-    forced = evaluate(cfg(mixture_policy_dir, tmp_path / "b", episodes_per_task=1, videos_per_task=0, normalizer_store="maniskill"))
+    forced = evaluate(
+        cfg(mixture_policy_dir, tmp_path / "b", episodes_per_task=1, videos_per_task=0, normalizer_store="maniskill")
+    )
     assert a["tasks"]["PushCube-v1"]["runs"] == forced["tasks"]["PushCube-v1"]["runs"]
-    other = evaluate(cfg(mixture_policy_dir, tmp_path / "c", episodes_per_task=1, videos_per_task=0, normalizer_store="libero"))
+    other = evaluate(
+        cfg(mixture_policy_dir, tmp_path / "c", episodes_per_task=1, videos_per_task=0, normalizer_store="libero")
+    )
     assert other["tasks"]["PushCube-v1"]["runs"] != a["tasks"]["PushCube-v1"]["runs"]
 
 
@@ -109,7 +130,11 @@ def test_the_default_limit_is_the_imitation_limit_not_the_registered_one():
     from fvla_rl.collectors.evaluation import PolicyEvaluator
     from fvla_rl.envs.maniskill import imitation_limit, registered_limit
 
-    assert registered_limit("PushCube") == 50 and imitation_limit("PushCube") == 100 and imitation_limit("PickCube-v1") == 100
+    assert (
+        registered_limit("PushCube") == 50
+        and imitation_limit("PushCube") == 100
+        and imitation_limit("PickCube-v1") == 100
+    )
     assert imitation_limit("StackCube") == 2 * registered_limit("StackCube")
     ev = PolicyEvaluator({"PushCube-v1": [1], "PickCube-v1": [1]}, resolution=32, workers=0, execute_steps=8)
     assert ev.limits == {"PushCube-v1": 100, "PickCube-v1": 100}
@@ -148,7 +173,9 @@ class _NoWorkers:
 
 
 def _store(tmp_path, make_episode, render, name="store"):
-    store = EpisodeStore.create(tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=100))
+    store = EpisodeStore.create(
+        tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=100)
+    )
     store.meta.render = render
     store.append_episode(make_episode(10, resolution=32), task="PushCube-v1", seed=0)
     store.close()
@@ -164,15 +191,17 @@ def no_workers(monkeypatch):
     return _NoWorkers
 
 
-def test_a_store_rendered_on_a_gpu_is_refused_without_cuda_before_any_worker_starts(policy_dir, tmp_path, make_episode,
-                                                                                     monkeypatch, no_workers):
+def test_a_store_rendered_on_a_gpu_is_refused_without_cuda_before_any_worker_starts(
+    policy_dir, tmp_path, make_episode, monkeypatch, no_workers
+):
     import fvla_rl.envs.maniskill as ms
     from fvla_rl.collectors.evaluation import RenderMismatchError
 
     monkeypatch.setattr(ms, "software_rendering", lambda: True)  # this machine: no CUDA
     store = _store(tmp_path, make_episode, {"lite_wrist_camera": False, "render_backend": "sapien_cuda"})
-    with pytest.raises(RenderMismatchError, match="render_backend=sapien_cuda .*renders with sapien_cpu.*"
-                                                  "allow_render_mismatch=true"):
+    with pytest.raises(
+        RenderMismatchError, match="render_backend=sapien_cuda .*renders with sapien_cpu.*allow_render_mismatch=true"
+    ):
         evaluate(cfg(policy_dir, tmp_path / "runs", store=store))
     assert no_workers.built == [] and not (tmp_path / "runs").exists()
 
@@ -190,7 +219,9 @@ def test_the_workers_render_as_the_store_records(policy_dir, tmp_path, make_epis
     assert saved["render"] == recorded
 
 
-def test_a_store_without_render_settings_evaluates_with_this_machines_defaults(policy_dir, tmp_path, make_episode, no_workers):
+def test_a_store_without_render_settings_evaluates_with_this_machines_defaults(
+    policy_dir, tmp_path, make_episode, no_workers
+):
     from fvla_rl.envs.maniskill import render_settings
 
     store = _store(tmp_path, make_episode, None)
@@ -210,7 +241,11 @@ def test_a_real_evaluation_builds_its_envs_with_the_stores_wrist_camera(policy_d
     from fvla_rl.envs.maniskill import _stock_urdf, lite_wristcam_urdf
 
     for lite, urdf in ((False, _stock_urdf()), (True, lite_wristcam_urdf())):
-        store = _store(tmp_path, make_episode, {"lite_wrist_camera": lite, "render_backend": "sapien_cpu"}, name=f"s{lite}")
-        res = evaluate(cfg(policy_dir, tmp_path / f"r{lite}", store=store, episodes_per_task=1, max_steps=4, videos_per_task=0))
+        store = _store(
+            tmp_path, make_episode, {"lite_wrist_camera": lite, "render_backend": "sapien_cpu"}, name=f"s{lite}"
+        )
+        res = evaluate(
+            cfg(policy_dir, tmp_path / f"r{lite}", store=store, episodes_per_task=1, max_steps=4, videos_per_task=0)
+        )
         assert PandaWristCam.urdf_path == str(urdf) and res["render"]["lite_wrist_camera"] is lite
         assert res["tasks"]["PushCube-v1"]["runs"][0]["length"] == 4

@@ -10,9 +10,25 @@ import pytest
 
 
 def args(root):
-    return [sys.executable, "-m", "fvla_rl.stages.pipeline", f"root={root}", "tasks=[PushCube]", "episodes_per_task=3",
-            "workers=0", "resolution=32", "tokenizer_steps=4", "pretrain_steps=4", "align_steps=2", "eval_episodes=1", "reference_steps=3",
-            "execute_steps=8", "logger=none", "progress=false", f"hydra.run.dir={root}/hydra"]
+    return [
+        sys.executable,
+        "-m",
+        "fvla_rl.stages.pipeline",
+        f"root={root}",
+        "tasks=[PushCube]",
+        "episodes_per_task=3",
+        "workers=0",
+        "resolution=32",
+        "tokenizer_steps=4",
+        "pretrain_steps=4",
+        "align_steps=2",
+        "eval_episodes=1",
+        "reference_steps=3",
+        "execute_steps=8",
+        "logger=none",
+        "progress=false",
+        f"hydra.run.dir={root}/hydra",
+    ]
 
 
 @pytest.mark.slow
@@ -21,13 +37,28 @@ def test_pipeline_chains_every_stage_through_real_checkpoints_and_a_rerun_reuses
     first = subprocess.run(args(root), capture_output=True, text=True, timeout=1800)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     summary = json.loads((root / "summary.json").read_text())
-    assert set(summary["success"]) == {"demonstrator", "reference", "jvpm", "wo_jvpm"} and "overall" in summary["success"]["jvpm"]
+    assert (
+        set(summary["success"]) == {"demonstrator", "reference", "jvpm", "wo_jvpm"}
+        and "overall" in summary["success"]["jvpm"]
+    )
     assert summary["max_steps"] == {"PushCube-v1": 100}  # the imitation limit, recorded
-    for path in ("store/meta.json", "pretrain/default/model/config.json", "align/jvpm/model/config.json",
-                 "align/wo_jvpm/model/config.json", "reference/cnn/model/config.json", "evaluate/demonstrator/results.json",
-                 "evaluate/reference/results.json", "evaluate/jvpm/results.json", "evaluate/wo_jvpm/results.json"):
+    for path in (
+        "store/meta.json",
+        "pretrain/default/model/config.json",
+        "align/jvpm/model/config.json",
+        "align/wo_jvpm/model/config.json",
+        "reference/cnn/model/config.json",
+        "evaluate/demonstrator/results.json",
+        "evaluate/reference/results.json",
+        "evaluate/jvpm/results.json",
+        "evaluate/wo_jvpm/results.json",
+    ):
         assert (root / path).exists(), path
-    assert "closed-loop success" in first.stdout and "wo/ JVPM" in first.stdout and "demonstrator (ceiling)" in first.stdout
+    assert (
+        "closed-loop success" in first.stdout
+        and "wo/ JVPM" in first.stdout
+        and "demonstrator (ceiling)" in first.stdout
+    )
     again = subprocess.run(args(root), capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("reused") == 10
@@ -38,16 +69,35 @@ def test_a_sweep_trial_pipeline_reads_a_shared_store_and_can_leave_out_the_basel
     from fvla_rl.stages.pipeline import stage_overrides
 
     shared = tmp_path / "store"
-    cfg = compose_stage("pipeline", [f"root={tmp_path / 'trial_0'}", f"store={shared}", "baseline=false", "recon_weight=0.5",
-                                     "experiment=lam"])
+    cfg = compose_stage(
+        "pipeline",
+        [f"root={tmp_path / 'trial_0'}", f"store={shared}", "baseline=false", "recon_weight=0.5", "experiment=lam"],
+    )
     steps = stage_overrides(cfg)
-    assert list(steps) == ["pretrain", "align_jvpm", "reference", "evaluate_demonstrator", "evaluate_reference", "evaluate_jvpm"]
+    assert list(steps) == [
+        "pretrain",
+        "align_jvpm",
+        "reference",
+        "evaluate_demonstrator",
+        "evaluate_reference",
+        "evaluate_jvpm",
+    ]
     assert f"store={shared}" in steps["pretrain"] and "recon_weight=0.5" in steps["pretrain"]
     assert all(f"store={shared}" in o for o in steps.values()) and "experiment=lam" in steps["align_jvpm"]
     assert f"run_root={tmp_path / 'trial_0'}" in steps["pretrain"]
     full = stage_overrides(compose_stage("pipeline", [f"root={tmp_path / 'p'}"]))
-    assert list(full) == ["collect", "tokenizer", "pretrain", "align_jvpm", "align_wo_jvpm", "reference", "evaluate_demonstrator",
-                          "evaluate_reference", "evaluate_jvpm", "evaluate_wo_jvpm"]
+    assert list(full) == [
+        "collect",
+        "tokenizer",
+        "pretrain",
+        "align_jvpm",
+        "align_wo_jvpm",
+        "reference",
+        "evaluate_demonstrator",
+        "evaluate_reference",
+        "evaluate_jvpm",
+        "evaluate_wo_jvpm",
+    ]
     lean = stage_overrides(compose_stage("pipeline", [f"root={tmp_path / 'p'}", "references=false", "baseline=false"]))
     assert list(lean) == ["collect", "tokenizer", "pretrain", "align_jvpm", "evaluate_jvpm"]
     with pytest.raises(ValueError, match="vae_path"):
@@ -56,21 +106,34 @@ def test_a_sweep_trial_pipeline_reads_a_shared_store_and_can_leave_out_the_basel
 
 # --- the ablations' variant knobs (launchers/ablate_*.sh), built from explicit arguments (no YAML, no training)
 
+
 def test_default_knobs_add_no_override_so_existing_stages_json_stay_valid(tmp_path):
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
     steps = stage_overrides(PipelineConfig(root=str(tmp_path)))
     knobs = ("ablation=", "recon_frame=", "horizon=", "frames=", "model")
     assert not [o for overrides in steps.values() for o in overrides if o.startswith(knobs)]
-    assert list(steps) == ["collect", "tokenizer", "pretrain", "align_jvpm", "align_wo_jvpm", "reference", "evaluate_demonstrator",
-                           "evaluate_reference", "evaluate_jvpm", "evaluate_wo_jvpm"]
+    assert list(steps) == [
+        "collect",
+        "tokenizer",
+        "pretrain",
+        "align_jvpm",
+        "align_wo_jvpm",
+        "reference",
+        "evaluate_demonstrator",
+        "evaluate_reference",
+        "evaluate_jvpm",
+        "evaluate_wo_jvpm",
+    ]
 
 
 def test_sizes_reach_pretrain_and_both_students_and_no_other_stage(tmp_path):
     from fvla_rl.config import compose_stage
     from fvla_rl.stages.pipeline import stage_overrides
 
-    steps = stage_overrides(compose_stage("pipeline", [f"root={tmp_path}", "model.head_width=128", "model.backbone.patch_size=4"]))
+    steps = stage_overrides(
+        compose_stage("pipeline", [f"root={tmp_path}", "model.head_width=128", "model.backbone.patch_size=4"])
+    )
     sized = {name for name, overrides in steps.items() if "model.head_width=128" in overrides}
     assert sized == {"pretrain", "align_jvpm", "align_wo_jvpm"}
     assert all("model.backbone.patch_size=4" in steps[name] for name in sized)
@@ -80,8 +143,11 @@ def test_sizes_reach_pretrain_and_both_students_and_no_other_stage(tmp_path):
 def test_gating_variant_reaches_pretrain_only_as_the_group_letter(tmp_path):
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
-    steps = stage_overrides(PipelineConfig(root=str(tmp_path), store=str(tmp_path / "s"), ablation="c", seed=2,
-                                           baseline=False, references=False))
+    steps = stage_overrides(
+        PipelineConfig(
+            root=str(tmp_path), store=str(tmp_path / "s"), ablation="c", seed=2, baseline=False, references=False
+        )
+    )
     assert list(steps) == ["pretrain", "align_jvpm", "evaluate_jvpm"]
     assert "ablation=c" in steps["pretrain"] and "seed=2" in steps["pretrain"] and "seed=2" in steps["align_jvpm"]
     assert not any(o.startswith("ablation=") for o in steps["align_jvpm"] + steps["evaluate_jvpm"])
@@ -93,7 +159,13 @@ def test_variant_a_trains_no_teacher_and_reports_the_wo_jvpm_student(tmp_path):
     from fvla_rl.stages.pipeline import PipelineConfig, make_summary, stage_overrides
 
     cfg = PipelineConfig(root=str(tmp_path), store=str(tmp_path / "s"), ablation="a")
-    assert list(stage_overrides(cfg)) == ["align_wo_jvpm", "reference", "evaluate_demonstrator", "evaluate_reference", "evaluate_wo_jvpm"]
+    assert list(stage_overrides(cfg)) == [
+        "align_wo_jvpm",
+        "reference",
+        "evaluate_demonstrator",
+        "evaluate_reference",
+        "evaluate_wo_jvpm",
+    ]
     with pytest.raises(ValueError, match="variant a is the baseline"):
         PipelineConfig(ablation="a", baseline=False)
     with pytest.raises(ValueError, match="variant letter"):
@@ -103,7 +175,9 @@ def test_variant_a_trains_no_teacher_and_reports_the_wo_jvpm_student(tmp_path):
         task = {"success_rate": s / n, "successes": s, "episodes": n, "ci95": [0.0, 1.0]}
         return {"tasks": {"PushCube-v1": task}, "overall": task, "max_steps": {"PushCube-v1": 100}}
 
-    summary = make_summary(cfg, {"align_wo_jvpm": {"seconds": 1.0}}, {"reference": result(3, 10), "wo_jvpm": result(2, 10)})
+    summary = make_summary(
+        cfg, {"align_wo_jvpm": {"seconds": 1.0}}, {"reference": result(3, 10), "wo_jvpm": result(2, 10)}
+    )
     assert summary["student"] == "wo_jvpm" and summary["objective"] == 0.2
     assert summary["counts"]["wo_jvpm"] == {"PushCube-v1": [2, 10], "overall": [2, 10]}
     assert summary["config"]["ablation"] == "a" and summary["max_steps"] == {"PushCube-v1": 100}
@@ -115,7 +189,10 @@ def test_recon_frame_and_clip_strategy_reach_every_stage_that_builds_or_reads_cl
     steps = stage_overrides(PipelineConfig(root=str(tmp_path), recon_frame="last", horizon=9, frames=5))
     for step in ("tokenizer", "pretrain"):
         assert {"recon_frame=last", "horizon=9", "frames=5"} <= set(steps[step]), step
-    for step in ("align_jvpm", "align_wo_jvpm"):  # both students: their token count follows the clip; recon_frame is the teacher's
+    for step in (
+        "align_jvpm",
+        "align_wo_jvpm",
+    ):  # both students: their token count follows the clip; recon_frame is the teacher's
         assert {"horizon=9", "frames=5"} <= set(steps[step]) and "recon_frame=last" not in steps[step], step
     for step in ("collect", "reference", "evaluate_jvpm", "evaluate_demonstrator"):
         assert not any(o.startswith(("horizon=", "frames=", "recon_frame=")) for o in steps[step]), step

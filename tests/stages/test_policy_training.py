@@ -10,12 +10,25 @@ from fvla_rl.stages.policy_training import PolicyTrainConfig, dropped_proprio, m
 
 
 def _normalizer(mean: float) -> Normalizer:
-    action = {"mean": [0.0] * 2, "std": [1.0] * 2, "q01": [-1.0] * 2, "q99": [1.0] * 2, "min": [-1.0] * 2, "max": [1.0] * 2}
+    action = {
+        "mean": [0.0] * 2,
+        "std": [1.0] * 2,
+        "q01": [-1.0] * 2,
+        "q99": [1.0] * 2,
+        "min": [-1.0] * 2,
+        "max": [1.0] * 2,
+    }
     return Normalizer.from_stats("mean_std", action, {"mean": [mean] * 3, "std": [2.0] * 3})
 
 
 def _batch(n: int, store_index=None) -> TensorDict:
-    td = TensorDict({keys.PIXELS: torch.zeros(n, 2, 3, 8, 8, dtype=torch.uint8), keys.PROPRIO: torch.arange(n * 3.0).view(n, 3) + 10}, [n])
+    td = TensorDict(
+        {
+            keys.PIXELS: torch.zeros(n, 2, 3, 8, 8, dtype=torch.uint8),
+            keys.PROPRIO: torch.arange(n * 3.0).view(n, 3) + 10,
+        },
+        [n],
+    )
     if store_index is not None:
         td.set(keys.STORE_INDEX, torch.tensor(store_index))
     return td
@@ -30,7 +43,9 @@ def test_proprio_dropout_sets_that_fraction_of_training_samples_to_the_mean_and_
     dropped = (out[keys.PROPRIO] == 1.5).all(-1)
     kept = (out[keys.PROPRIO] == before[keys.PROPRIO]).all(-1)
     assert bool((dropped ^ kept).all()) and 150 < int(dropped.sum()) < 250  # each sample one or the other, about half
-    assert torch.allclose(norm.normalize_proprio(out[keys.PROPRIO][dropped]), torch.zeros(1))  # a dropped proprio reads 0
+    assert torch.allclose(
+        norm.normalize_proprio(out[keys.PROPRIO][dropped]), torch.zeros(1)
+    )  # a dropped proprio reads 0
     assert torch.equal(prepare(before.clone(), train=False)[keys.PROPRIO], before[keys.PROPRIO])
     off = make_prepare(PolicyTrainConfig(store="unused", shift=0), "cpu", torch.Generator().manual_seed(0))
     assert torch.equal(off(before.clone())[keys.PROPRIO], before[keys.PROPRIO])
@@ -58,7 +73,9 @@ def test_proprio_dropout_keeps_the_task_goal_that_no_view_shows():
     assert dropped_proprio(PolicyTrainConfig(store="unused"), mix(layout)) is None
     norm = _normalizer(mean=1.5)
     before = _batch(400)
-    out = make_prepare(cfg, "cpu", torch.Generator().manual_seed(0), norm, dropped_proprio(cfg, mix(layout)))(before.clone())
+    out = make_prepare(cfg, "cpu", torch.Generator().manual_seed(0), norm, dropped_proprio(cfg, mix(layout)))(
+        before.clone()
+    )
     assert torch.equal(out[keys.PROPRIO][:, 2], before[keys.PROPRIO][:, 2])
     dropped = (out[keys.PROPRIO][:, :2] == 1.5).all(-1)
     assert 150 < int(dropped.sum()) < 250

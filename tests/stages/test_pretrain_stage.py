@@ -29,8 +29,21 @@ def store(tmp_path_factory):
 
 
 def cfg(store, run_root, **kw):
-    base = dict(store=str(store), run_root=str(run_root), horizon=5, steps=12, batch_size=4, warmup_steps=2, val_every=4,
-                val_batches=1, checkpoint_every=4, log_every=2, logger="none", progress=False, threads=1)
+    base = dict(
+        store=str(store),
+        run_root=str(run_root),
+        horizon=5,
+        steps=12,
+        batch_size=4,
+        warmup_steps=2,
+        val_every=4,
+        val_batches=1,
+        checkpoint_every=4,
+        log_every=2,
+        logger="none",
+        progress=False,
+        threads=1,
+    )
     return PretrainConfig(**{**base, **kw})
 
 
@@ -42,7 +55,9 @@ def test_pretrain_trains_validates_and_writes_the_teachers_model(store, tmp_path
     res = pretrain(cfg(store, tmp_path, steps=30, lr=3e-3))
     rows = [json.loads(l) for l in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["train/loss"] < rows[0]["train/loss"]
-    assert {"val/loss_action", "val/loss_recon", "train/gate_0", "train/grad_norm", "time/samples_per_s"} <= set(rows[-1])
+    assert {"val/loss_action", "val/loss_recon", "train/gate_0", "train/grad_norm", "time/samples_per_s"} <= set(
+        rows[-1]
+    )
     split = json.loads((res.run_dir / "split.json").read_text())
     assert split["held_out_episodes"] and not set(split["held_out_episodes"]) & set(split["train_episodes"])
     assert (res.run_dir / "plots" / "train.png").exists() and (res.run_dir / "normalizer.json").exists()
@@ -55,9 +70,25 @@ def test_pretrain_trains_validates_and_writes_the_teachers_model(store, tmp_path
 def test_a_run_killed_mid_training_resumes_with_the_same_losses(store, tmp_path):
     straight = pretrain(cfg(store, tmp_path / "a"))
     want = losses(straight.run_dir)
-    args = [sys.executable, "-m", "fvla_rl.stages.pretrain", f"store={store}", f"run_root={tmp_path / 'b'}", "horizon=5", "steps=12",
-            "batch_size=4", "warmup_steps=2", "val_every=4", "val_batches=1", "checkpoint_every=4", "log_every=2", "logger=none",
-            "progress=false", "threads=1", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    args = [
+        sys.executable,
+        "-m",
+        "fvla_rl.stages.pretrain",
+        f"store={store}",
+        f"run_root={tmp_path / 'b'}",
+        "horizon=5",
+        "steps=12",
+        "batch_size=4",
+        "warmup_steps=2",
+        "val_every=4",
+        "val_batches=1",
+        "checkpoint_every=4",
+        "log_every=2",
+        "logger=none",
+        "progress=false",
+        "threads=1",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     run_dir = tmp_path / "b" / "pretrain" / "default"
     deadline = time.time() + 300
@@ -101,6 +132,7 @@ def test_a_store_without_a_latent_cache_says_how_to_build_it(tmp_path):
 
 # --- a mixture of two stores: the structured ManiSkill-like store and an imported LeRobot dataset
 
+
 @pytest.fixture(scope="module")
 def lerobot_store(store, tmp_path_factory):
     """The LeRobot v2.1 fixture imported at the store's 32x32 (two views, 7-D actions, 8-D state where the
@@ -118,7 +150,9 @@ def lerobot_store(store, tmp_path_factory):
 
 
 def mixed(store, lerobot_store, run_root, **kw):
-    return cfg(store, run_root, stores=[{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}], **kw)
+    return cfg(
+        store, run_root, stores=[{"path": str(store), "weight": 0.7}, {"path": str(lerobot_store), "weight": 0.3}], **kw
+    )
 
 
 def test_pretrain_on_two_stores_mixes_them_by_weight_and_keeps_each_stores_statistics(store, lerobot_store, tmp_path):
@@ -130,7 +164,10 @@ def test_pretrain_on_two_stores_mixes_them_by_weight_and_keeps_each_stores_stati
     assert rows[-1]["train/loss"] < rows[0]["train/loss"] and "val/loss_action" in rows[-1]
     stats = json.loads((res.run_dir / "normalizer.json").read_text())["stores"]
     assert [s["name"] for s in stats] == ["store", "lerobot"] and stats[0]["tasks"] == ["PickCube-v1"]
-    assert stats[1]["tasks"] == EpisodeStore.open(lerobot_store).meta.tasks and stats[1]["tasks"][0] == "pick_up_the_red_cube"
+    assert (
+        stats[1]["tasks"] == EpisodeStore.open(lerobot_store).meta.tasks
+        and stats[1]["tasks"][0] == "pick_up_the_red_cube"
+    )
     lows = [s["normalizer"]["metadata"]["action_low"] for s in stats]
     assert lows[0] != lows[1]  # the synthetic store's actions count 1..14, LeRobot's are uniform in [-1, 1]
     split = json.loads((res.run_dir / "split.json").read_text())["stores"]
@@ -139,7 +176,9 @@ def test_pretrain_on_two_stores_mixes_them_by_weight_and_keeps_each_stores_stati
     assert "store_normalizers" in extra and "normalizer" not in extra and len(extra["stores"]) == 2
 
 
-def test_a_mixture_interrupted_after_a_checkpoint_resumes_with_the_same_losses(store, lerobot_store, tmp_path, monkeypatch, capsys):
+def test_a_mixture_interrupted_after_a_checkpoint_resumes_with_the_same_losses(
+    store, lerobot_store, tmp_path, monkeypatch, capsys
+):
     import gc
 
     import fvla_rl.runs.train as train_mod
@@ -164,5 +203,7 @@ def test_a_mixture_interrupted_after_a_checkpoint_resumes_with_the_same_losses(s
 
 def test_a_second_store_without_a_cache_of_the_first_stores_tokenizer_gets_the_command(store, tmp_path):
     make_store(tmp_path / "bare")
-    with pytest.raises(FileNotFoundError, match=f"fvla tokenizer store={tmp_path / 'bare'} preset=wan2.2 pretrained_path="):
+    with pytest.raises(
+        FileNotFoundError, match=f"fvla tokenizer store={tmp_path / 'bare'} preset=wan2.2 pretrained_path="
+    ):
         pretrain(cfg(store, tmp_path, stores=[{"path": str(store)}, {"path": str(tmp_path / "bare")}]))

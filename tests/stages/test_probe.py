@@ -70,12 +70,17 @@ def test_cli_writes_the_table_with_the_fit_split(store, tmp_path, capsys):
 
     vae_dir = tmp_path / "tok"
     torch.manual_seed(0)
-    build_tokenizer(TokenizerConfig("compact", allow_random=True, base_dim=8, decoder_base_dim=8)).vae.save_pretrained(vae_dir)
+    build_tokenizer(TokenizerConfig("compact", allow_random=True, base_dim=8, decoder_base_dim=8)).vae.save_pretrained(
+        vae_dir
+    )
     (vae_dir / "fit_report.json").write_text(json.dumps({"train_episodes": [0, 1, 2], "held_out_episodes": [3, 4, 5]}))
     assert main([str(store.path), "--tokenizer", str(vae_dir), "--stride", "3"]) == 0
     rep = json.loads((vae_dir / "probe.json").read_text())
     assert rep["held_out_episodes"] == [3, 4, 5] and rep["stride"] == 3
     assert "random_vae" in capsys.readouterr().out
-    assert main([str(store.path), "--tokenizer", str(vae_dir), "--holdout-fraction", "0.34", "--out", str(tmp_path / "o")]) == 0
+    assert (
+        main([str(store.path), "--tokenizer", str(vae_dir), "--holdout-fraction", "0.34", "--out", str(tmp_path / "o")])
+        == 0
+    )
     rep = json.loads((tmp_path / "o" / "probe.json").read_text())  # split_episodes' third, not the fit's split
     assert rep["held_out_episodes"] == [2, 5] and rep["train_episodes"] == [0, 1, 3, 4]

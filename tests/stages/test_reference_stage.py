@@ -15,9 +15,25 @@ from tests.stages.test_pretrain_stage import store  # noqa: F401  (the fixture)
 
 
 def cfg(store, run_root, **kw):
-    base = dict(store=str(store), run_root=str(run_root), steps=12, batch_size=4, warmup_steps=1, val_every=4, val_batches=1,
-                checkpoint_every=4, log_every=2, logger="none", progress=False, channels=[8, 16], view_features=16, width=32,
-                layers=1, window_stride=2, lr=3e-3)
+    base = dict(
+        store=str(store),
+        run_root=str(run_root),
+        steps=12,
+        batch_size=4,
+        warmup_steps=1,
+        val_every=4,
+        val_batches=1,
+        checkpoint_every=4,
+        log_every=2,
+        logger="none",
+        progress=False,
+        channels=[8, 16],
+        view_features=16,
+        width=32,
+        layers=1,
+        window_stride=2,
+        lr=3e-3,
+    )
     return ReferenceStageConfig(**{**base, **kw})
 
 
@@ -64,11 +80,20 @@ def test_the_w_and_wo_jvpm_students_and_the_reference_draw_the_same_windows(stor
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
 
     s = EpisodeStore.open(store)
-    tok = build_tokenizer(TokenizerConfig(preset="compact", pretrained_path=str(store / "tokenizer" / "compact"), clip_frames=5))
+    tok = build_tokenizer(
+        TokenizerConfig(preset="compact", pretrained_path=str(store / "tokenizer" / "compact"), clip_frames=5)
+    )
     draws = []
     for tokens in ("cache", "none"):
-        src = make_clip_source(s, tok, None, 8, 5, None, tokens, torch.Generator().manual_seed(3), pixels=True, stride=2)
-        draws.append([(b[keys.EPISODE].tolist(), b[keys.STEP].tolist(), b[keys.PIXELS]) for b in (src.sample() for _ in range(3))])
+        src = make_clip_source(
+            s, tok, None, 8, 5, None, tokens, torch.Generator().manual_seed(3), pixels=True, stride=2
+        )
+        draws.append(
+            [
+                (b[keys.EPISODE].tolist(), b[keys.STEP].tolist(), b[keys.PIXELS])
+                for b in (src.sample() for _ in range(3))
+            ]
+        )
     for (ea, sa, pa), (eb, sb, pb) in zip(*draws):
         assert ea == eb and sa == sb and all(x % 2 == 0 for x in sa) and torch.equal(pa, pb)
 
@@ -78,7 +103,10 @@ def _observation(b=2):
 
     from tensordict import TensorDict
 
-    td = TensorDict({keys.PIXELS: current_pixels(b)[..., :32, :32].contiguous(), keys.PROPRIO: torch.randn(b, PROPRIO_DIM)}, batch_size=[b])
+    td = TensorDict(
+        {keys.PIXELS: current_pixels(b)[..., :32, :32].contiguous(), keys.PROPRIO: torch.randn(b, PROPRIO_DIM)},
+        batch_size=[b],
+    )
     td[keys.INSTRUCTION] = ["push the cube"] * b
     return td
 
@@ -88,6 +116,19 @@ def test_the_reference_acts_through_fvla_evaluate(store, tmp_path):  # noqa: F81
     from fvla_rl.stages.evaluate import EvaluateConfig, evaluate
 
     model = reference(cfg(store, tmp_path, steps=4)).model_dir
-    res = evaluate(EvaluateConfig(policy=str(model), store=None, tasks=["PushCube"], resolution=32, episodes_per_task=1, execute_steps=4,
-                                  max_steps=12, workers=0, videos_per_task=0, run_root=str(tmp_path), progress=False))
+    res = evaluate(
+        EvaluateConfig(
+            policy=str(model),
+            store=None,
+            tasks=["PushCube"],
+            resolution=32,
+            episodes_per_task=1,
+            execute_steps=4,
+            max_steps=12,
+            workers=0,
+            videos_per_task=0,
+            run_root=str(tmp_path),
+            progress=False,
+        )
+    )
     assert res["tasks"]["PushCube-v1"]["runs"][0]["length"] == 12 and res["max_steps"] == {"PushCube-v1": 12}

@@ -22,9 +22,26 @@ def policy_dir(tmp_path_factory):
 
 
 def cfg(policy_dir, run_root, **kw):
-    base = dict(policy=str(policy_dir), store=None, task="PushCube", resolution=32, max_steps=12, execute_steps=4,
-                iterations=3, workers=2, frames_per_batch=8, epochs=2, minibatch_size=8, lr=0.02, critic_warmup=1, eval_episodes=0,
-                checkpoint_every=1, run_root=str(run_root), logger="csv", progress=False)
+    base = dict(
+        policy=str(policy_dir),
+        store=None,
+        task="PushCube",
+        resolution=32,
+        max_steps=12,
+        execute_steps=4,
+        iterations=3,
+        workers=2,
+        frames_per_batch=8,
+        epochs=2,
+        minibatch_size=8,
+        lr=0.02,
+        critic_warmup=1,
+        eval_episodes=0,
+        checkpoint_every=1,
+        run_root=str(run_root),
+        logger="csv",
+        progress=False,
+    )
     return RLConfig(**{**base, **kw})
 
 
@@ -58,7 +75,8 @@ def test_an_unknown_task_and_impossible_settings_are_refused_before_anything_sta
 
 
 def test_the_chunk_envs_render_as_the_store_records_and_a_gpu_rendered_store_is_refused_without_cuda(
-        policy_dir, tmp_path, make_episode, monkeypatch):
+    policy_dir, tmp_path, make_episode, monkeypatch
+):
     import fvla_rl.collectors.pool as pool
     import fvla_rl.collectors.rollouts as rollouts
     import fvla_rl.envs.maniskill as ms
@@ -66,7 +84,9 @@ def test_the_chunk_envs_render_as_the_store_records_and_a_gpu_rendered_store_is_
     from fvla_rl.data.store import EpisodeStore, StoreMeta
 
     def store_rendered(name, render):
-        s = EpisodeStore.create(tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=50))
+        s = EpisodeStore.create(
+            tmp_path / name, StoreMeta(resolution=32, control_mode="pd_ee_delta_pose", max_frames=50)
+        )
         s.meta.render = render
         s.append_episode(make_episode(5, resolution=32), task="PushCube-v1", seed=0)
         s.close()
@@ -98,7 +118,9 @@ def test_per_head_defaults_fill_the_fields_left_null_and_a_given_value_wins(poli
     assert policy_head(policy_dir) == "flow"
     unset = cfg(policy_dir, tmp_path, lr=None)
     assert head_settings(unset, "flow") == HEAD_DEFAULTS["flow"] and head_settings(unset, "oft") == HEAD_DEFAULTS["oft"]
-    assert HEAD_DEFAULTS["flow"].clip_epsilon < HEAD_DEFAULTS["oft"].clip_epsilon  # the chain's ratio is clipped tighter
+    assert (
+        HEAD_DEFAULTS["flow"].clip_epsilon < HEAD_DEFAULTS["oft"].clip_epsilon
+    )  # the chain's ratio is clipped tighter
     given = head_settings(cfg(policy_dir, tmp_path, lr=0.02, clip_epsilon=0.3, init_std=0.2), "flow")
     assert (given.lr, given.clip_epsilon, given.init_std) == (0.02, 0.3, 0.2)
     actor = load_actor(unset, "PushCube-v1")  # the actor starts at the head's noise scale
@@ -114,7 +136,9 @@ def test_the_noise_scale_has_its_own_optimizer_group_and_moves_after_one_update(
     from fvla_rl.stages.rl import load_actor, make_optimizer
     from tests.models.test_stochastic import observation
 
-    run = cfg(policy_dir, tmp_path, lr=1e-12, sigma_lr=1e-2, critic_lr=1e-3, weight_decay=0.1)  # the student barely moves
+    run = cfg(
+        policy_dir, tmp_path, lr=1e-12, sigma_lr=1e-2, critic_lr=1e-3, weight_decay=0.1
+    )  # the student barely moves
     actor = load_actor(run, "PushCube-v1")
     opt, clip = make_optimizer(actor, run, head_settings_of(run))
     groups = {g["name"]: g for g in opt.param_groups}
@@ -145,7 +169,9 @@ def head_settings_of(run):
     return head_settings(run, policy_head(run.policy))
 
 
-def test_seeded_workers_draw_the_same_noise_in_a_repeated_run_and_different_noise_per_worker_and_resume(policy_dir, tmp_path):
+def test_seeded_workers_draw_the_same_noise_in_a_repeated_run_and_different_noise_per_worker_and_resume(
+    policy_dir, tmp_path
+):
     from fvla_rl import keys
     from fvla_rl.stages.rl import noise_seed, worker_actor
     from tests.models.test_stochastic import observation
@@ -162,7 +188,8 @@ def test_seeded_workers_draw_the_same_noise_in_a_repeated_run_and_different_nois
 
 
 def test_training_and_both_evaluations_share_one_episode_limit_and_each_worker_gets_its_own_noise_seed(
-        policy_dir, tmp_path, monkeypatch):
+    policy_dir, tmp_path, monkeypatch
+):
     import fvla_rl.collectors.evaluation as evaluation
     import fvla_rl.collectors.pool as pool
     import fvla_rl.collectors.rollouts as rollouts
@@ -179,7 +206,11 @@ def test_training_and_both_evaluations_share_one_episode_limit_and_each_worker_g
             evaluators.append(self)
 
         def __call__(self, policy_dir, **kw):
-            return {"overall": {"success_rate": 0.0, "mean_length": 1.0, "ci95": [0.0, 1.0]}, "tasks": {}, "seconds": 0.0}
+            return {
+                "overall": {"success_rate": 0.0, "mean_length": 1.0, "ci95": [0.0, 1.0]},
+                "tasks": {},
+                "seconds": 0.0,
+            }
 
         def close(self):
             pass
@@ -200,7 +231,9 @@ def test_training_and_both_evaluations_share_one_episode_limit_and_each_worker_g
         assert [f.args[2:] for f in factories] == [(0, 0), (1, 0)]  # (worker, iteration the run started at)
 
 
-def test_the_learner_state_checkpoints_its_counters_in_the_layout_every_run_wrote_and_resumes_them(policy_dir, tmp_path):
+def test_the_learner_state_checkpoints_its_counters_in_the_layout_every_run_wrote_and_resumes_them(
+    policy_dir, tmp_path
+):
     from fvla_rl.runs.checkpoint import load_checkpoint
     from fvla_rl.stages.rl import load_actor, make_state
 
@@ -223,7 +256,9 @@ def test_the_learner_state_checkpoints_its_counters_in_the_layout_every_run_wrot
 
 
 @pytest.mark.slow
-def test_ppo_with_two_ray_workers_pushes_weights_every_iteration_and_recomputes_the_workers_log_probs(policy_dir, tmp_path):
+def test_ppo_with_two_ray_workers_pushes_weights_every_iteration_and_recomputes_the_workers_log_probs(
+    policy_dir, tmp_path
+):
     res = rl(cfg(policy_dir, tmp_path, eval_episodes=1, eval_workers=0))
     it = [r for r in rows(res.run_dir) if "rl/policy_version" in r]
     assert [r["step"] for r in it] == [1, 2, 3]

@@ -44,8 +44,22 @@ def make_store(path) -> EpisodeStore:
 
 
 def tiny(store, **kw) -> TokenizerStageConfig:
-    base = dict(store=str(store), horizon=5, fit_frames=None, steps=40, batch_size=2, lr=3e-3, base_dim=8, decoder_base_dim=8,
-                eval_clips=2, cache_stride=2, cache_batch_size=8, cache_dtype="float32", progress=False, threads=0)
+    base = dict(
+        store=str(store),
+        horizon=5,
+        fit_frames=None,
+        steps=40,
+        batch_size=2,
+        lr=3e-3,
+        base_dim=8,
+        decoder_base_dim=8,
+        eval_clips=2,
+        cache_stride=2,
+        cache_batch_size=8,
+        cache_dtype="float32",
+        progress=False,
+        threads=0,
+    )
     return TokenizerStageConfig(**{**base, **kw})
 
 
@@ -57,9 +71,12 @@ def fitted(tmp_path_factory):
 
 
 def test_fitted_tokenizer_loads_through_the_wan22_path_with_identical_latents(fitted):
-    clip = ClipSampler(EpisodeStore.open(fitted.out.parent.parent), batch_size=3, horizon=5,
-                       generator=torch.Generator().manual_seed(0)).sample()[keys.CLIP_PIXELS]
-    as_wan = build_tokenizer(TokenizerConfig("wan2.2", pretrained_path=str(fitted.out), clip_frames=5))  # the paper preset's loader
+    clip = ClipSampler(
+        EpisodeStore.open(fitted.out.parent.parent), batch_size=3, horizon=5, generator=torch.Generator().manual_seed(0)
+    ).sample()[keys.CLIP_PIXELS]
+    as_wan = build_tokenizer(
+        TokenizerConfig("wan2.2", pretrained_path=str(fitted.out), clip_frames=5)
+    )  # the paper preset's loader
     as_compact = build_tokenizer(TokenizerConfig("compact", pretrained_path=str(fitted.out), clip_frames=5))
     for tok in (as_wan, as_compact):
         torch.testing.assert_close(tok(clip), fitted.tokenizer(clip), rtol=0, atol=0)
@@ -69,7 +86,9 @@ def test_fitted_tokenizer_loads_through_the_wan22_path_with_identical_latents(fi
 def test_fit_report_holds_psnr_and_held_out_psnr_improves(fitted):
     report = json.loads((fitted.out / "fit_report.json").read_text())
     assert fitted.fitted and report["steps"] == 40 and report["store_frames"] == EPISODES * LENGTH
-    assert report["held_out_episodes"] == [3] and 3 not in report["train_episodes"]  # every 4th id (split_episodes, 0.25)
+    assert (
+        report["held_out_episodes"] == [3] and 3 not in report["train_episodes"]
+    )  # every 4th id (split_episodes, 0.25)
     # measured 8.9 -> 11.9 dB held out (train 15.7 dB): four training episodes generalise only coarsely
     assert report["psnr_held_out_db"] > report["psnr_held_out_before_db"] + 1.5, report
     assert report["psnr_train_db"] > report["psnr_held_out_before_db"]
@@ -84,8 +103,11 @@ def test_fit_report_holds_psnr_and_held_out_psnr_improves(fitted):
 def test_cached_clip_sampler_returns_the_tokens_of_the_sampled_windows(fitted):
     store = EpisodeStore.open(fitted.out.parent.parent)
     assert fitted.cache.path.parent == store.path / "latents" and len(fitted.cache) == EPISODES * 7  # starts 0,2,..,12
-    cached = CachedClipSampler(ClipSampler(store, batch_size=3, horizon=5, pixels=False,
-                                           generator=torch.Generator().manual_seed(1)), fitted.cache, store)
+    cached = CachedClipSampler(
+        ClipSampler(store, batch_size=3, horizon=5, pixels=False, generator=torch.Generator().manual_seed(1)),
+        fitted.cache,
+        store,
+    )
     batch = cached.sample()
     # 2 views x 2 latent frames x (32/16)^2 = 16 tokens of 48 channels; first-frame target: 2 x 1 x 4 = 8
     assert batch[keys.CLIP_TOKENS].shape == (3, 16, 48) and batch[keys.RECON_TARGET].shape == (3, 8, 48)
@@ -137,7 +159,9 @@ def test_config_composes_with_hydra():
 
 def test_wan22_preset_loads_pretrained_weights_evaluates_and_shares_the_cache(fitted, tmp_path):
     """preset=wan2.2 with a save_pretrained directory (here the fitted compact one: same loader) fits nothing."""
-    res = tokenizer_stage(tiny(fitted.out.parent.parent, preset="wan2.2", pretrained_path=str(fitted.out), out=str(tmp_path / "wan")))
+    res = tokenizer_stage(
+        tiny(fitted.out.parent.parent, preset="wan2.2", pretrained_path=str(fitted.out), out=str(tmp_path / "wan"))
+    )
     report = json.loads((tmp_path / "wan" / "eval_report.json").read_text())
     assert not res.fitted and (tmp_path / "wan" / "recon.png").exists()
     assert report["psnr_held_out_db"] == pytest.approx(fitted.report["psnr_held_out_db"], abs=1e-2)

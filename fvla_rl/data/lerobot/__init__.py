@@ -30,5 +30,14 @@ from fvla_rl.data.lerobot.video import ffmpeg_exe, to_square
 
 _ffmpeg_exe = ffmpeg_exe  # the name tests and scripts imported before the split
 
-__all__ = ["LeRobotFormatError", "SUPPORTED_VERSIONS", "build_parser", "ffmpeg_exe", "import_lerobot", "main",
-           "source_tag", "task_name", "to_square"]
+__all__ = [
+    "LeRobotFormatError",
+    "SUPPORTED_VERSIONS",
+    "build_parser",
+    "ffmpeg_exe",
+    "import_lerobot",
+    "main",
+    "source_tag",
+    "task_name",
+    "to_square",
+]

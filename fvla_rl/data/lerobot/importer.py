@@ -343,8 +343,13 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     )
     p.add_argument("root", help="dataset directory (holds meta/info.json)")
     p.add_argument("store", help="episode store directory (created, or appended to and resumed)")
-    p.add_argument("--views", nargs=2, metavar=("VIEW0", "VIEW1"), default=None,
-                   help="camera keys for view 0 (third-person) and view 1 (wrist)")
+    p.add_argument(
+        "--views",
+        nargs=2,
+        metavar=("VIEW0", "VIEW1"),
+        default=None,
+        help="camera keys for view 0 (third-person) and view 1 (wrist)",
+    )
     p.add_argument("--resolution", type=positive_int, default=128, help="square frame size in pixels (default 128)")
     p.add_argument("--max-episodes", type=positive_int, default=None, help="import only the first N episodes")
     p.add_argument("--control-mode", default="lerobot")

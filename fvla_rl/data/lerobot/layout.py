@@ -95,9 +95,7 @@ class Dataset:
             rel = self.info.get("video_path") or V30_VIDEO_PATH
             return self.root / rel.format(video_key=key, chunk_index=chunk, file_index=file)
         rel = self.info.get("video_path") or V21_VIDEO_PATH
-        return self.root / rel.format(
-            episode_chunk=ep.index // self.chunks_size, video_key=key, episode_index=ep.index
-        )
+        return self.root / rel.format(episode_chunk=ep.index // self.chunks_size, video_key=key, episode_index=ep.index)
 
     @property
     def chunks_size(self) -> int:
@@ -154,7 +152,11 @@ def load_dataset(root: Path, dataset_name: str | None) -> Dataset:
     root = Path(root).expanduser()
     info_path = root / INFO
     if not info_path.exists():
-        hint = "the directory does not exist" if not root.exists() else f"found: {sorted(p.name for p in root.iterdir())[:10]}"
+        hint = (
+            "the directory does not exist"
+            if not root.exists()
+            else f"found: {sorted(p.name for p in root.iterdir())[:10]}"
+        )
         raise LeRobotFormatError(
             f"{root} is not a LeRobot dataset: no {INFO} ({hint}). Point ROOT at the dataset's top directory "
             "(the one holding meta/, data/ and videos/)."
@@ -222,5 +224,3 @@ def load_dataset(root: Path, dataset_name: str | None) -> Dataset:
         ]
     episodes.sort(key=lambda e: e.index)
     return Dataset(root, name, version, info, fps, tasks, episodes)
-
-

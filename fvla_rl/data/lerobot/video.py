@@ -87,7 +87,13 @@ class VideoDecoder:
         return cap
 
     def read(
-        self, path: Path, start: int, count: int | None, fps: float, *, codec: str | None = None,
+        self,
+        path: Path,
+        start: int,
+        count: int | None,
+        fps: float,
+        *,
+        codec: str | None = None,
         size: tuple[int, int] | None = None,
     ) -> np.ndarray:
         """Frames ``start .. start+count-1`` (or to the end when ``count`` is None); may return fewer.
@@ -97,7 +103,11 @@ class VideoDecoder:
         import cv2
 
         if (
-            path not in self._ffmpeg_only and codec and codec.lower() in AV1_CODECS and size and min(size) > 0
+            path not in self._ffmpeg_only
+            and codec
+            and codec.lower() in AV1_CODECS
+            and size
+            and min(size) > 0
             and ffmpeg_exe() is not None
         ):
             if not path.exists():
@@ -199,5 +209,3 @@ def decode_images(ds: Dataset, table, key: str, data_file: Path) -> np.ndarray:
             raise LeRobotFormatError(f"cannot decode the image in row {i} of {data_file}, column {key}")
         out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     return np.stack(out)
-
-
