@@ -5,9 +5,12 @@ fvla pipeline [hydra overrides...]       the whole recipe at CPU scale: collect 
 fvla collect [hydra overrides...]        collect demos (conf/collect.yaml)
 fvla tokenizer [hydra overrides...]      fit/load the tokenizer, build the latent cache (conf/tokenizer.yaml)
 fvla pretrain [hydra overrides...]       joint visuomotor pretraining, runs/pretrain/<name> (conf/pretrain.yaml)
-fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name> (conf/align.yaml)
-fvla reference [hydra overrides...]      the plain CNN reference policy on the same data, runs/reference/<name> (conf/reference.yaml)
-fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name> (conf/evaluate.yaml)
+fvla align [hydra overrides...]          latent-alignment post-training of the student, runs/align/<name>
+                                         (conf/align.yaml)
+fvla reference [hydra overrides...]      the plain CNN reference policy on the same data, runs/reference/<name>
+                                         (conf/reference.yaml)
+fvla evaluate [hydra overrides...]       closed-loop ManiSkill episodes of a policy, runs/evaluate/<name>
+                                         (conf/evaluate.yaml)
 fvla rl [hydra overrides...]             PPO fine-tuning of a student on ManiSkill, runs/rl/<name> (conf/rl.yaml)
 fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object positions (held out)
 fvla analyze paac MODEL_DIR [...] --out DIR   Fig. 8: PAAC of the top-3 embedding neighbours (docs/analyses.md)

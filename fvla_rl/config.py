@@ -158,8 +158,10 @@ def error_line(exc: BaseException, stage: str, cfg: Any, overrides: list[str]) -
     if isinstance(exc, NonFiniteLossError) and isinstance(lr, (int, float)) and name and run_root:
         lower = f"{lr / 10:.3g}"
         return (
-            f"{Path(run_root) / stage / name}: {exc.what.rstrip('.')}. Lower the learning rate (lr={lr:g}) in a new run: "
-            f"{rerun_command(stage, overrides, lr=lower, name=f'{name}-lr{lower}')} (or check the data: fvla store-summary)"
+            f"{Path(run_root) / stage / name}: {exc.what.rstrip('.')}. "
+            f"Lower the learning rate (lr={lr:g}) in a new run: "
+            f"{rerun_command(stage, overrides, lr=lower, name=f'{name}-lr{lower}')} "
+            "(or check the data: fvla store-summary)"
         )
     return str(exc)
 

@@ -1,4 +1,5 @@
-"""Plots for a person to look at: a loss curve, and clips above their reconstructions (cv2 / matplotlib, imported when used)."""
+"""Plots for a person to look at: a loss curve, and clips above their reconstructions (cv2 / matplotlib, imported when
+used)."""
 
 from __future__ import annotations
 

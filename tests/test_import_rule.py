@@ -187,7 +187,10 @@ def test_the_check_resolves_relative_imports_skips_type_checking_blocks_and_refu
 
 
 def test_the_layer_table_is_read_from_the_page():
-    doc = f"{SECTION}\n\n| layer | parts | what |\n| --- | --- | --- |\n| 0 | `keys` `atomic` | leaves |\n| 1 | `data` | nouns |\n\n## Next"
+    doc = (
+        f"{SECTION}\n\n| layer | parts | what |\n| --- | --- | --- |\n"
+        "| 0 | `keys` `atomic` | leaves |\n| 1 | `data` | nouns |\n\n## Next"
+    )
     assert read_layers(doc) == [("keys", "atomic"), ("data",)]
 
 

@@ -230,7 +230,8 @@ def label(key: Variant | str, table: str) -> str:
 # --- reading the sweeps ---------------------------------------------------------------------------------------------
 @dataclass
 class Sample:
-    """One evaluated row of one trial: ``key`` (a :class:`Variant`, or the reference / demonstrator) at a training seed."""
+    """One evaluated row of one trial: ``key`` (a :class:`Variant`, or the reference / demonstrator) at a training
+    seed."""
 
     key: Variant | str
     seed: int
@@ -397,7 +398,8 @@ def infer_table(keys: list[Variant]) -> str:
 
 
 def build_table(trials: Trials, table: str | None = None) -> dict:
-    """Group ``trials`` by variant over training seeds: the table as a JSON-ready dict (``format_markdown`` prints it)."""
+    """Group ``trials`` by variant over training seeds: the table as a JSON-ready dict (``format_markdown`` prints
+    it)."""
     variants = [s.key for s in trials.samples if isinstance(s.key, Variant)]
     variants += [k for u in trials.unfinished for k in expected_keys(u["config"]) if isinstance(k, Variant)]
     table = table or infer_table(variants)
@@ -413,7 +415,8 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             if s.key == DEMONSTRATOR:
                 if s.overall != slot[seed].overall:
                     warnings.append(
-                        f"the demonstrator's repeated evaluations differ ({slot[seed].overall[0]}/{slot[seed].overall[1]} "
+                        "the demonstrator's repeated evaluations differ "
+                        f"({slot[seed].overall[0]}/{slot[seed].overall[1]} "
                         f"in {slot[seed].source}, {s.overall[0]}/{s.overall[1]} in {s.source}): the first is shown"
                     )
             else:
@@ -511,10 +514,10 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
 
 OURS = (
     "ManiSkill3 at this repository's scale: closed-loop success of each row's policy on the same held-out test seeds "
-    "(evaluate's 100000.. for every trial, whatever its training seed), pooled over the training seeds with a 95% Wilson "
-    "interval. The interval treats the pooled episodes as independent; the per-seed rates and their spread show how far "
-    "training seeds alone move a variant. Two variants differ when their intervals do not overlap; read each against the "
-    "reference CNN (what this data and evaluator allow a plain policy) and the demonstrator (the ceiling)."
+    "(evaluate's 100000.. for every trial, whatever its training seed), pooled over the training seeds with a 95% "
+    "Wilson interval. The interval treats the pooled episodes as independent; the per-seed rates and their spread show "
+    "how far training seeds alone move a variant. Two variants differ when their intervals do not overlap; read each "
+    "against the reference CNN (what this data and evaluator allow a plain policy) and the demonstrator (the ceiling)."
 )
 
 
@@ -533,7 +536,8 @@ def format_markdown(t: dict) -> str:
     lines = [
         f"# Ablation `{t['table']}`: {t['title']}, beside the paper's {paper['source']}",
         "",
-        f"Ours: {t['ours']} Tasks {', '.join(t['tasks']) or '-'}; {'/'.join(map(str, t['eval_episodes_per_task'])) or '?'} "
+        f"Ours: {t['ours']} Tasks {', '.join(t['tasks']) or '-'}; "
+        f"{'/'.join(map(str, t['eval_episodes_per_task'])) or '?'} "
         f"test episodes per task and trial; training seeds {', '.join(map(str, t['seeds'])) or '-'}. "
         f"Sweeps: {', '.join(t['sweeps'])}.",
         "",

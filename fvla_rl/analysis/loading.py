@@ -43,7 +43,8 @@ def read_json(path: Path) -> dict:
 
 
 def held_out_episodes(store: EpisodeStore, run: Path | None, holdout_fraction: float | None) -> tuple[list[int], str]:
-    """The held-out episode ids of ``store`` for a model: its run's split (one store or a mixture), else split_episodes."""
+    """The held-out episode ids of ``store`` for a model: its run's split (one store or a mixture), else
+    split_episodes."""
     from fvla_rl.data.clips import split_episodes
     from fvla_rl.stages.policy_training import PolicyTrainConfig
 
@@ -188,14 +189,16 @@ def teacher_source(entry: ModelEntry):
     tokens, want = cache.meta["shapes"][keys.CLIP_TOKENS][0], teacher_tokens(entry)
     if tokens != want:
         raise AnalysisError(
-            f"the latent cache {cache.path} holds {tokens} tokens a window, the teacher {entry.directory} reads {want}: "
+            f"the latent cache {cache.path} holds {tokens} tokens a window, "
+            f"the teacher {entry.directory} reads {want}: "
             "it was pretrained on clips of another geometry (--horizon/--frames, resolution)."
         )
     return tok_dir, cache
 
 
 def default_labels(dirs: list[str]) -> list[str]:
-    """Each model directory's name, or its run's name for the generic ``model`` / ``model_best``; duplicates numbered."""
+    """Each model directory's name, or its run's name for the generic ``model`` / ``model_best``; duplicates
+    numbered."""
     names = [
         Path(d).resolve().parent.name if Path(d).resolve().name in ("model", "model_best") else Path(d).resolve().name
         for d in dirs

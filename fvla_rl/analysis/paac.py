@@ -141,7 +141,8 @@ def paac_matrix(d: torch.Tensor, sigma: float | None = None) -> torch.Tensor:
 
 
 def embedding_vectors(embeddings: torch.Tensor, pool: Pool = "flatten") -> torch.Tensor:
-    """``[N, ...] -> [N, F]`` float64: flattened, or (``pool="mean"``) averaged over the token axis of ``[N, tokens, width]``."""
+    """``[N, ...] -> [N, F]`` float64: flattened, or (``pool="mean"``) averaged over the token axis of
+    ``[N, tokens, width]``."""
     e = embeddings.detach().to(torch.float64).cpu()
     if pool == "mean" and e.ndim >= 3:
         e = e.mean(dim=1)
@@ -196,7 +197,8 @@ def random_neighbour_scores(
 
 
 def oracle_neighbour_scores(s: torch.Tensor, k: int = 3, exclude: torch.Tensor | None = None) -> torch.Tensor:
-    """The same statistic for the ``k`` neighbours with the highest PAAC ``[N * k]``: what a perfect embedding reaches."""
+    """The same statistic for the ``k`` neighbours with the highest PAAC ``[N * k]``: what a perfect embedding
+    reaches."""
     return _top_scores(s.to(torch.float64), s, k, exclude)
 
 

@@ -248,7 +248,8 @@ def embed(entry: ModelEntry, n: int, seed: int, holdout_fraction: float | None, 
     available = full_chunk_windows(entry.store, held, entry.stride, entry.chunk)
     if available.numel() < MIN_WINDOWS:
         raise AnalysisError(
-            f"only {available.numel()} held-out windows with a full {entry.chunk}-step action chunk in {entry.store.path} "
+            f"only {available.numel()} held-out windows with a full {entry.chunk}-step action chunk "
+            f"in {entry.store.path} "
             f"({len(held)} held-out episodes, stride {entry.stride}): PAAC needs at least {MIN_WINDOWS}; "
             f"collect more episodes, or pass --stride 1 or a larger --holdout-fraction."
         )
@@ -364,7 +365,8 @@ def main(argv=None) -> int:
     for r in rows:
         print(
             f"{r['label']:<16} {r['embedding']} N={r['windows']:<4} top-{a.k} PAAC mean {r['top_k_mean']:.3f} "
-            f"(chance {r['chance_mean']:.3f}, oracle {r['oracle_mean']:.3f})  spearman {r['spearman']:+.3f}  sigma {r['sigma']:.3g}"
+            f"(chance {r['chance_mean']:.3f}, oracle {r['oracle_mean']:.3f})  "
+            f"spearman {r['spearman']:+.3f}  sigma {r['sigma']:.3g}"
         )
     print(f"wrote {out / 'paac.json'} and {out / 'paac.png'}")
     return 0

@@ -116,10 +116,11 @@ def color_jitter(
 ) -> torch.Tensor:
     """Colour jitter of ``clip`` uint8 ``[B, T, V, 3, R, R]`` -> uint8, same shape.
 
-    One factor set per clip and view, shared over its T frames: brightness ``x * f``, contrast ``f x + (1 - f) mean(gray)``
-    (the frame's mean luma), saturation ``f x + (1 - f) gray``, each with ``f ~ U[1 - s, 1 + s]`` and clipped to [0, 1] as
-    torchvision does, then a hue rotation by ``U[-hue, hue]`` of a turn. The four uniforms are always drawn, so one
-    strength set to 0 leaves the other factors of the same generator unchanged; an op of strength 0 is skipped (exact).
+    One factor set per clip and view, shared over its T frames: brightness ``x * f``, contrast
+    ``f x + (1 - f) mean(gray)`` (the frame's mean luma), saturation ``f x + (1 - f) gray``, each with
+    ``f ~ U[1 - s, 1 + s]`` and clipped to [0, 1] as torchvision does, then a hue rotation by ``U[-hue, hue]`` of a
+    turn. The four uniforms are always drawn, so one strength set to 0 leaves the other factors of the same generator
+    unchanged; an op of strength 0 is skipped (exact).
     """
     _check_clip(clip)
     for name, s, top in (
@@ -152,7 +153,8 @@ def color_jitter(
 
 
 def gaussian_noise(clip: torch.Tensor, std: float = 0.05, generator: torch.Generator | None = None) -> torch.Tensor:
-    """``clip`` uint8 ``[B, T, V, 3, R, R]`` plus i.i.d. N(0, (255 std)²) per pixel, rounded and clipped -> uint8, same shape."""
+    """``clip`` uint8 ``[B, T, V, 3, R, R]`` plus i.i.d. N(0, (255 std)²) per pixel, rounded and clipped -> uint8, same
+    shape."""
     _check_clip(clip)
     if not 0.0 <= std <= 1.0:
         raise ValueError(f"Gaussian-noise std must be in [0, 1] (a fraction of the 0-255 range), got {std}")
@@ -200,7 +202,8 @@ def embedding_spread(clean: torch.Tensor) -> float:
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
-    """Mean of ``(pred - target)²`` ``[N, H, A]`` over the steps where ``mask [N, H]`` is True and every action dimension."""
+    """Mean of ``(pred - target)²`` ``[N, H, A]`` over the steps where ``mask [N, H]`` is True and every action
+    dimension."""
     return float(masked_mean((pred.double() - target.double()).pow(2), mask))
 
 
@@ -226,7 +229,8 @@ def action_metrics(
     """
     if not clean_pred.shape == perturbed_pred.shape == target.shape:
         raise ValueError(
-            f"chunks of different shapes: {tuple(clean_pred.shape)}, {tuple(perturbed_pred.shape)}, {tuple(target.shape)}"
+            f"chunks of different shapes: {tuple(clean_pred.shape)}, "
+            f"{tuple(perturbed_pred.shape)}, {tuple(target.shape)}"
         )
     c, p, t = clean_pred.double(), perturbed_pred.double(), target.double()
     origin, noise = masked_mse(c, t, mask), masked_mse(p, t, mask)
@@ -258,7 +262,8 @@ def robustness_metrics(
     target: torch.Tensor,
     mask: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """Every number of one model under one perturbation: embeddings ``[N, ...]``, chunks ``[N, H, A]``, ``mask [N, H]``."""
+    """Every number of one model under one perturbation: embeddings ``[N, ...]``, chunks ``[N, H, A]``,
+    ``mask [N, H]``."""
     mse = embedding_mse(clean_emb, perturbed_emb)
     spread = embedding_spread(clean_emb)
     per_window = (clean_emb.double() - perturbed_emb.double()).pow(2).flatten(1).mean(1)
@@ -281,8 +286,8 @@ def _fmt(x: float | None) -> str:
 
 
 def markdown_table(rows: list[dict], paper: dict[str, dict[str, float]] = PAPER_TABLE_14) -> str:
-    """One row per (model, perturbation) of ``rows`` (each with ``label``, ``variant``, ``perturbation``, ``windows`` and
-    the metrics), then the paper's Table 14 rows (``paper``) under the same columns."""
+    """One row per (model, perturbation) of ``rows`` (each with ``label``, ``variant``, ``perturbation``, ``windows``
+    and the metrics), then the paper's Table 14 rows (``paper``) under the same columns."""
     head = [
         "perturbation",
         "model",

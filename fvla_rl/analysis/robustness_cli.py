@@ -160,7 +160,8 @@ def check_geometry(entry: ModelEntry, tok_dir: str, tokenizer) -> None:
     have, want = (layout.num_tokens, tokenizer.token_dim), (teacher_tokens(entry), entry.raw["config"]["token_dim"])
     if have != want:
         raise AnalysisError(
-            f"the tokenizer {tok_dir} makes {have[0]} tokens of width {have[1]} of a {tokenizer.clip_frames}-frame clip "
+            f"the tokenizer {tok_dir} makes {have[0]} tokens of width {have[1]} "
+            f"of a {tokenizer.clip_frames}-frame clip "
             f"of {entry.store.path}, the model {entry.directory} reads {want[0]} of width {want[1]}: it was pretrained "
             "on clips of another geometry (pass the pretraining run's --horizon/--frames, or its store)."
         )
@@ -211,7 +212,8 @@ def predict(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(M_f ``[N, N_m, D]``, predicted chunk ``[N, H, A]``, normalised units) of ``tokens [N, N_tok, C]``.
 
-    A flow head integrates from ``noise [N, H, A]`` (the same for clean and perturbed tokens); the OFT head is deterministic.
+    A flow head integrates from ``noise [N, H, A]`` (the same for clean and perturbed tokens); the OFT head is
+    deterministic.
     """
     from fvla_rl.models.heads import FlowMatchingHead
 
@@ -396,7 +398,8 @@ def main(argv=None) -> int:
         unknown = [n for n in names if n not in robustness.PERTURBATIONS]
         if unknown or not names or len(set(names)) != len(names):
             raise AnalysisError(
-                f"--perturbations must name distinct perturbations of {', '.join(robustness.PERTURBATIONS)}, got {a.perturbations!r}."
+                f"--perturbations must name distinct perturbations of {', '.join(robustness.PERTURBATIONS)}, "
+                f"got {a.perturbations!r}."
             )
         if a.windows < MIN_WINDOWS or a.stride < 1 or a.batch_size < 1:
             raise AnalysisError(f"--windows must be at least {MIN_WINDOWS}, --stride and --batch-size at least 1.")
@@ -447,20 +450,20 @@ def main(argv=None) -> int:
             "paper_table_14": robustness.PAPER_TABLE_14,
             "seconds_tokenize": round(seconds_tok, 3),
             "seconds_total": round(time.perf_counter() - t_start, 3),
-            "note": "embedding_mse: mean (M_f clean - M_f perturbed)^2; origin/noise_action_mse: masked MSE of the clean/perturbed "
-            "prediction against the demonstration (normalised units, valid chunk steps); action_bias: noise - origin "
-            "action MSE (what the paper's Table 14 numbers are); prediction_shift_mse: MSE perturbed vs clean prediction; "
-            "embedding_mse_relative: embedding_mse / embedding_spread (the MSE between two windows' clean M_f). The "
-            "paper's columns are LAPA-style, Villa-X-style and FutureVLA, not the gating ablations.",
+            "note": "embedding_mse: mean (M_f clean - M_f perturbed)^2; origin/noise_action_mse: masked MSE of the "
+            "clean/perturbed prediction against the demonstration (normalised units, valid chunk steps); action_bias: "
+            "noise - origin action MSE (what the paper's Table 14 numbers are); prediction_shift_mse: MSE perturbed vs "
+            "clean prediction; embedding_mse_relative: embedding_mse / embedding_spread (the MSE between two windows' "
+            "clean M_f). The paper's columns are LAPA-style, Villa-X-style and FutureVLA, not the gating ablations.",
         },
     )
     text = (
         f"# Robustness to visual perturbations (paper Tab. 14)\n\n`{command}`\n\n"
         + "Perturbations: "
         + "; ".join(f"{n} ({', '.join(f'{k} {v:g}' for k, v in s.items())})" for n, s in perturbations.items())
-        + f"; seed {a.seed}. Action MSEs in normalised action units; Action Bias = Noise - Origin Action MSE (± its standard "
-        "error over windows). The paper's rows compare latent-action baselines with FutureVLA (strengths unstated), "
-        "not these ablations.\n\n" + table + "\n"
+        + f"; seed {a.seed}. Action MSEs in normalised action units; Action Bias = Noise - Origin Action MSE "
+        "(± its standard error over windows). The paper's rows compare latent-action baselines with FutureVLA "
+        "(strengths unstated), not these ablations.\n\n" + table + "\n"
     )
     atomic_write_text(out / "robustness.md", text)
     print(table)

@@ -134,7 +134,8 @@ def main(argv=None) -> None:
     saved = a - c
     print(
         f"preset cpu: batch {b}, {r}x{r} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens} tokens, M_f "
-        f"[{pre.student.adapter.num_queries}, {pre.jvpm.encoder.width}] {args.dtype}, {args.windows} windows, threads={torch.get_num_threads()}, "
+        f"[{pre.student.adapter.num_queries}, {pre.jvpm.encoder.width}] {args.dtype}, {args.windows} windows, "
+        f"threads={torch.get_num_threads()}, "
         f"{args.rounds} rounds x {args.steps} steps, |align_mse loop - cached| at step 1 = {mse:.2e}"
     )
     print_table(

@@ -95,7 +95,8 @@ def main(argv=None) -> None:
         ],
     )
     print(
-        f"ratio 2w/1w = {two / one:.2f} (target >= 1.7), overhead 1w vs raw = {100 * (1 - one / raw):.1f}% (target <= 10%)"
+        f"ratio 2w/1w = {two / one:.2f} (target >= 1.7), "
+        f"overhead 1w vs raw = {100 * (1 - one / raw):.1f}% (target <= 10%)"
     )
 
 

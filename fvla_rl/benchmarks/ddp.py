@@ -176,7 +176,10 @@ def main(argv=None) -> None:
         seq = sweep_seconds(a.store, steps, a.horizon, "basic", root / "basic")
         par = sweep_seconds(a.store, steps, a.horizon, "ray", root / "ray")
     print_table(
-        f"DDP and sweeps ({steps} steps, {a.batch} windows per process, cpu preset, one thread each; load {os.getloadavg()[0]:.1f})",
+        (
+            f"DDP and sweeps ({steps} steps, {a.batch} windows per process, cpu preset, one thread each; "
+            f"load {os.getloadavg()[0]:.1f})"
+        ),
         [
             ("pretrain, 1 process", one, "samples/s"),
             ("pretrain, 2 processes (DDP, gloo)", two, "samples/s"),

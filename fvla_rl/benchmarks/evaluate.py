@@ -118,7 +118,8 @@ def main(argv=None) -> None:
     same = all(results[1]["tasks"][t]["runs"] == results[2]["tasks"][t]["runs"] for t in results[1]["tasks"])
     steps = sum(r["length"] for t in results[1]["tasks"].values() for r in t["runs"])
     print(
-        f"\n| evaluate ({results[1]['overall']['episodes']} episodes, {steps} env steps) | seconds | episodes/s |\n| --- | ---: | ---: |"
+        f"\n| evaluate ({results[1]['overall']['episodes']} episodes, {steps} env steps) | seconds | episodes/s |\n"
+        "| --- | ---: | ---: |"
     )
     for w in (1, 2):
         print(f"| {w} Ray worker{'s' if w > 1 else ''} | {results[w]['seconds']:.1f} | {rate(w):.3f} |")

@@ -90,7 +90,8 @@ def main(argv=None) -> None:
     rb[keys.PROPRIO] = torch.randn(b, 18, generator=g)
     t_ref = time_call(lambda: bare_step(ref_loss, ropt, rb), reps)
     print(
-        f"preset cpu: batch {b}, {pre.resolution}x{pre.resolution} x {pre.tokenizer.clip_frames} frames, N={lay.num_tokens}, N_t={lay.num_target_tokens}, threads={torch.get_num_threads()}"
+        f"preset cpu: batch {b}, {pre.resolution}x{pre.resolution} x {pre.tokenizer.clip_frames} frames, "
+        f"N={lay.num_tokens}, N_t={lay.num_target_tokens}, threads={torch.get_num_threads()}"
     )
     print(f"pretrain step from cached tokens   : {t_cached * 1e3:8.1f} ms")
     print(f"pretrain step with VAE in the loop : {t_vae * 1e3:8.1f} ms")

@@ -43,7 +43,8 @@ import torch
 from fvla_rl.benchmarks.common import bare_step, count_flops, matmul_flops_per_s, time_call
 from fvla_rl.spans import Span, SpanRecorder
 
-STEP = "backward+step"  # backward, AdamW step, scheduler step and the finite-loss check (train_step less its forward and clipping)
+# backward, AdamW step, scheduler step and the finite-loss check (train_step less its forward and clipping)
+STEP = "backward+step"
 PHASES = ("sampling", "forward", STEP, "grad clip", "metrics", "logging", "validation", "checkpoint")
 
 
@@ -191,7 +192,8 @@ def main(argv=None) -> None:
     steps = args.steps or (20 if args.quick else 300)
     run_stage = args.model == "cpu" and not args.no_stage
     print(
-        f"preset {args.model}: batch {batch}, {preset.resolution}x{preset.resolution} x {preset.tokenizer.clip_frames} frames, "
+        f"preset {args.model}: batch {batch}, {preset.resolution}x{preset.resolution} x "
+        f"{preset.tokenizer.clip_frames} frames, "
         f"N={preset.layout.num_tokens}, N_t={preset.layout.num_target_tokens}, device {device}"
         + (" (bf16 autocast)" if device.type == "cuda" else f", threads={torch.get_num_threads()}")
         + f"; load average {load_average()}"
@@ -261,7 +263,8 @@ def main(argv=None) -> None:
                     f"{tuple(sample[key].shape)}: the bench store's geometry no longer matches the preset"
                 )
         print(
-            f"stage: {steps} steps in {loop_s:.1f} s of loop ({end_to_end:.1f} s end to end, with setup and the model save)"
+            f"stage: {steps} steps in {loop_s:.1f} s of loop "
+            f"({end_to_end:.1f} s end to end, with setup and the model save)"
         )
     after = reference() if run_stage else before
     t_bare, mm, big = ((x + y) / 2 for x, y in zip(before, after))
@@ -291,7 +294,8 @@ def main(argv=None) -> None:
     if run_stage:
         stage_achieved = flops / (batch / stage_sps)
         print(
-            f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% vs the bare step, {100 * inside:.1f}% from its own "
+            f"stage overhead = {100 * (1 - stage_sps / bare_sps):.1f}% vs the bare step, "
+            f"{100 * inside:.1f}% from its own "
             f"phases (target <= 10%), {mfu}; the stage's MFU = {100 * stage_achieved / mm:.1f}%"
         )
     else:

@@ -71,15 +71,17 @@ def format_results(results: dict) -> str:
         lo, hi = r["ci95"]
         limit = r.get("max_steps", "")
         lines.append(
-            f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}{r['episodes']:>10}{r['mean_length']:>10.1f}"
+            f"{task:<22}{r['success_rate']:>9.0%}{f'[{lo:.0%}, {hi:.0%}]':>16}"
+            f"{r['episodes']:>10}{r['mean_length']:>10.1f}"
             f"{limit:>7}"
         )
     return "\n".join(lines)
 
 
 def format_table(rows: dict[str, dict]) -> str:
-    """Several evaluations on the same seeds side by side: one row per policy (``{name: results}``), per task and overall
-    the success rate with its 95% interval and the episode count, then the episode limit(s) it was measured at."""
+    """Several evaluations on the same seeds side by side: one row per policy (``{name: results}``), per task and
+    overall the success rate with its 95% interval and the episode count, then the episode limit(s) it was measured
+    at."""
     tasks = list(dict.fromkeys(t for r in rows.values() for t in r["tasks"]))
 
     def cell(r):
@@ -207,8 +209,8 @@ class PolicyEvaluator:
         desc: str = "evaluate",
     ) -> dict:
         """Evaluate ``policy_dir``; ``on_video(task, seed, frames)`` receives the frames of the first
-        ``videos_per_task`` episodes of each task. ``policy_dir = "demonstrator"`` scores the motion planner instead (the
-        ceiling row of a table): a seed succeeds when its demonstration, re-executed in the policies' control mode,
+        ``videos_per_task`` episodes of each task. ``policy_dir = "demonstrator"`` scores the motion planner instead
+        (the ceiling row of a table): a seed succeeds when its demonstration, re-executed in the policies' control mode,
         reaches success within the episode limit (``length``: its steps, or the limit when it fails)."""
         import torch
         from tqdm.auto import tqdm

@@ -40,8 +40,8 @@ def make_ray_collector(
     ``sync`` each batch is ``[workers, frames_per_batch / workers]``, collected after the last weight push.
     ``policy_factory`` (instead of ``policy``): builds each worker's policy in the worker (nothing large is pickled;
     push the weights with ``update_policy_weights_`` before the first batch); a list gives one factory per worker, in
-    the order of ``env_fns`` (the RL stage seeds each worker's sampling noise so). ``trust_policy``: the policy reads and
-    writes a TensorDict itself (no wrapping by the collector)."""
+    the order of ``env_fns`` (the RL stage seeds each worker's sampling noise so). ``trust_policy``: the policy reads
+    and writes a TensorDict itself (no wrapping by the collector)."""
     from torchrl.collectors.distributed import RayCollector
 
     from fvla_rl.collectors.pool import init_ray

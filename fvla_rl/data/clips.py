@@ -114,7 +114,8 @@ def _episode_records(store: EpisodeStore, episodes: Sequence[int] | None):
     if unknown:
         raise StoreError(
             f"episode ids {unknown[:10]} are not in the store at {store.path} (it has {len(by_id)} episodes, ids "
-            f"{min(by_id, default=None)}..{max(by_id, default=None)}); pass ids from split_episodes(store) or store.meta.episodes."
+            f"{min(by_id, default=None)}..{max(by_id, default=None)}); "
+            "pass ids from split_episodes(store) or store.meta.episodes."
         )
     if len(set(map(int, episodes))) != len(episodes):
         raise ValueError("episodes lists an episode id more than once; pass each id once.")
@@ -122,7 +123,8 @@ def _episode_records(store: EpisodeStore, episodes: Sequence[int] | None):
 
 
 def window_starts(store: EpisodeStore, episodes: Sequence[int] | None = None, stride: int = 1) -> torch.Tensor:
-    """Storage rows ``[W]`` of the window starts ``episode start + k*stride`` (``k*stride < length``), episode by episode.
+    """Storage rows ``[W]`` of the window starts ``episode start + k*stride`` (``k*stride < length``), episode by
+    episode.
 
     Stride 1 is every frame of the selected episodes (``episodes``: ids; None = all); the latent
     cache of ``cache_stride`` s covers ``ceil(length / s)`` starts per episode.
@@ -136,7 +138,8 @@ def window_starts(store: EpisodeStore, episodes: Sequence[int] | None = None, st
 def gather_frames(
     frames: torch.Tensor, starts: torch.Tensor, offsets: torch.Tensor, ends: torch.Tensor
 ) -> torch.Tensor:
-    """``frames[min(starts[:, None] + offsets, ends[:, None] - 1)]`` as ``[B, len(offsets), ...]``, fast on uint8 memmaps.
+    """``frames[min(starts[:, None] + offsets, ends[:, None] - 1)]`` as ``[B, len(offsets), ...]``, fast on uint8
+    memmaps.
 
     ``ends [B]`` is each window's episode end (exclusive): frames past it repeat the last frame.
     Tensor advanced indexing of ``[N, V, 3, R, R]`` uint8 runs element by element (~600 windows/s for

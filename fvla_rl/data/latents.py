@@ -52,8 +52,8 @@ class WindowCache:
     The one on-disk format of :class:`LatentCache` (tokens of the frozen tokenizer) and
     :class:`fvla_rl.data.teacher_cache.TeacherCache` (M_f of the frozen teacher)::
 
-        <root>/<PREFIX><fingerprint>/meta.json        fingerprint, dtype, shapes {key: [...]}, shards [{file, rows, bytes}],
-                                                      windows, info
+        <root>/<PREFIX><fingerprint>/meta.json        fingerprint, dtype, shapes {key: [...]},
+                                                      shards [{file, rows, bytes}], windows, info
         <root>/<PREFIX><fingerprint>/ids.pt           window ids, int64 [W]
         <root>/<PREFIX><fingerprint>/shard-00000.pt   {key: [w, *shape]} for every key of ``shapes``
 
@@ -93,7 +93,8 @@ class WindowCache:
 
     @property
     def meta(self) -> dict:
-        """``meta.json`` (fingerprint, dtype, shapes, shards, windows, the builder's ``info``), checked against the files."""
+        """``meta.json`` (fingerprint, dtype, shapes, shards, windows, the builder's ``info``), checked against the
+        files."""
         if self._meta is None:
             if not self.exists:
                 raise FileNotFoundError(f"no {self.KIND} {self.fingerprint} at {self.path}: build it first")
@@ -129,7 +130,8 @@ class WindowCache:
         info: dict | None = None,
         total: int | None = None,
     ) -> int:
-        """Write ``(window_ids [B], {key: [B, ...]})`` batches as this cache (replacing any old one); returns the window count.
+        """Write ``(window_ids [B], {key: [B, ...]})`` batches as this cache (replacing any old one); returns the window
+        count.
 
         ``total`` (the number of windows to come, when known) lets the first batch check the free disk space.
         """
@@ -224,7 +226,8 @@ class WindowCache:
         return [w for w in torch.as_tensor(window_ids).reshape(-1).tolist() if w not in idx]
 
     def get(self, window_ids: torch.Tensor, fields: Sequence[str] | None = None):
-        """``window_ids [B]`` -> TensorDict of the stored ``fields`` (None: all, e.g. ``clip_tokens [B, N, C]``), as float32."""
+        """``window_ids [B]`` -> TensorDict of the stored ``fields`` (None: all, e.g. ``clip_tokens [B, N, C]``), as
+        float32."""
         from tensordict import TensorDict
 
         idx = self.index
@@ -254,7 +257,8 @@ def _check_free_space(path: Path, needed: int, cache: WindowCache) -> None:
 
 
 class LatentCache(WindowCache):
-    """Tokens of clip windows (``clip_tokens [w, N, C]``, ``recon_target [w, N_t, C]``), keyed by a tokenizer fingerprint."""
+    """Tokens of clip windows (``clip_tokens [w, N, C]``, ``recon_target [w, N_t, C]``), keyed by a tokenizer
+    fingerprint."""
 
     PREFIX = "latents-"
     KIND = "latent cache"
@@ -406,7 +410,8 @@ class CachedClipSampler:
         stride = stride if stride is not None else built
         if stride is None:
             raise ValueError(
-                f"the latent cache {cache.path} does not record its stride: pass stride= (the cache_stride it was built with)."
+                f"the latent cache {cache.path} does not record its stride: "
+                "pass stride= (the cache_stride it was built with)."
             )
         self.sampler, self.cache, self.stride = sampler, cache, int(stride)
         self._episode_start = torch.zeros(max(e.id for e in store.meta.episodes) + 1, dtype=torch.int64)
@@ -418,8 +423,9 @@ class CachedClipSampler:
         if missing:
             raise KeyError(
                 f"the latent cache {cache.path} was built with cache_stride={built} over "
-                f"{cache.info.get('store_frames', '?')} frames and lacks {len(missing)} of the {grid.numel()} windows this "
-                f"sampler draws (stride {self.stride}, {len(sampler.episodes)} episodes; first missing window id {missing[0]}): "
+                f"{cache.info.get('store_frames', '?')} frames and lacks {len(missing)} of the {grid.numel()} windows "
+                f"this sampler draws (stride {self.stride}, {len(sampler.episodes)} episodes; "
+                f"first missing window id {missing[0]}): "
                 f"the stride is finer or the store grew since. Rebuild it: `{rebuild_command(store, self.stride)}`."
             )
 

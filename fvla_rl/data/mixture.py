@@ -50,7 +50,8 @@ class StoreSpec:
         if not (isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight > 0):
             raise ValueError(
                 f"the weight of store {self.path} must be a positive number, got {self.weight!r}: weights are "
-                "relative sampling rates (0.7 and 0.3, or 7 and 3, mix the same way); drop a store instead of weighting it 0."
+                "relative sampling rates (0.7 and 0.3, or 7 and 3, mix the same way); "
+                "drop a store instead of weighting it 0."
             )
 
 
@@ -78,8 +79,8 @@ def check_compatible(stores: list[EpisodeStore]) -> None:
     """Refuse stores one model cannot train on together, saying what differs and what to do."""
     first = geometry(stores[0])
     fixes = {
-        "resolution": "re-import or re-collect one of them at the other's resolution (`fvla import-lerobot ... --resolution R`, "
-        "`fvla collect ... resolution=R`)",
+        "resolution": "re-import or re-collect one of them at the other's resolution "
+        "(`fvla import-lerobot ... --resolution R`, `fvla collect ... resolution=R`)",
         "views": "give every store two views (an import duplicates a single camera into both)",
         "action_dim": "mix only stores whose actions have the same dimension (the action head predicts one A)",
     }

@@ -2,8 +2,9 @@
 
 Each step yields the per-step layout of :mod:`fvla_rl.keys`: ``pixels`` ``[V=2, 3, R, R]`` uint8
 (third-person ``base_camera`` then wrist ``hand_camera``, robot ``panda_wristcam``), ``proprio``
-``[21]`` (qpos, qvel, then the goal position ManiSkill hides from the cameras: :data:`PROPRIO_DIM`), ``privileged_state`` ``[28]`` (TCP, object and goal poses read from the
-scene, :mod:`fvla_rl.envs.privileged`), ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
+``[21]`` (qpos, qvel, then the goal position ManiSkill hides from the cameras: :data:`PROPRIO_DIM`),
+``privileged_state`` ``[28]`` (TCP, object and goal poses read from the scene, :mod:`fvla_rl.envs.privileged`),
+``("next", "success")`` and the task's ``instruction`` (NonTensorData).
 
 Paths:
 

@@ -67,7 +67,8 @@ def save_model(
 
 
 def read_config(directory: str | os.PathLike, kind: str | tuple[str, ...] | None = None) -> dict[str, Any]:
-    """The parsed ``config.json`` of a model directory, checked for format and (optionally) kind: one name or several."""
+    """The parsed ``config.json`` of a model directory, checked for format and (optionally) kind: one name or
+    several."""
     d = Path(directory)
     path = d / CONFIG
     if not path.exists():

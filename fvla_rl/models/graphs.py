@@ -132,7 +132,8 @@ def make_student_head_module(student: StudentVLA) -> TensorDictModule:
 
 
 def make_student_representation(student: StudentVLA) -> TensorDictSequential:
-    """VLM backbone -> adapter: ``[pixels, instruction] -> [vlm_states, vlm_mask, vlm_output, ..., adapted_embedding]``."""
+    """VLM backbone -> adapter:
+    ``[pixels, instruction] -> [vlm_states, vlm_mask, vlm_output, ..., adapted_embedding]``."""
     return TensorDictSequential(make_backbone_module(student), make_adapter_module(student))
 
 

@@ -1,7 +1,8 @@
 """Action heads conditioned on a token sequence (paper section 3.1 "Predict Motor Chunking", eqs. 3-5).
 
-Both heads read conditioning tokens ``cond [B, L, Dc]`` (see "What each head reads" below) with an optional validity mask ``cond_valid [B, L]`` and optional proprio ``[B, P]``
-(appended as one extra conditioning token), and predict an action chunk ``[B, H, A]``.
+Both heads read conditioning tokens ``cond [B, L, Dc]`` (see "What each head reads" below) with an optional validity
+mask ``cond_valid [B, L]`` and optional proprio ``[B, P]`` (appended as one extra conditioning token), and predict an
+action chunk ``[B, H, A]``.
 
 * :class:`OFTHead` (eq. 3): H per-step features (learned queries pooling the conditioning tokens by
   cross-attention, or the student's action-query tokens), the paper's two residual MLP blocks, a linear

@@ -144,7 +144,8 @@ class StoreNormalizers(nn.Module):
         self.names, self.weights, self.tasks = list(names), [float(w) for w in weights], [list(t) for t in tasks]
 
     def normalize_batch(self, td: TensorDictBase) -> TensorDictBase:
-        """A mixture clip batch for the losses: each sample's chunk (and proprio) by its store's statistics, in place."""
+        """A mixture clip batch for the losses: each sample's chunk (and proprio) by its store's statistics, in
+        place."""
         if keys.STORE_INDEX not in td.keys():
             raise KeyError(
                 f"the batch has no {keys.STORE_INDEX!r}: a StoreNormalizers normalises mixture batches "

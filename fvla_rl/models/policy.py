@@ -150,7 +150,8 @@ def read_observation(td: TensorDictBase, proprio_dim: int) -> tuple[torch.Tensor
     instruction = td.get(keys.INSTRUCTION, None)
     if instruction is None:
         raise KeyError(
-            f"the observation has no {keys.INSTRUCTION!r}: the env needs the instruction transform of fvla_rl.envs.maniskill"
+            f"the observation has no {keys.INSTRUCTION!r}: "
+            "the env needs the instruction transform of fvla_rl.envs.maniskill"
         )
     # NonTensorData / NonTensorStack -> the text (str() of a NonTensorData is its repr, not the text)
     instruction = instruction.tolist() if hasattr(instruction, "tolist") else instruction

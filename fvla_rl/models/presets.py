@@ -299,7 +299,8 @@ def format_table(name: str, counts: dict[str, int]) -> str:
     lay = preset.layout
     lines = [
         f"preset {name}: {preset.resolution}x{preset.resolution} x {preset.tokenizer.clip_frames} frames, "
-        f"tokens N={lay.num_tokens} (visual/motor {lay.num_tokens // 2}+{lay.num_tokens // 2}), target N_t={lay.num_target_tokens}",
+        f"tokens N={lay.num_tokens} (visual/motor {lay.num_tokens // 2}+{lay.num_tokens // 2}), "
+        f"target N_t={lay.num_target_tokens}",
         "| component | parameters |",
         "|---|---:|",
     ]

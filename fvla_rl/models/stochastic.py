@@ -202,7 +202,8 @@ class FlowChainDistribution(Distribution):
 
     @property
     def deterministic_sample(self) -> torch.Tensor:
-        """The noise-free chain from x_0 = 0 (the greedy chain: each transition at its mean; not the exact joint mode)."""
+        """The noise-free chain from x_0 = 0 (the greedy chain: each transition at its mean; not the exact joint
+        mode)."""
         with torch.no_grad():
             x = torch.zeros((*self.batch_shape, *self.event_shape[1:]), device=self.cond.device)
             chain = [x]
@@ -366,8 +367,9 @@ class RLActor(nn.Module):
     writes ``action_sample``, ``action_log_prob`` (all k executed steps), ``action_step_log_prob`` (per chunk step),
     ``state_value`` and the executed chunk in env units under ``("vla_action", "chunk")``. ``get_dist(td)`` /
     ``value_of(td)`` recompute on a batch ``[B]`` at update time (what ``torchrl.objectives.ClipPPOLoss`` calls);
-    ``get_dist`` scores the steps ``td["executed_steps"]`` says each macro-step ran (all k without it). ``generator`` seeds collection's sampling (None: global RNG; it
-    must live on the actor's device). :meth:`critic` is ``value_of`` as a TensorDict module for ClipPPOLoss / GAE.
+    ``get_dist`` scores the steps ``td["executed_steps"]`` says each macro-step ran (all k without it). ``generator``
+    seeds collection's sampling (None: global RNG; it must live on the actor's device). :meth:`critic` is ``value_of``
+    as a TensorDict module for ClipPPOLoss / GAE.
 
     The head is registered twice (``student.head`` and ``stochastic.head``, the same tensors), so ``state_dict()``
     names its weights under both prefixes; ``load_state_dict`` and safetensors' ``save_model`` handle the sharing.

@@ -187,7 +187,8 @@ class _HFTokenizer:
             )
             if text.count(image_token) != num_views:
                 raise ValueError(
-                    f"the chat template rendered {text.count(image_token)} {image_token} placeholders for {num_views} images"
+                    f"the chat template rendered {text.count(image_token)} {image_token} placeholders "
+                    f"for {num_views} images"
                 )
             text = text.replace(image_token, image_token * tokens_per_image)
         else:  # no template shipped: Qwen's own layout written out
@@ -329,7 +330,8 @@ def _image_stats(directory: str | Path | None) -> tuple[tuple, tuple]:
 
 class VLMBackbone(nn.Module):
     """Qwen3-VL reading the current views and the instruction (shapes in the module docstring):
-    ``pixels [B, V, 3, R, R] uint8, instructions list[str] -> (vlm_states, vlm_mask, vlm_output[, action_query_states])``.
+    ``pixels [B, V, 3, R, R] uint8, instructions list[str]
+    -> (vlm_states, vlm_mask, vlm_output[, action_query_states])``.
 
     ``action_queries`` (H > 0 for the OFT head) appends H learnable query tokens to every prompt.
     ``hf_config`` (a ``Qwen3VLConfig.to_dict()``) builds the architecture without weights (loading a

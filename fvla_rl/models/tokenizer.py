@@ -151,7 +151,8 @@ def check_clip_frames(frames: int) -> None:
 
 
 class VideoTokenizer(nn.Module):
-    """Frozen VAE tokenizer: ``clip_pixels [B, T, V, 3, R, R] uint8 -> (clip_tokens [B, N, C], recon_target [B, N_t, C])``.
+    """Frozen VAE tokenizer: ``clip_pixels [B, T, V, 3, R, R] uint8
+    -> (clip_tokens [B, N, C], recon_target [B, N_t, C])``.
 
     Always in eval mode, no gradients; ``.train()`` does not unfreeze it.
     """

@@ -1,4 +1,5 @@
-"""Chunk accounting for RL fine-tuning: an action chunk is one macro-action (the `rl` stage's advantages, docs/stages/rl.md).
+"""Chunk accounting for RL fine-tuning: an action chunk is one macro-action (the `rl` stage's advantages,
+docs/stages/rl.md).
 
 The policy acts every ``k`` env steps and executes ``k`` actions of its chunk. One macro-step's reward is the
 discounted sum of the rewards inside the chunk, and its bootstrap uses gamma^n, n being the env steps the chunk
@@ -61,7 +62,8 @@ def macro_gae_from_returns(
     chunk_length: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """GAE over macro-steps from the discounted chunk returns ``returns [..., T, 1]`` (what
-    :func:`fvla_rl.envs.chunks.make_chunk_env` gives as the reward): ``(advantage [..., T, 1], value_target [..., T, 1])``.
+    :func:`fvla_rl.envs.chunks.make_chunk_env` gives as the reward):
+    ``(advantage [..., T, 1], value_target [..., T, 1])``.
 
     ``executed [..., T]`` env steps per macro-step (1..``chunk_length``); ``values``, ``next_values``, ``done``,
     ``terminated`` ``[..., T, 1]`` (TorchRL's layout, time at dim -2). ``done`` ends a trajectory (terminated or

@@ -281,7 +281,8 @@ class ChunkPPOLoss(nn.Module):
         res = self.ppo(td)
         out = {k: v.mean() if k.startswith("loss_") else v.detach().float().mean() for k, v in res.items()}
         if keys.REF_LOG_PROB in td.keys():
-            # clamped: a log-probability sums over every executed (step, dim) entry, so an exp of the raw gap could overflow
+            # clamped: a log-probability sums over every executed (step, dim) entry, so an exp of the raw gap could
+            # overflow
             log_r = (td[keys.REF_LOG_PROB] - self.recording.last_dist.log_prob(td[keys.ACTION_SAMPLE])).clamp(
                 -20.0, 20.0
             )

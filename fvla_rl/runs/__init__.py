@@ -6,7 +6,8 @@
     normalizer.json    the action/proprio statistics the run trains with (if the stage has them)
     metrics.jsonl      one JSON object per logged step (truncated to the checkpoint on resume)
     plots/*.png        curves of metrics.jsonl, grouped by prefix
-    model_best/ + best.json   the best policy by closed-loop success so far (align's eval_every, :mod:`fvla_rl.runs.best`)
+    model_best/ + best.json   the best policy by closed-loop success so far (align's eval_every,
+                              :mod:`fvla_rl.runs.best`)
     checkpoints/step-XXXXXXXX/   state.pt (optimizer, scheduler, step, RNG, sampler) + model directories
     checkpoints/latest.json      the last complete checkpoint (the commit point of a checkpoint)
     wandb/ | csv/      the TorchRL logger's files (wandb offline by default)

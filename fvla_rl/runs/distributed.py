@@ -22,7 +22,8 @@ process, exactly as before. Under torchrun:
 (and again for its backward) and its gradients reduce-scattered after. Batches, streams, logging and resume are
 those of DDP. Saving gathers the full weights and optimiser state to rank 0's CPU (every rank takes part), which
 writes the usual model directory and checkpoint; validation runs on every rank (its forward is collective), each
-scoring the same held-out batches. On CUDA with bf16 the blocks compute in bf16 and reduce gradients in fp32 (docs/distributed.md).
+scoring the same held-out batches. On CUDA with bf16 the blocks compute in bf16 and reduce gradients in fp32
+(docs/distributed.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""PNG curves of a run's metrics.jsonl: one figure per metric prefix (train/, val/, time/, ...), one panel per metric."""
+"""PNG curves of a run's metrics.jsonl: one figure per metric prefix (train/, val/, time/, ...), one panel per
+metric."""
 
 from __future__ import annotations
 

@@ -40,7 +40,8 @@ def git_revision(cwd: str | os.PathLike | None = None) -> dict:
 
 
 def override_value(value: Any) -> str:
-    """``value`` written as a Hydra command-line value: ``null``, ``true``, ``3e-05``, ``[a,b]``, ``{path: x, weight: 1}``."""
+    """``value`` written as a Hydra command-line value: ``null``, ``true``, ``3e-05``, ``[a,b]``,
+    ``{path: x, weight: 1}``."""
     if value is None:
         return "null"
     if isinstance(value, bool):
@@ -78,8 +79,8 @@ class RunDir:
     """Open (create or resume) the run directory ``path`` for writing; one writer at a time.
 
     ``config`` is the resolved stage config (JSON-able). A new run writes it; a resumed run checks that the
-    keys in ``resume_must_match`` (default: all but ``ignore_on_resume``) are unchanged, so ``steps=...`` (rl: ``iterations``) can
-    be raised to continue training while a changed model or learning rate is refused.
+    keys in ``resume_must_match`` (default: all but ``ignore_on_resume``) are unchanged, so ``steps=...`` (rl:
+    ``iterations``) can be raised to continue training while a changed model or learning rate is refused.
     """
 
     def __init__(

@@ -79,8 +79,8 @@ def record_trial(result=None, value: float | None = None, error: BaseException |
 
 
 def _overrides(job: Path) -> dict[str, str]:
-    """The trial's overrides: its latest record's (``.hydra/<date>_<time>/overrides.yaml``), or ``.hydra/overrides.yaml``
-    (Hydra's default ``hydra.output_subdir``)."""
+    """The trial's overrides: its latest record's (``.hydra/<date>_<time>/overrides.yaml``), or
+    ``.hydra/overrides.yaml`` (Hydra's default ``hydra.output_subdir``)."""
     import yaml
 
     records = sorted(job.glob(".hydra/*/overrides.yaml")) or [job / ".hydra" / "overrides.yaml"]
@@ -184,7 +184,8 @@ def format_summary(rows: list[dict]) -> str:
 
 
 def plot_summary(rows: list[dict], path: str | Path) -> Path | None:
-    """The objective (and success, where there is one) against the first numeric swept value; None if nothing to plot."""
+    """The objective (and success, where there is one) against the first numeric swept value; None if nothing to
+    plot."""
     import matplotlib
 
     matplotlib.use("Agg")

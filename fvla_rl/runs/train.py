@@ -158,7 +158,8 @@ def open_run(
     generators: dict[str, torch.Generator],
     files: dict[str, dict],
 ):
-    """The stage's run directory ``<run_root>/<stage>/<name>``, resumed if it has a checkpoint: ``(run, start, logger)``.
+    """The stage's run directory ``<run_root>/<stage>/<name>``, resumed if it has a checkpoint:
+    ``(run, start, logger)``.
 
     Rank 0 owns it (lock, config check, ``files`` written as JSON, the logger); the other ranks get its path, read
     the checkpoint and log nothing. A fresh run reseeds ranks > 0 so that each draws its own noise from the same
@@ -305,7 +306,8 @@ def train_step(
 
 
 def step_metrics(out, total, optimizer, grad_norm, samples: int, t0: float) -> dict:
-    """``train/<term>`` of every loss output, ``train/loss``, ``train/lr``, ``train/grad_norm``, ``time/samples_per_s``."""
+    """``train/<term>`` of every loss output, ``train/loss``, ``train/lr``, ``train/grad_norm``,
+    ``time/samples_per_s``."""
     metrics = {f"train/{k}": float(v.detach()) for k, v in out.items()}
     metrics.update(
         {
@@ -351,7 +353,8 @@ class TrainLoop:
     - ``log_extra()``: metrics read at a logging step (pretrain's gates);
     - ``after_log(step)``: work after a logging step and before its checkpoint (align's closed-loop evaluation, so
       that a checkpoint at step k implies its evaluation is logged);
-    - ``save(path)``: the model directory written after the last step (``<run>/model``), on rank 0 with the full weights.
+    - ``save(path)``: the model directory written after the last step (``<run>/model``), on rank 0 with the full
+      weights.
     """
 
     stage: str

@@ -311,7 +311,8 @@ def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):
     )
     size = sum(f.stat().st_size for f in cache.path.iterdir())
     print(
-        f"teacher-embedding cache {cache.path}: {'built in %.1f s' % (time.perf_counter() - t0) if built else 'reused'}, "
+        f"teacher-embedding cache {cache.path}: "
+        f"{'built in %.1f s' % (time.perf_counter() - t0) if built else 'reused'}, "
         f"{len(cache)} windows, {size / 2**20:.1f} MiB {cache.meta['dtype']}"
     )
     return cache

@@ -48,9 +48,8 @@ class EvaluateConfig:
     seed: int = TEST_SEED  # the test scenes; align picks model_best on its own validation seeds (200000..)
     allow_seed_overlap: bool = False
     execute_steps: int = 8
-    max_steps: int | None = (
-        None  # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
-    )
+    # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
+    max_steps: int | None = None
     resolution: int | None = None  # None: the store's
     workers: int = 2  # Ray actors; 0 = in this process
     videos_per_task: int = 2

@@ -22,12 +22,12 @@ both students, whose latent cache and token count depend on it). With ``store=``
 latent cache of the variant's strategy (the launchers build it; the stages refuse with the command otherwise).
 
 Layout of ``root``: ``store/`` (episodes, ``tokenizer/``, ``latents/``), ``pretrain/default``,
-``align/jvpm``, ``align/wo_jvpm``, ``reference/cnn``, ``evaluate/{demonstrator,reference,jvpm,wo_jvpm}`` (run directories of the stages,
-:mod:`fvla_rl.runs`), ``stages.json`` (which stages finished, with the settings they ran with) and
-``summary.json``. Each stage is composed from its own ``conf/<stage>.yaml`` plus the overrides below, so it
-runs exactly as ``fvla <stage> ...`` would; a rerun skips the stages that finished with the same settings
-and resumes the one that was interrupted (collect, tokenizer and the training stages all resume).
-Low success at this scale is expected and reported as measured.
+``align/jvpm``, ``align/wo_jvpm``, ``reference/cnn``, ``evaluate/{demonstrator,reference,jvpm,wo_jvpm}`` (run
+directories of the stages, :mod:`fvla_rl.runs`), ``stages.json`` (which stages finished, with the settings they ran
+with) and ``summary.json``. Each stage is composed from its own ``conf/<stage>.yaml`` plus the overrides below, so it
+runs exactly as ``fvla <stage> ...`` would; a rerun skips the stages that finished with the same settings and resumes
+the one that was interrupted (collect, tokenizer and the training stages all resume). Low success at this scale is
+expected and reported as measured.
 """
 
 from __future__ import annotations
@@ -105,7 +105,8 @@ class PipelineConfig:
         if self.ablation not in ABLATION_LETTERS:
             raise ValueError(
                 f"ablation is a Table 5 variant letter, as pretrain's config group: one of {sorted(ABLATION_LETTERS)} "
-                f"(a: no pretraining, b: motor tokens only, c: split without the gate, d: full JVPM), got {self.ablation!r}"
+                "(a: no pretraining, b: motor tokens only, c: split without the gate, d: full JVPM), "
+                f"got {self.ablation!r}"
             )
         if self.ablation == "a" and not self.baseline:
             raise ValueError(
@@ -142,8 +143,8 @@ def student_row(cfg: PipelineConfig) -> str:
 
 def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     """Each stage's Hydra overrides: what the pipeline runs, written as the equivalent CLI command. The variant knobs
-    (``ablation``, ``recon_frame``, ``horizon``, ``frames``) appear only where they differ from the default, so a default
-    pipeline's commands (and its ``stages.json``) are the ones it always ran."""
+    (``ablation``, ``recon_frame``, ``horizon``, ``frames``) appear only where they differ from the default, so a
+    default pipeline's commands (and its ``stages.json``) are the ones it always ran."""
     root = Path(cfg.root)
     store = Path(cfg.store) if cfg.store else root / "store"
     common = [
@@ -279,7 +280,8 @@ def pipeline(cfg: PipelineConfig) -> dict:
     print("\n[pipeline] closed-loop success on the same held-out seeds, episode limit and execute_steps")
     print(format_table({ROW_NAMES.get(name, name): r for name, r in results.items()}))
     print(
-        f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, align/{{jvpm,wo_jvpm}}, "
+        f"\nartifacts under {root}: store/ (episodes, tokenizer/, latents/, teacher_cache/), pretrain/default, "
+        "align/{jvpm,wo_jvpm}, "
         f"reference/cnn, evaluate/{{demonstrator,reference,jvpm,wo_jvpm}} (results.json, videos/), summary.json"
     )
     return summary
@@ -362,9 +364,9 @@ NEEDS = {"align_jvpm": "pretrain"}  # the w/ JVPM student's teacher is pretrain'
 
 def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
     """Run the training ``steps`` as ``fvla <stage>`` processes, at most ``slots`` at a time and each after the step it
-    needs (:data:`NEEDS`); yields ``(step, seconds)`` as each one finishes. Each process logs to ``<root>/logs/<step>.log``;
-    a failed one stops the others and raises with its log's tail. On a 2-core machine two single-threaded trainings
-    side by side take about the time of one (docs/stages/pipeline.md)."""
+    needs (:data:`NEEDS`); yields ``(step, seconds)`` as each one finishes. Each process logs to
+    ``<root>/logs/<step>.log``; a failed one stops the others and raises with its log's tail. On a 2-core machine two
+    single-threaded trainings side by side take about the time of one (docs/stages/pipeline.md)."""
     import subprocess
     import sys
 
@@ -388,7 +390,10 @@ def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
                     "hydra.output_subdir=null",
                 ]
                 print(
-                    f"\n[pipeline] {step} (in the background, log {logs / f'{step}.log'}): fvla {stage} {' '.join(overrides)}",
+                    (
+                        f"\n[pipeline] {step} (in the background, log {logs / f'{step}.log'}): "
+                        f"fvla {stage} {' '.join(overrides)}"
+                    ),
                     flush=True,
                 )
                 log = open(logs / f"{step}.log", "w")

@@ -67,7 +67,8 @@ class PolicyTrainConfig(TrainLoopConfig):
                 )
             if self.eval_seed < VALIDATION_SEED and self.eval_seed + self.eval_episodes > TEST_SEED:
                 raise ValueError(
-                    f"eval_seed={self.eval_seed} with eval_episodes={self.eval_episodes} overlaps evaluate's test seeds "
+                    f"eval_seed={self.eval_seed} with eval_episodes={self.eval_episodes} "
+                    "overlaps evaluate's test seeds "
                     f"({TEST_SEED}..{VALIDATION_SEED - 1}): choosing model_best on them would bias the success "
                     f"evaluate reports; use eval_seed >= {VALIDATION_SEED}"
                 )
@@ -191,5 +192,6 @@ class PeriodicEvaluation:
         if self.best is not None and self.best.best is not None:
             b = self.best.best
             print(
-                f"model_best: step {b['step']}, success {b['success_rate']:.0%} on {b['episodes']} validation episodes ({self.best.dir})"
+                f"model_best: step {b['step']}, success {b['success_rate']:.0%} on {b['episodes']} validation episodes "
+                f"({self.best.dir})"
             )

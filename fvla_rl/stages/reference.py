@@ -29,14 +29,16 @@ from fvla_rl.stages.policy_training import PolicyTrainConfig
 
 @dataclass
 class ReferenceStageConfig(PolicyTrainConfig):
-    """The fields of a policy's training plus the network's sizes (:class:`fvla_rl.models.reference.ReferenceConfig`)."""
+    """The fields of a policy's training plus the network's sizes
+    (:class:`fvla_rl.models.reference.ReferenceConfig`)."""
 
     channels: list[int] = field(default_factory=lambda: [32, 64, 128, 128])  # conv widths per view (stride 2 each)
     view_features: int = 256
     width: int = 512
     layers: int = 2
     horizon: int = 17  # the window length the students use (only its mask is read here)
-    # a step at batch 32 costs about a student step at batch 16; the pipeline sets reference_steps for the students' wall time
+    # a step at batch 32 costs about a student step at batch 16; the pipeline sets reference_steps for the students'
+    # wall time
     steps: int = 2000
     batch_size: int = 32
     warmup_steps: int = 100

@@ -119,7 +119,8 @@ class TokenizerStageConfig:
             check_clip_frames(self.fit_frames)
             if self.fit_frames > n:
                 raise ValueError(
-                    f"fit_frames={self.fit_frames} exceeds the {n} frames of a clip (horizon={self.horizon}, frames={self.frames})."
+                    f"fit_frames={self.fit_frames} exceeds the {n} frames of a clip "
+                    f"(horizon={self.horizon}, frames={self.frames})."
                 )
         if (
             self.steps < 0
@@ -191,7 +192,8 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
         print(f"note: {store.path} has one episode: PSNR is measured on it (not held out)")
     eval_clips = make_eval_clips(sampler, window_starts(store, held_eps or train_eps), cfg.eval_clips)
 
-    # 2. the tokenizer: fitted (or reused) compact VAE, or the pretrained wan2.2 one; both load from a save_pretrained dir
+    # 2. the tokenizer: fitted (or reused) compact VAE, or the pretrained wan2.2 one; both load from a save_pretrained
+    # dir
     fitted, report = False, {}
     if cfg.preset == "compact":
         fitted, report = fit_compact(cfg, store, sampler, out, train_eps, held_eps, eval_clips)

@@ -1,7 +1,7 @@
 """The tiny world the analysis commands are tested in: a synthetic store (5 episodes of 40 frames at 32², random pixels,
-random-walk actions), a random compact VAE saved as the store's tokenizer with its latent cache (stride 2), a tiny random
-teacher and student in the real model format, the (b)/(c)/(d) gating ablations as tiny pretrain models, and a store
-without a cache. Built once per session (~5 s beyond the imports)."""
+random-walk actions), a random compact VAE saved as the store's tokenizer with its latent cache (stride 2), a tiny
+random teacher and student in the real model format, the (b)/(c)/(d) gating ablations as tiny pretrain models, and a
+store without a cache. Built once per session (~5 s beyond the imports)."""
 
 import pytest
 import torch

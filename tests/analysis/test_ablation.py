@@ -44,9 +44,10 @@ def result(counts: dict[str, tuple[int, int]], limit: int = 100) -> dict:
 def trial(
     sweep, num: int, rows: dict | None, status: str = "ok", error: str | None = None, legacy: bool = False, **knobs
 ):
-    """Job ``num`` of the sweep directory ``sweep`` (its ``hydra/`` and ``trial_<num>/``), a pipeline trial with ``knobs``
-    (PipelineConfig fields) that evaluated ``rows`` ({row name: {task: (successes, episodes)}}); ``rows=None``: no
-    summary (a failed or running trial). ``legacy``: a summary.json from before the pipeline recorded counts."""
+    """Job ``num`` of the sweep directory ``sweep`` (its ``hydra/`` and ``trial_<num>/``), a pipeline trial with
+    ``knobs`` (PipelineConfig fields) that evaluated ``rows`` ({row name: {task: (successes, episodes)}});
+    ``rows=None``: no summary (a failed or running trial). ``legacy``: a summary.json from before the pipeline recorded
+    counts."""
     job, root = sweep / "hydra" / str(num), sweep / f"trial_{num}"
     (job / ".hydra").mkdir(parents=True)
     overrides = [f"root={sweep}/trial_${{hydra:job.num}}", "store=/data/store"] + [

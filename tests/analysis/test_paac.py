@@ -15,7 +15,8 @@ torch.set_num_threads(1)
 
 
 def brute_force_dtw(a, b) -> float:
-    """Min over every monotone path (0,0) -> (T-1,T'-1) with steps (1,0), (0,1), (1,1) of the summed squared distances."""
+    """Min over every monotone path (0,0) -> (T-1,T'-1) with steps (1,0), (0,1), (1,1) of the summed squared
+    distances."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     best = math.inf
 

@@ -1,6 +1,7 @@
 """Robustness (fvla_rl/analysis/robustness.py, robustness_cli.py): the pixel perturbations (dtype, shape, determinism,
-identity at zero strength, the noise's std, one jitter factor per clip and view), the metrics on tensors with hand-computed
-values, and `fvla analyze robustness` on the tiny store and the (b)/(c)/(d) models of tests/analysis/conftest.py."""
+identity at zero strength, the noise's std, one jitter factor per clip and view), the metrics on tensors with
+hand-computed values, and `fvla analyze robustness` on the tiny store and the (b)/(c)/(d) models of
+tests/analysis/conftest.py."""
 
 import json
 import math

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-STUB = "#!/bin/sh\n{{ for a; do printf '%s\\037' \"$a\"; done; echo; }} >> '{log}'\n"  # one line per call, each argument followed by \\037
+# one line per call, each argument followed by \\037
+STUB = "#!/bin/sh\n{{ for a; do printf '%s\\037' \"$a\"; done; echo; }} >> '{log}'\n"
 
 
 def run(tmp_path, table: str, *overrides: str, env: dict | None = None) -> list[list[str]]:

@@ -172,7 +172,8 @@ def test_std_is_clamped_in_log_space_with_the_gradient_passing_through():
     dist = head.dist(cond)
     torch.testing.assert_close(dist.base_dist.scale, torch.full_like(dist.base_dist.scale, 0.5))
     dist.entropy().sum().backward()
-    # d entropy / d log_std = k per action dim (2 samples): the bound does not freeze the parameter (a plain clamp gives 0)
+    # d entropy / d log_std = k per action dim (2 samples): the bound does not freeze the parameter (a plain clamp gives
+    # 0)
     torch.testing.assert_close(head.log_std.grad, torch.full((A,), 2.0 * K))
 
 

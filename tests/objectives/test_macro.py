@@ -9,7 +9,8 @@ G, L = 0.9, 0.95
 
 
 def reference_gae(R, disc, v, nv, done, term, lmbda):
-    """The macro-step recursion by hand: delta_t = R_t + disc_t V' (1 - term) - V; A_t = delta_t + disc_t lambda A_{t+1} (1 - done)."""
+    """The macro-step recursion by hand: delta_t = R_t + disc_t V' (1 - term) - V; A_t = delta_t + disc_t lambda A_{t+1}
+    (1 - done)."""
     adv, nxt = [], 0.0
     for t in reversed(range(len(R))):
         delta = R[t] + disc[t] * nv[t] * (1 - term[t]) - v[t]

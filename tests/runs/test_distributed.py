@@ -88,7 +88,8 @@ def test_a_ddp_run_killed_after_a_checkpoint_resumes_with_the_same_losses(store,
 
 
 def kill_after_a_checkpoint_and_rerun(store, run_root, *extra):
-    """SIGKILL a 2-rank pretrain run once it has a checkpoint, rerun the same command (it must say it resumes): its losses."""
+    """SIGKILL a 2-rank pretrain run once it has a checkpoint, rerun the same command (it must say it resumes): its
+    losses."""
     run_dir = run_root / "pretrain" / "default"
     proc = launch(2, store, run_root, *extra)
     deadline = time.time() + 300
@@ -176,7 +177,8 @@ def assert_same_weights(a: dict, b: dict):
 def test_fsdp_pretrains_with_ddps_losses_saves_the_same_model_and_resumes_exactly(store, tmp_path):
     from fvla_rl.models.jvpm import JVPModel
 
-    # 2 micro-batches per rank: FSDP skips the reduce-scatter on the first (set_requires_gradient_sync), as DDP's no_sync
+    # 2 micro-batches per rank: FSDP skips the reduce-scatter on the first (set_requires_gradient_sync), as DDP's
+    # no_sync
     args = ("steps=12", "head=oft", "batch_size=8", "grad_accum=2")
     for name, extra in (("ddp", []), ("fsdp", ["parallel=fsdp"])):
         proc = launch(2, store, tmp_path / name, *args, *extra)

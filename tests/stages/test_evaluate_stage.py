@@ -235,7 +235,8 @@ def test_a_store_without_render_settings_evaluates_with_this_machines_defaults(
 @pytest.mark.slow
 def test_a_real_evaluation_builds_its_envs_with_the_stores_wrist_camera(policy_dir, tmp_path, make_episode):
     """On the simulator (in-process worker): the robot of the eval env is the one the store was rendered with; the
-    lite camera is this machine's default without CUDA, so a store recorded without it shows the setting is the store's."""
+    lite camera is this machine's default without CUDA, so a store recorded without it shows the setting is the
+    store's."""
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
     from fvla_rl.envs.maniskill import _stock_urdf, lite_wristcam_urdf
