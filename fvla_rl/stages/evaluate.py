@@ -39,9 +39,8 @@ from fvla_rl.collectors.evaluation import DEMONSTRATOR, TEST_SEED, format_result
 
 @dataclass
 class EvaluateConfig:
-    policy: str = (
-        "runs/align/default/model"  # a policy directory (student or reference), or "demonstrator" (the motion planner)
-    )
+    # a policy directory (student or reference), or "demonstrator" (the motion planner)
+    policy: str = "runs/align/default/model"
     store: str | None = "data/store"  # the training store: default tasks, resolution, and the seeds to avoid
     tasks: list[str] = field(default_factory=list)  # empty: the store's tasks
     episodes_per_task: int = 10

@@ -50,29 +50,24 @@ class PipelineConfig:
     episodes_per_task: int = 25
     workers: int = 2
     resolution: int = 64
-    tokenizer_steps: int | None = (
-        150  # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
-    )
-    tokenizer_probe: bool = (
-        False  # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
-    )
+    # the compact VAE's fit (None: conf/tokenizer.yaml's 300): minutes go to demos and training
+    tokenizer_steps: int | None = 150
+    # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
+    tokenizer_probe: bool = False
     pretrain_steps: int = 300
     align_steps: int = 1500
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
     recon_weight: float = 1.0  # the paper's lambda (pretrain's recon_weight; Tab. 11)
-    ablation: str = (
-        "d"  # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
-    )
+    # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
+    ablation: str = "d"
     recon_frame: str = "first"  # Tab. 13: the frame pretrain's visual stream reconstructs (first | last)
     horizon: int = 17  # clip window in frames (4N+1; Fig. 5): tokenizer cache, pretrain, both students
     frames: int | None = None  # frame-index strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); None: every frame of the window
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
-    references: bool = (
-        True  # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
-    )
-    reference_steps: int = (
-        1650  # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
-    )
+    # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
+    references: bool = True
+    # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
+    reference_steps: int = 1650
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
     concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
     # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md

@@ -37,13 +37,11 @@ class PolicyTrainConfig(TrainLoopConfig):
     # the fraction of training samples whose proprio is replaced by its mean (normalised 0): without it a student
     # can fit the demos from proprio alone and ignore its views (docs/results.md "Levers"); 0: off
     proprio_dropout: float = 0.0
-    eval_every: int | None = (
-        None  # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
-    )
+    # closed-loop evaluation every N steps (and at the last); None: off (minutes per eval on a CPU)
+    eval_every: int | None = None
     eval_episodes: int = 5  # per task of the store
-    eval_seed: int = (
-        VALIDATION_SEED  # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
-    )
+    # seeds eval_seed .. eval_seed+eval_episodes-1: model selection, disjoint from evaluate's
+    eval_seed: int = VALIDATION_SEED
     eval_workers: int = 2  # Ray actors, alive for the whole run; 0 = in this process
     eval_execute_steps: int = 8  # k, as evaluate's execute_steps
     eval_max_steps: int | None = None  # None: the imitation limit, as evaluate's max_steps

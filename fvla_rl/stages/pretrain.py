@@ -47,9 +47,8 @@ class PretrainConfig(TrainLoopConfig):
     ablation: str = "full"  # Table 5 (config group `ablation=a|b|c|d`): full | split_no_gate | motor_only
     recon_weight: float = 1.0  # lambda
     tokens: str = "cache"  # "cache": the store's latent cache; "pixels": encode every batch (VAE in the loop)
-    tokenizer_dir: str | None = (
-        None  # None: <store>/tokenizer/compact (what `fvla tokenizer` writes; the first store's)
-    )
+    # None: <store>/tokenizer/compact (what `fvla tokenizer` writes; the first store's)
+    tokenizer_dir: str | None = None
     horizon: int = 17
     frames: int | None = None
     recon_frame: str = "first"  # first | last (config group `recon_frame`)

@@ -55,19 +55,16 @@ from fvla_rl.collectors.evaluation import TEST_SEED
 
 log = logging.getLogger(__name__)
 
-RL_SEED = (
-    300_000  # the workers' first scene seeds: disjoint from the store's (0..), evaluate's and align's validation seeds
-)
+# the workers' first scene seeds: disjoint from the store's (0..), evaluate's and align's validation seeds
+RL_SEED = 300_000
 
 
 @dataclass
 class RLConfig:
-    policy: str = (
-        "runs/pipeline/align/jvpm/model"  # a student model directory (align's model/; default: the README pipeline's)
-    )
-    store: str | None = (
-        "runs/pipeline/store"  # the student's training store: resolution and the seeds evaluation must avoid
-    )
+    # a student model directory (align's model/; default: the README pipeline's)
+    policy: str = "runs/pipeline/align/jvpm/model"
+    # the student's training store: resolution and the seeds evaluation must avoid
+    store: str | None = "runs/pipeline/store"
     task: str = "PushCube"
     name: str = "default"  # the run directory is <run_root>/rl/<name>
     run_root: str = "runs"
@@ -78,21 +75,18 @@ class RLConfig:
     # steps, ~1 min on 2 cores; 32 gave the critic too few samples to learn the return (negative explained variance)
     frames_per_batch: int = 128
     execute_steps: int = 8  # k: env steps of each chunk the env runs before the policy acts again
-    reward: str = (
-        "normalized_dense"  # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
-    )
-    max_steps: int | None = (
-        None  # episode limit in env steps, for training and both evaluations; None: the imitation limit
-    )
+    # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
+    reward: str = "normalized_dense"
+    # episode limit in env steps, for training and both evaluations; None: the imitation limit
+    max_steps: int | None = None
     resolution: int | None = None  # None: the store's
     gamma: float = 0.99  # per env step; a chunk of n steps bootstraps with gamma^n
     lmbda: float = 0.95  # GAE lambda over macro-steps
     epochs: int = 4
     minibatch_size: int = 32  # drawn without replacement: every chunk once per epoch
     lr: float | None = None  # the actor (student, head); null: the head's HEAD_DEFAULTS value
-    sigma_lr: float = (
-        1e-3  # the noise scale's own group (log sigma / log std, no weight decay): at the actor's lr it never moved
-    )
+    # the noise scale's own group (log sigma / log std, no weight decay): at the actor's lr it never moved
+    sigma_lr: float = 1e-3
     critic_lr: float = 3e-4
     weight_decay: float = 0.0
     grad_clip: float = 1.0  # max gradient norm, applied to the actor's and the critic's gradients separately
