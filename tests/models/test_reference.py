@@ -16,11 +16,11 @@ SMALL = ReferenceConfig(channels=[8, 16], view_features=16, width=32, layers=1, 
 def test_the_reference_maps_two_views_and_proprio_to_a_chunk_and_learns_from_proprio():
     torch.manual_seed(0)
     net = ReferencePolicyNet(SMALL)
-    pix, proprio = current_pixels(3), torch.randn(3, 18)
+    pix, proprio = current_pixels(3), torch.randn(3, SMALL.proprio_dim)
     assert net(pix, proprio).shape == (3, 4, 7)
     net.loss(pix, proprio, torch.randn(3, 4, 7), torch.ones(3, 4, dtype=torch.bool)).backward()
     first = net.mlp[0].weight.grad
-    assert first[:, -18:].abs().sum() > 0  # the gradient reaches the proprio inputs of the MLP
+    assert first[:, -SMALL.proprio_dim :].abs().sum() > 0  # the gradient reaches the proprio inputs of the MLP
     with pytest.raises(ValueError, match="reads proprio"):
         net(pix)
     with pytest.raises(ValueError, match=r"pixels \[B, 2"):
@@ -31,7 +31,7 @@ def test_a_saved_reference_loads_with_the_same_outputs(tmp_path):
     net = ReferencePolicyNet(SMALL).eval()
     net.save_pretrained(tmp_path / "ref")
     back = ReferencePolicyNet.from_pretrained(tmp_path / "ref").eval()
-    pix, proprio = current_pixels(2), torch.randn(2, 18)
+    pix, proprio = current_pixels(2), torch.randn(2, SMALL.proprio_dim)
     torch.testing.assert_close(back(pix, proprio), net(pix, proprio))
 
 
@@ -59,3 +59,10 @@ def test_random_shift_moves_each_image_by_at_most_pad_pixels_and_keeps_uint8():
     assert len({(int(y), int(x)) for y, x in zip(ys, xs)}) > 1  # each image its own offset
     again = random_shift(img, 3, torch.Generator().manual_seed(0))
     assert torch.equal(out, again) and random_shift(img, 0) is img
+
+
+def test_the_default_proprio_width_is_the_envs():
+    from fvla_rl.envs.maniskill import PROPRIO_DIM
+    from fvla_rl.models.reference import ReferenceConfig
+
+    assert ReferenceConfig().proprio_dim == PROPRIO_DIM
