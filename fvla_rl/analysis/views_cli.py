@@ -11,6 +11,9 @@ between the first ``--execute`` predicted actions and the stored ones, through t
 * ``swapped_views``: the views of the same frame index of another held-out episode of the same task (clamped to
   its length), its own proprio: a policy that looks gets worse;
 * ``swapped_proprio``: its own views with the other episode's proprio.
+* ``swapped_goal``: its own views and proprio but the other episode's goal (the proprio's ``goal_pos`` slot, where the
+  store records one: PickCube's goal no camera shows), over the windows whose two goals differ (``goal_windows``);
+  near 1 means the policy does not read where to take the object.
 
 The ratios ``swapped / own`` are the reading: near 1 for views means the views are ignored. A flow head samples
 with a fixed seed. Writes ``views.json`` under ``--out`` (default: beside nothing, only printed) and prints a table.
@@ -45,6 +48,8 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
     eps = {e: store.episode(e) for e in episodes}
     task_of = {e: int(ep[keys.TASK_ID][0]) for e, ep in eps.items()}
     errors = {v: [] for v in VARIANTS}
+    goal = (store.meta.proprio_fields or {}).get("goal_pos")  # [start, end) in the proprio; None: no goal recorded
+    goal_errors = {"own": [], "swapped_goal": []}  # the windows whose two goals differ
     for e, ep in eps.items():
         others = [o for o in episodes if o != e and task_of[o] == task_of[e]]
         if not others:
@@ -60,11 +65,20 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
                 "swapped_views": (other[keys.PIXELS][u], ep[keys.PROPRIO][t]),
                 "swapped_proprio": (ep[keys.PIXELS][t], other[keys.PROPRIO][u]),
             }
+            if goal is not None and not torch.equal(
+                ep[keys.PROPRIO][t, goal[0] : goal[1]], other[keys.PROPRIO][u, goal[0] : goal[1]]
+            ):
+                swapped = ep[keys.PROPRIO][t].clone()
+                swapped[goal[0] : goal[1]] = other[keys.PROPRIO][u, goal[0] : goal[1]]
+                inputs["swapped_goal"] = (ep[keys.PIXELS][t], swapped)
             for variant, (pixels, proprio) in inputs.items():
                 td = TensorDict({keys.PIXELS: pixels, keys.PROPRIO: proprio}, [])
                 td.set_non_tensor(keys.INSTRUCTION, instruction)
                 chunk = policy(td)["vla_action", "chunk"]  # the env-facing output: the first `execute` steps
-                errors[variant].append(float((chunk - target).abs().mean()))
+                error = float((chunk - target).abs().mean())
+                (goal_errors if variant == "swapped_goal" else errors)[variant].append(error)
+                if variant == "own" and "swapped_goal" in inputs:
+                    goal_errors["own"].append(error)
     if not errors["own"]:
         raise AnalysisError(
             f"no held-out episode of {store.path} has another of its task to swap with: views cannot be "
@@ -74,6 +88,10 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
     out["windows"] = len(errors["own"])
     out["views_ratio"] = out["swapped_views"] / out["own"]
     out["proprio_ratio"] = out["swapped_proprio"] / out["own"]
+    out["goal_windows"] = len(goal_errors["own"])
+    out["goal_ratio"] = (
+        sum(goal_errors["swapped_goal"]) / sum(goal_errors["own"]) if goal_errors["own"] else None
+    )  # None: no window with two different goals (no goal recorded, or a task without one)
     return out
 
 
@@ -129,7 +147,8 @@ def main(argv=None) -> int:
             r = rows[label]
             print(
                 f"{label}: L1 own {r['own']:.4f}, swapped views {r['swapped_views']:.4f} (x{r['views_ratio']:.2f}), "
-                f"swapped proprio {r['swapped_proprio']:.4f} (x{r['proprio_ratio']:.2f}); {r['windows']} windows",
+                f"swapped proprio {r['swapped_proprio']:.4f} (x{r['proprio_ratio']:.2f}); {r['windows']} windows"
+                + (f"; swapped goal x{r['goal_ratio']:.2f} on {r['goal_windows']}" if r["goal_ratio"] else ""),
                 flush=True,
             )
     except (AnalysisError, CheckpointError, StoreError, FileNotFoundError, ValueError) as exc:

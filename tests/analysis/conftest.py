@@ -25,6 +25,7 @@ def models(tmp_path_factory):
     from fvla_rl.data.clips import ClipSampler
     from fvla_rl.data.latents import build_store_cache
     from fvla_rl.data.store import EpisodeStore, StoreMeta
+    from fvla_rl.envs.maniskill import PROPRIO_FIELDS
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
     from tests.models.conftest import jvpm, tiny_student
 
@@ -32,7 +33,13 @@ def models(tmp_path_factory):
     stores = []
     for name in ("store", "bare"):
         store = EpisodeStore.create(
-            root / name, StoreMeta(resolution=R, control_mode="pd_ee_delta_pose", max_frames=EPISODES * LENGTH)
+            root / name,
+            StoreMeta(
+                resolution=R,
+                control_mode="pd_ee_delta_pose",
+                max_frames=EPISODES * LENGTH,
+                proprio_fields=PROPRIO_FIELDS,  # as `fvla collect` records them: qpos, qvel, goal_pos
+            ),
         )
         for i in range(EPISODES):
             store.append_episode(smooth_episode(i), task="PickCube-v1", instruction="pick up the cube", seed=i)
