@@ -3,7 +3,8 @@
     make_chunk_env(task, execute_steps=k, gamma)
       = make_env(task)                              one env step per action
         -> StepCounter                              step_count: env steps since the reset
-        -> RewardSum                                episode_reward: the undiscounted return so far (logging)
+        -> SuccessBonus(bonus)                      + bonus on the env step that succeeds (when bonus > 0)
+      -> RewardSum                                episode_reward: the undiscounted return so far (logging)
         -> ChunkDiscount(gamma, k)                  reward of the i-th step inside a chunk times gamma^i
         -> MultiAction.from_vla(reward_aggregation="sum")
                                                     runs the k actions of ("vla_action", "chunk") [k, A]
@@ -51,12 +52,48 @@ def _chunk_discount_cls():
     return ChunkDiscount
 
 
+def _success_bonus_cls():
+    from torchrl.envs.transforms import Transform
+
+    class SuccessBonus(Transform):
+        """Adds ``bonus`` to the reward of an env step whose ``("next", "success")`` is set.
+
+        Why: with ManiSkill's terminate-on-success, a shaped reward below 1 per step pays a policy for lingering
+        near the goal (about 0.5 a step just outside it, for every step left) more than for succeeding (one step of
+        1, then nothing). A bonus of ``1 / (1 - gamma)``, the discounted value of the best reward forever
+        (:func:`success_bonus`), makes succeeding now worth more than any way of not succeeding."""
+
+        def __init__(self, bonus: float):
+            super().__init__(in_keys=[keys.REWARD, keys.SUCCESS], out_keys=[keys.REWARD])
+            self.bonus = float(bonus)
+
+        def _step(self, tensordict, next_tensordict):
+            reward = next_tensordict.get(keys.REWARD)
+            success = next_tensordict.get(keys.SUCCESS).to(reward.dtype).reshape(reward.shape)
+            next_tensordict.set(keys.REWARD, reward + self.bonus * success)
+            return next_tensordict
+
+        def _reset(self, tensordict, tensordict_reset):
+            return tensordict_reset
+
+    return SuccessBonus
+
+
+def success_bonus(gamma: float) -> float:
+    """The success bonus that ends lingering's advantage: ``1 / (1 - gamma)``, the discounted value of a reward of 1
+    (the shaped reward's best) at every step forever (``SuccessBonus``); 100 at gamma 0.99."""
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"the automatic success bonus 1 / (1 - gamma) needs gamma in (0, 1), got {gamma}")
+    return 1.0 / (1.0 - gamma)
+
+
 def make_chunk_env(
     task: str,
     *,
     execute_steps: int,
     gamma: float,
     reward_mode: str = "normalized_dense",
+    bonus: float = 0.0,
     resolution: int = 64,
     control_mode: str = "pd_ee_delta_pose",
     lite_wrist_camera: bool | None = None,
@@ -70,7 +107,8 @@ def make_chunk_env(
 
     ``seed``: reset once with it, which seeds ManiSkill's own episode RNG, so the scenes of the resets that follow
     (the collector's) are a fixed sequence per seed. ``num_envs > 1``: ManiSkill's batched GPU env (CUDA only).
-    ``lite_wrist_camera`` / ``render_backend``: as make_env's (RL passes its store's render settings)."""
+    ``lite_wrist_camera`` / ``render_backend``: as make_env's (RL passes its store's render settings).
+    ``bonus``: added to the reward of the env step that succeeds (``SuccessBonus``; 0: none)."""
     from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
 
     if reward_mode not in REWARD_MODES:
@@ -82,6 +120,8 @@ def make_chunk_env(
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+    if bonus < 0:
+        raise ValueError(f"the success bonus must be >= 0, got {bonus}")
     env = make_env(
         task,
         resolution=resolution,
@@ -95,6 +135,8 @@ def make_chunk_env(
     )
     task_name, limit = env.task, env.max_episode_steps
     env.append_transform(StepCounter(step_count_key=keys.STEP_COUNT))
+    if bonus > 0:
+        env.append_transform(_success_bonus_cls()(bonus))
     env.append_transform(RewardSum(in_keys=[keys.REWARD], out_keys=[keys.EPISODE_REWARD]))
     env.append_transform(_chunk_discount_cls()(gamma, execute_steps))
     env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))

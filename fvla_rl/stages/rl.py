@@ -77,6 +77,9 @@ class RLConfig:
     execute_steps: int = 8  # k: env steps of each chunk the env runs before the policy acts again
     # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
     reward: str = "normalized_dense"
+    # added to the reward of the env step that succeeds; null: 1 / (1 - gamma) (envs/chunks.py SuccessBonus: with
+    # terminate-on-success the shaped reward alone pays for lingering near the goal); 0: none
+    success_bonus: float | None = 0.0
     # episode limit in env steps, for training and both evaluations; None: the imitation limit
     max_steps: int | None = None
     resolution: int | None = None  # None: the store's
@@ -120,6 +123,8 @@ class RLConfig:
     def __post_init__(self):
         if self.reward not in ("normalized_dense", "sparse"):
             raise ValueError(f"reward must be normalized_dense or sparse, got {self.reward!r}")
+        if self.success_bonus is not None and self.success_bonus < 0:
+            raise ValueError(f"success_bonus must be >= 0 (null: 1 / (1 - gamma)), got {self.success_bonus}")
         if (
             min(
                 self.iterations,
@@ -421,7 +426,7 @@ def make_collector(cfg: RLConfig, setup: TaskSetup, actor, start: int, device: t
     frame; the weights come from :func:`push_weights`."""
     import functools
 
-    from fvla_rl.envs.chunks import make_chunk_env
+    from fvla_rl.envs.chunks import make_chunk_env, success_bonus
 
     # the store's camera model; its renderer too for the one-env workers (ManiSkill's batched GPU env, num_envs > 1,
     # keeps its GPU renderer: CPU rendering of a GPU sim is not a combination run here)
@@ -432,6 +437,7 @@ def make_collector(cfg: RLConfig, setup: TaskSetup, actor, start: int, device: t
         execute_steps=cfg.execute_steps,
         gamma=cfg.gamma,
         reward_mode=cfg.reward,
+        bonus=success_bonus(cfg.gamma) if cfg.success_bonus is None else cfg.success_bonus,
         resolution=setup.resolution,
         max_episode_steps=setup.limit,
         **env_render,

@@ -18,6 +18,32 @@ def test_unknown_reward_mode_and_bad_chunk_settings_are_refused_before_building_
         make_chunk_env("PushCube", execute_steps=4, gamma=1.5)
 
 
+def test_the_success_bonus_is_added_on_the_succeeding_step_only_and_its_auto_value_outweighs_lingering():
+    from fvla_rl.envs.chunks import _success_bonus_cls, make_chunk_env, success_bonus
+
+    bonus = _success_bonus_cls()(10.0)
+    nxt = TensorDict({keys.REWARD: torch.tensor([[0.5], [0.9]]), keys.SUCCESS: torch.tensor([[False], [True]])}, [2])
+    out = bonus._step(TensorDict({}, [2]), nxt)
+    torch.testing.assert_close(out[keys.REWARD], torch.tensor([[0.5], [10.9]]))
+    gamma = 0.99
+    assert success_bonus(gamma) == pytest.approx(100.0)
+    # lingering at the best shaped reward below 1 forever is worth less than succeeding now with the bonus
+    assert 0.99 / (1 - gamma) < 1.0 + success_bonus(gamma)
+    with pytest.raises(ValueError, match="success bonus must be >= 0"):
+        make_chunk_env("PushCube", execute_steps=4, gamma=0.9, bonus=-1.0)
+    with pytest.raises(ValueError, match="gamma in"):
+        success_bonus(1.0)
+
+
+def test_rl_takes_the_bonus_from_its_config():
+    from fvla_rl.config import compose_stage
+
+    assert compose_stage("rl").success_bonus == 0.0
+    assert compose_stage("rl", ["success_bonus=null"]).success_bonus is None  # 1 / (1 - gamma) when the envs are made
+    with pytest.raises(ValueError, match="success_bonus must be >= 0"):
+        compose_stage("rl", ["success_bonus=-2"])
+
+
 def _macro_batch(step_counts, next_counts, done):
     n = len(step_counts)
     col = lambda v, dt: torch.tensor(v, dtype=dt).view(n, 1)  # noqa: E731
@@ -75,3 +101,20 @@ def test_chunk_rewards_are_the_discounted_sums_of_the_steps_they_ran_and_truncat
     assert float(traj[keys.NEXT, keys.EPISODE_REWARD][-1]) == pytest.approx(
         sum(rewards), rel=1e-5
     )  # undiscounted, for logs
+
+
+@pytest.mark.slow
+def test_a_chunk_env_with_a_bonus_carries_it_before_the_discount_and_steps():
+    from fvla_rl.envs.chunks import make_chunk_env
+
+    env = make_chunk_env("PushCube", execute_steps=2, gamma=0.9, resolution=32, max_episode_steps=6, bonus=5.0)
+    names = [type(t).__name__ for t in env.transform]
+    assert names.index("SuccessBonus") < names.index("ChunkDiscount")  # discounted inside the chunk like any reward
+    td = env.reset(seed=3)
+    td["vla_action", "chunk"] = torch.zeros(2, 7)
+    out = env.step(td)
+    assert out["next", keys.REWARD].shape == (1,) and not out["next", keys.SUCCESS].item()  # no success, no bonus
+    assert "SuccessBonus" not in [
+        type(t).__name__ for t in make_chunk_env("PushCube", execute_steps=2, gamma=0.9, resolution=32).transform
+    ]
+    env.close()
