@@ -17,7 +17,7 @@ workers: 2                # Ray workers, one ManiSkill env each
 frames_per_batch: 128     # chunks per iteration over all workers (a multiple of workers); 32 starved the critic
 execute_steps: 8          # k: env steps per chunk before the policy acts again
 reward: normalized_dense  # normalized_dense (ManiSkill's shaped reward, [0, 1] per step) | sparse (1 on success)
-success_bonus: 0.0        # + this on the step that succeeds; auto: 1 / (1 - gamma) (envs/chunks.py SuccessBonus)
+success_bonus: null       # + this on the step that succeeds; null: 1 / (1 - gamma) (envs/chunks.py SuccessBonus); 0: none
 max_steps: null           # episode limit in env steps (training and both evaluations); null: the imitation limit (100 for PushCube)
 resolution: null          # null: the store's
 gamma: 0.99               # per env step: a chunk of n steps bootstraps with gamma^n

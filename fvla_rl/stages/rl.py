@@ -78,8 +78,8 @@ class RLConfig:
     # normalized_dense (ManiSkill's shaped reward in [0, 1] per step) | sparse (success)
     reward: str = "normalized_dense"
     # added to the reward of the env step that succeeds; null: 1 / (1 - gamma) (envs/chunks.py SuccessBonus: with
-    # terminate-on-success the shaped reward alone pays for lingering near the goal); 0: none
-    success_bonus: float | None = 0.0
+    # terminate-on-success the shaped reward alone paid PPO for lingering near the goal: docs/results.md); 0: none
+    success_bonus: float | None = None
     # episode limit in env steps, for training and both evaluations; None: the imitation limit
     max_steps: int | None = None
     resolution: int | None = None  # None: the store's

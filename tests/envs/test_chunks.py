@@ -38,8 +38,8 @@ def test_the_success_bonus_is_added_on_the_succeeding_step_only_and_its_auto_val
 def test_rl_takes_the_bonus_from_its_config():
     from fvla_rl.config import compose_stage
 
-    assert compose_stage("rl").success_bonus == 0.0
-    assert compose_stage("rl", ["success_bonus=null"]).success_bonus is None  # 1 / (1 - gamma) when the envs are made
+    assert compose_stage("rl").success_bonus is None  # the default: 1 / (1 - gamma) when the envs are made
+    assert compose_stage("rl", ["success_bonus=0"]).success_bonus == 0.0  # none
     with pytest.raises(ValueError, match="success_bonus must be >= 0"):
         compose_stage("rl", ["success_bonus=-2"])
 
