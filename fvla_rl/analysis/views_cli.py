@@ -71,14 +71,17 @@ def view_reliance(policy, store: EpisodeStore, episodes: list[int], stride: int,
                 swapped = ep[keys.PROPRIO][t].clone()
                 swapped[goal[0] : goal[1]] = other[keys.PROPRIO][u, goal[0] : goal[1]]
                 inputs["swapped_goal"] = (ep[keys.PIXELS][t], swapped)
+            window = {}
             for variant, (pixels, proprio) in inputs.items():
                 td = TensorDict({keys.PIXELS: pixels, keys.PROPRIO: proprio}, [])
                 td.set_non_tensor(keys.INSTRUCTION, instruction)
                 chunk = policy(td)["vla_action", "chunk"]  # the env-facing output: the first `execute` steps
-                error = float((chunk - target).abs().mean())
-                (goal_errors if variant == "swapped_goal" else errors)[variant].append(error)
-                if variant == "own" and "swapped_goal" in inputs:
-                    goal_errors["own"].append(error)
+                window[variant] = float((chunk - target).abs().mean())
+            for variant in VARIANTS:
+                errors[variant].append(window[variant])
+            if "swapped_goal" in window:
+                goal_errors["own"].append(window["own"])
+                goal_errors["swapped_goal"].append(window["swapped_goal"])
     if not errors["own"]:
         raise AnalysisError(
             f"no held-out episode of {store.path} has another of its task to swap with: views cannot be "

@@ -48,7 +48,7 @@ def main(argv=None) -> None:
     if args.sizes and not all(o.startswith("model.") for o in args.sizes):
         p.error(f"sizes are model.<key>=<value> overrides (e.g. model.backbone.patch_size=4), got {args.sizes}")
     sizes = compose_stage("align", args.sizes).model if args.sizes else "cpu"
-    pre = presets.build_preset(sizes, head=args.head)
+    pre = presets.get_preset(sizes, head=args.head)
     lay, b, r = pre.layout, args.batch, pre.resolution
     model = presets.build_jvpm(pre)
     enc, dec, head = model.encoder, model.decoder, model.head
@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     t_student = time_call(student_step(pre, enc, sb), reps)
     # the preset's student (and a teacher of its width) on the same batch: the baseline of sized models
     if args.sizes:
-        preset = presets.build_preset("cpu", head=args.head)
+        preset = presets.get_preset("cpu", head=args.head)
         t_preset = time_call(student_step(preset, presets.build_jvpm(preset).encoder, sb), reps)
 
     from fvla_rl.models.reference import ReferenceConfig, ReferencePolicyNet

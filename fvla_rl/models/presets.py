@@ -210,8 +210,9 @@ def _head(kind: str, like: HeadConfig, student: bool = False) -> HeadConfig:
     return head_config(kind, **shared)
 
 
-def build_preset(sizes: "ModelSizes | str", head: str = "flow") -> ModelPreset:
-    """The component configs of ``sizes`` (a :class:`ModelSizes` or a preset name) with action heads of ``head``."""
+def get_preset(sizes: "ModelSizes | str", head: str = "flow") -> ModelPreset:
+    """The component configs of ``sizes`` (a preset name, cpu | paper, or a :class:`ModelSizes`) with action heads of
+    ``head``."""
     s = model_sizes(sizes)
     b = s.backbone
     resolution, tokenizer, queries = _SCALE[s.name]
@@ -242,11 +243,6 @@ def build_preset(sizes: "ModelSizes | str", head: str = "flow") -> ModelPreset:
     )
     pre = ModelPreset(s.name, resolution, TokenizerConfig(preset=tokenizer, clip_frames=17), jvpm, student)
     return pre if head == "flow" else pre.with_head(head)
-
-
-def get_preset(name: str, head: str = "flow") -> ModelPreset:
-    """The preset ``name`` (cpu | paper) at its own sizes."""
-    return build_preset(name, head)
 
 
 def build_jvpm(preset: ModelPreset, device=None, layout: TokenLayout | None = None) -> JVPModel:

@@ -146,7 +146,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
     store = mix.stores[0]
     evaluation = PeriodicEvaluation(cfg, store, ranks)  # eval_every on the first store's tasks: seeds checked now
-    preset = presets.build_preset(cfg.model, head=cfg.head)
+    preset = presets.get_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
         preset = replace(
             preset,

@@ -116,7 +116,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
     store = mix.stores[0]
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
-    preset = presets.build_preset(cfg.model, head=cfg.head)
+    preset = presets.get_preset(cfg.model, head=cfg.head)
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
     tokenizer = build_tokenizer(
         TokenizerConfig(

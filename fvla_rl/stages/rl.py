@@ -125,6 +125,10 @@ class RLConfig:
             raise ValueError(f"reward must be normalized_dense or sparse, got {self.reward!r}")
         if self.success_bonus is not None and self.success_bonus < 0:
             raise ValueError(f"success_bonus must be >= 0 (null: 1 / (1 - gamma)), got {self.success_bonus}")
+        if self.success_bonus is None and self.gamma >= 1:
+            raise ValueError(
+                "success_bonus=null is 1 / (1 - gamma), which needs gamma < 1: give success_bonus=B (or 0)"
+            )
         if (
             min(
                 self.iterations,

@@ -42,6 +42,8 @@ def test_rl_takes_the_bonus_from_its_config():
     assert compose_stage("rl", ["success_bonus=0"]).success_bonus == 0.0  # none
     with pytest.raises(ValueError, match="success_bonus must be >= 0"):
         compose_stage("rl", ["success_bonus=-2"])
+    with pytest.raises(ValueError, match="needs gamma < 1"):
+        compose_stage("rl", ["gamma=1.0"])
 
 
 def _macro_batch(step_counts, next_counts, done):

@@ -73,7 +73,7 @@ def test_sizes_set_on_the_command_line_reach_the_built_student_and_teacher():
 
     sizes = ["model.head_width=128", "model.width=32", "model.backbone.patch_size=4", "model.backbone.vision_stem=conv"]
     cfg = compose_stage("align", ["head=oft", *sizes])
-    pre = presets.build_preset(cfg.model, head=cfg.head)
+    pre = presets.get_preset(cfg.model, head=cfg.head)
     student = presets.build_student(pre)
     assert (
         student.head.config.width == student.head.out[1].in_features == 128
