@@ -27,6 +27,8 @@ import math
 import time
 from pathlib import Path
 
+from fvla_rl.envs.privileged import format_progress, summarize_progress
+
 log = logging.getLogger(__name__)
 
 TEST_SEED = 100_000  # evaluate's default first seed: the scenes success is reported on
@@ -75,6 +77,7 @@ def format_results(results: dict) -> str:
             f"{r['episodes']:>10}{r['mean_length']:>10.1f}"
             f"{limit:>7}"
         )
+    lines += [format_progress(task, r["progress"]) for task, r in results["tasks"].items() if r.get("progress")]
     return "\n".join(lines)
 
 
@@ -253,7 +256,10 @@ class PolicyEvaluator:
                     per_task[res.task].append(
                         demo_run(res, self.limits[res.task])
                         if demonstrator
-                        else {"seed": res.seed, **{k: res.info[k] for k in ("success", "length", "ret")}}
+                        else {
+                            "seed": res.seed,
+                            **{k: res.info.get(k) for k in ("success", "length", "ret", "progress")},
+                        }
                     )
                     if not demonstrator and res.episode is not None and on_video is not None:
                         on_video(res.task, res.seed, res.episode)
@@ -269,7 +275,10 @@ class PolicyEvaluator:
             "seconds": round(time.perf_counter() - t0, 1),
             "max_steps": dict(self.limits),  # every result says the limit it was measured at
             "render": dict(self.render),  # and the rendering it saw
-            "tasks": {t: {**summarize(eps), "max_steps": self.limits[t], "runs": eps} for t, eps in per_task.items()},
+            "tasks": {
+                t: {**summarize(eps), "max_steps": self.limits[t], "progress": summarize_progress(eps), "runs": eps}
+                for t, eps in per_task.items()
+            },
             "overall": summarize([e for eps in per_task.values() for e in eps]),
         }
 

@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 
 from fvla_rl import keys
-from fvla_rl.envs.privileged import state_layout
+from fvla_rl.envs.privileged import episode_progress, state_layout
 
 
 @dataclass
@@ -177,12 +177,15 @@ class EpisodeWorker:
             )
         length = int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])
         success = bool(traj[keys.NEXT, keys.SUCCESS].any())
+        # the scene at every replanning step and the last: how far the episode got (reached, lifted, near the goal)
+        states = torch.cat([traj[keys.PRIVILEGED_STATE], traj[keys.NEXT, keys.PRIVILEGED_STATE][-1:]])
         info = dict(
             length=length,
             success=success,
             ret=float(traj[keys.NEXT, keys.REWARD].sum()),
             replans=traj.batch_size[0],
             max_steps=steps,
+            progress=episode_progress(states.numpy(), state_layout(env.task)),
         )
         frames = torch.cat([traj[keys.PIXELS], traj[keys.NEXT, keys.PIXELS][-1:]]) if video else None
         return EpisodeResult(task, seed, self.worker_id, frames, True, info, time.perf_counter() - t0)

@@ -76,3 +76,62 @@ def read_state(env, task: str):
 def read_state_np(env, task: str) -> np.ndarray:
     """:func:`read_state` of a single (CPU) env as numpy ``[STATE_DIM]``."""
     return read_state(env, task)[0].cpu().numpy()
+
+
+# How far an episode got, from its privileged states (:func:`episode_progress`): thresholds in metres.
+REACHED_M = 0.03  # the TCP within 3 cm of the object's centre (PickCube / PushCube's cube has a 2 cm half-size)
+LIFTED_M = 0.02  # the object's centre 2 cm above where it started
+NEAR_GOAL_M = 0.05  # the object's centre within 5 cm of the goal's (PickCube's success radius is 2.5 cm)
+
+
+def episode_progress(states: np.ndarray, layout: dict[str, list[int]]) -> dict[str, float] | None:
+    """How far one episode got, read from its privileged states ``[T, STATE_DIM]`` (world frame, metres) under the
+    task's ``layout``: the closest the TCP came to the task's first object (``tcp_to_object_min``), the highest the
+    object rose above its start (``lift_max``), and, where the task has a ``goal`` field, the object's closest and
+    final distance to it (``object_to_goal_min``, ``object_to_goal_final``). None for a task without an object."""
+    pos = position_slices(layout)
+    objects = [name for name in layout if name not in (TCP, "goal")]
+    if not objects or len(states) == 0:
+        return None
+    obj, tcp = states[:, pos[f"{objects[0]}_pos"]], states[:, pos[f"{TCP}_pos"]]
+    out = {
+        "tcp_to_object_min": float(np.linalg.norm(tcp - obj, axis=-1).min()),
+        "lift_max": float((obj[:, 2] - obj[0, 2]).max()),
+    }
+    if "goal" in layout:
+        to_goal = np.linalg.norm(obj - states[:, pos["goal_pos"]], axis=-1)
+        out["object_to_goal_min"], out["object_to_goal_final"] = float(to_goal.min()), float(to_goal[-1])
+    return out
+
+
+def summarize_progress(runs: list[dict]) -> dict | None:
+    """Over the runs of one task that carry ``progress`` (:func:`episode_progress`) and failed: how many reached the
+    object, lifted it and came near the goal (:data:`REACHED_M`, :data:`LIFTED_M`, :data:`NEAR_GOAL_M`), and the mean
+    closest distance to the goal. None when no failed run has it."""
+    failed = [r["progress"] for r in runs if not r["success"] and r.get("progress")]
+    if not failed:
+        return None
+    out = {
+        "failures": len(failed),
+        "reached": sum(p["tcp_to_object_min"] < REACHED_M for p in failed),
+        "lifted": sum(p["lift_max"] > LIFTED_M for p in failed),
+    }
+    goal = [p["object_to_goal_min"] for p in failed if "object_to_goal_min" in p]
+    if goal:
+        out["near_goal"] = sum(d < NEAR_GOAL_M for d in goal)
+        out["object_to_goal_min_mean"] = float(np.mean(goal))
+    return out
+
+
+def format_progress(task: str, s: dict) -> str:
+    """One line of :func:`summarize_progress`: what the failed episodes of ``task`` got to."""
+    line = (
+        f"{task}: of {s['failures']} failed episodes, {s['reached']} reached the object "
+        f"(TCP within {REACHED_M * 100:.0f} cm), {s['lifted']} lifted it ({LIFTED_M * 100:.0f} cm)"
+    )
+    if "near_goal" in s:
+        line += (
+            f", {s['near_goal']} brought it within {NEAR_GOAL_M * 100:.0f} cm of the goal "
+            f"(closest {s['object_to_goal_min_mean'] * 100:.1f} cm on average)"
+        )
+    return line

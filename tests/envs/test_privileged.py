@@ -96,3 +96,51 @@ def test_env_steps_and_rollout_rows_carry_the_state():
     assert torch.allclose(cube[:, 2], torch.full((4,), 0.02), atol=2e-3)  # resting on the table
     assert torch.allclose(goal, goal[0].expand_as(goal), atol=1e-5)  # the goal region does not move
     assert float((cube[0, :2] - goal[0, :2]).norm()) > 0.05
+
+
+def _trajectory(tcp, cube, goal):
+    """Privileged states ``[T, STATE_DIM]`` of a PickCube-like layout from per-step xyz positions."""
+    import numpy as np
+
+    states = np.full((len(tcp), STATE_DIM), np.nan, dtype=np.float32)
+    for i, pos in enumerate((tcp, cube, goal)):
+        states[:, i * POSE_DIM : i * POSE_DIM + 3] = pos
+    return states
+
+
+def test_episode_progress_reads_reach_lift_and_goal_distance_from_the_states():
+    from fvla_rl.envs.privileged import episode_progress
+
+    # the TCP comes down onto the cube, lifts it 5 cm, carries it to 2 cm from the goal, then drops it 10 cm away
+    tcp = [[0, 0, 0.3], [0.1, 0, 0.03], [0.1, 0, 0.07], [0.3, 0, 0.2], [0.3, 0.1, 0.2]]
+    cube = [[0.1, 0, 0.02], [0.1, 0, 0.02], [0.1, 0, 0.07], [0.3, 0, 0.18], [0.3, 0.1, 0.02]]
+    goal = [[0.3, 0, 0.2]] * 5
+    p = episode_progress(_trajectory(tcp, cube, goal), state_layout("PickCube-v1"))
+    assert p["tcp_to_object_min"] == pytest.approx(0.0, abs=1e-6)
+    assert p["lift_max"] == pytest.approx(0.16, abs=1e-6)
+    assert p["object_to_goal_min"] == pytest.approx(0.02, abs=1e-6)
+    assert p["object_to_goal_final"] == pytest.approx(math.hypot(0.1, 0.18), abs=1e-6)
+    assert episode_progress(_trajectory(tcp, cube, goal)[:, :7], {"tcp": [0, 7]}) is None  # no object: nothing
+
+
+def test_progress_summary_counts_what_the_failed_episodes_got_to():
+    from fvla_rl.envs.privileged import format_progress, summarize_progress
+
+    far = {"tcp_to_object_min": 0.2, "lift_max": 0.0, "object_to_goal_min": 0.3, "object_to_goal_final": 0.3}
+    lifted = {"tcp_to_object_min": 0.01, "lift_max": 0.1, "object_to_goal_min": 0.04, "object_to_goal_final": 0.1}
+    runs = [
+        {"success": True, "progress": lifted},  # successes are not failures: left out
+        {"success": False, "progress": far},
+        {"success": False, "progress": lifted},
+        {"success": False, "progress": None},  # a run without states (the demonstrator's) is left out
+    ]
+    s = summarize_progress(runs)
+    assert s == {
+        "failures": 2,
+        "reached": 1,
+        "lifted": 1,
+        "near_goal": 1,
+        "object_to_goal_min_mean": pytest.approx(0.17),
+    }
+    assert "of 2 failed episodes, 1 reached the object" in format_progress("PickCube-v1", s)
+    assert summarize_progress(runs[:1]) is None

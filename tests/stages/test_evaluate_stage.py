@@ -53,6 +53,8 @@ def test_evaluation_is_reproducible_and_writes_results_and_videos(policy_dir, tm
     assert runs == b["tasks"]["PushCube-v1"]["runs"]  # same seeds and settings: same episodes
     assert all(r["length"] == 12 or r["success"] for r in runs)  # cut at max_steps unless it succeeded
     assert runs[0]["ret"] != runs[1]["ret"]  # other seeds, other scenes
+    for r in runs:  # how far each episode got, read from the scene: the TCP starts away from the cube
+        assert 0 < r["progress"]["tcp_to_object_min"] < 1 and r["progress"]["object_to_goal_final"] >= 0
     saved = json.loads((tmp_path / "a" / "evaluate" / "default" / "results.json").read_text())
     assert saved["overall"]["episodes"] == 2 and len(saved["overall"]["ci95"]) == 2
     videos = list((tmp_path / "a" / "evaluate" / "default" / "videos").glob("*.mp4"))
