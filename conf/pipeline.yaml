@@ -25,6 +25,7 @@ ablation: d               # Tab. 5, pretrain's group: a (no pretraining: only th
 recon_frame: first        # Tab. 13: first | last (tokenizer cache and pretrain)
 horizon: 17               # clip window in frames, 4N+1 (Fig. 5): tokenizer cache, pretrain, both students
 frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); null: every frame of the window
+encoding: clip            # Tab. 12: clip | per_frame (each frame encoded alone): tokenizer cache and pretrain
 baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 references: true          # the table's reference rows: the demonstrator (motion planner, same seeds) and the CNN reference policy
 reference_steps: 1650     # the reference's steps at batch 32: a student's 1,500 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)

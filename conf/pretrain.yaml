@@ -24,6 +24,7 @@ tokens: cache             # cache (from `fvla tokenizer`) | pixels (VAE in the l
 tokenizer_dir: null       # null: <store>/tokenizer/compact
 horizon: 17
 frames: null
+encoding: clip            # Table 12: clip (the 3D VAE over the window) | per_frame (each frame on its own)
 steps: 300
 batch_size: 32
 lr: 0.0003

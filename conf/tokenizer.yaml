@@ -15,6 +15,7 @@ pretrained_path: null     # wan2.2: dir with config.json (+ weights) or a pipeli
 out: null                 # null: <store>/tokenizer/<preset>; Hydra's record goes there too (hydra.run.dir)
 horizon: 17
 frames: null              # frame-index strategy 2/5/9/17 (paper Tab. 16); null = every frame
+encoding: clip            # Table 12: the cache's encoding, clip (3D VAE over the window) | per_frame (each frame alone)
 
 # fit (compact only)
 steps: 300

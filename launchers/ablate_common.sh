@@ -44,22 +44,22 @@ override_value() {  # override_value KEY: the last KEY=value among the overrides
   printf '%s' "$value"
 }
 
-ablate_cache() {  # ablate_cache HORIZON FRAMES|"" RECON_FRAME: the store's latent cache of that clip strategy
+ablate_cache() {  # ablate_cache HORIZON FRAMES|"" RECON_FRAME [ENCODING]: the store's latent cache of that clip strategy
   # The store's own tokenizer weights, loaded without fitting (preset=wan2.2 pretrained_path=<its compact VAE> is the
   # "load, fit nothing" path, and gives the same fingerprint as the pipeline's loader): `fvla tokenizer horizon=H`
   # alone would refit the compact VAE for that horizon, overwrite the weights every other variant's cache was built
   # with, and delete those caches. The paper's VAE is frozen and the same for every strategy; so are these weights.
   # An existing cache of the strategy is reused (seconds).
-  local h=$1 f=$2 r=$3
-  local tag="h${h}_f${f:-all}_${r}" stride
+  local h=$1 f=$2 r=$3 e=${4:-clip}
+  local tag="h${h}_f${f:-all}_${r}${4:+_$4}" stride
   local tok=(preset=wan2.2 "pretrained_path=$store/tokenizer/compact")
   if [ "$(override_value model)" = paper ]; then
     tok=(model=paper "pretrained_path=$(override_value vae_path)")  # the Wan2.2 VAE, as the pipeline's pretrain reads it
   fi
   stride=$(override_value window_stride)
-  echo "[ablate] latent cache of horizon=$h frames=${f:-all} recon_frame=$r on $store"
+  echo "[ablate] latent cache of horizon=$h frames=${f:-all} recon_frame=$r encoding=$e on $store"
   "$py" -m fvla_rl.stages.tokenizer "store=$store" "${tok[@]}" "horizon=$h" ${f:+"frames=$f"} "recon_frame=$r" \
-    "cache_stride=${stride:-4}" probe=false "out=$store/tokenizer/ablate_$tag"
+    ${4:+"encoding=$4"} "cache_stride=${stride:-4}" probe=false "out=$store/tokenizer/ablate_$tag"
 }
 
 ablate_sweep() {  # ablate_sweep NAME [pipeline overrides...]: one multirun of pipeline trials x the seeds

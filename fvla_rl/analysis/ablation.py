@@ -8,8 +8,8 @@ variants x training seeds, beside the paper's numbers for it.
 
 Tables (:data:`TABLES`): ``gating`` (Tab. 5, variants a-d), ``lambda`` (Tab. 11, recon_weight 0.5 / 1 / 1.5),
 ``recon_frame`` (Tab. 13, first / last frame), ``frames`` (Fig. 4: 2 / 5 / 9 / 17 frames of a 17-frame window, Tab. 16's
-indices; Fig. 5: horizons 9 / 13 / 17 / 21). Tab. 12 (per-frame 2D VQ-GAN tokens vs the 3D VAE) is not here: the code
-has no per-frame 2D tokenizer.
+indices; Fig. 5: horizons 9 / 13 / 17 / 21), ``encoding`` (Tab. 12: every frame encoded on its own vs the 3D VAE over
+the clip; the paper's single-frame encoder is a VQ-GAN, ours the same VAE's image mode, fvla_rl.models.tokenizer).
 
 What it reads: every trial (job directory) of each sweep (``fvla_rl.runs.sweeps``), and of a finished trial its
 pipeline's ``summary.json``: the config (which variant, which training seed) and per row (``jvpm``, ``wo_jvpm``,
@@ -38,8 +38,10 @@ from typing import NamedTuple
 
 from fvla_rl.collectors.evaluation import wilson_interval
 
-KNOBS = ("ablation", "recon_weight", "recon_frame", "horizon", "frames")  # PipelineConfig fields a variant is made of
-PRETRAIN_ONLY = ("recon_weight", "recon_frame")  # they reach pretrain only: the wo/ JVPM student never sees them
+# PipelineConfig fields a variant is made of
+KNOBS = ("ablation", "recon_weight", "recon_frame", "horizon", "frames", "encoding")
+# they reach the tokenizer's cache and pretrain only: the wo/ JVPM student never sees them
+PRETRAIN_ONLY = ("recon_weight", "recon_frame", "encoding")
 REFERENCE, DEMONSTRATOR = "reference", "demonstrator"  # the pipeline's reference rows
 ROW_NAMES = {REFERENCE: "reference CNN", DEMONSTRATOR: "demonstrator (ceiling)"}
 # settings that must be equal for trials to be compared: a warning names any that differ
@@ -69,6 +71,7 @@ class Variant(NamedTuple):
     recon_frame: str
     horizon: int
     frames: int | None
+    encoding: str = "clip"
 
 
 def pipeline_defaults() -> dict:
@@ -87,10 +90,14 @@ def variant_of(config: dict, student: str = "jvpm") -> Variant:
         c = {**c, "ablation": "a", **{k: d[k] for k in PRETRAIN_ONLY}}
     horizon = int(c["horizon"])
     frames = None if c["frames"] is None or int(c["frames"]) == horizon else int(c["frames"])
-    return Variant(str(c["ablation"]), float(c["recon_weight"]), str(c["recon_frame"]), horizon, frames)
+    return Variant(
+        str(c["ablation"]), float(c["recon_weight"]), str(c["recon_frame"]), horizon, frames, str(c["encoding"])
+    )
 
 
-D = Variant("d", 1.0, "first", 17, None)  # the paper's defaults: the full JVPM, lambda 1, first frame, 17 frames
+D = Variant(
+    "d", 1.0, "first", 17, None
+)  # the paper's defaults: the full JVPM, lambda 1, first frame, 17 frames, 3D VAE
 BASE = D._replace(ablation="a")  # no future guidance: the wo/ JVPM student (Tab. 5 (a), Tab. 4's wo/ JVPM)
 
 # --- the paper's numbers (FutureVLA.tex), FutureVLA-GT (GR00T-style head), SimplerEnv WidowX -----------------------
@@ -137,6 +144,16 @@ PAPER: dict[str, dict] = {
         "columns": COLUMNS,
         "rows": {BASE: WO_JVPM, D: FULL, D._replace(recon_frame="last"): (75.0, 75.0, 29.2, 95.8, 68.8)},
     },
+    "encoding": {
+        "source": "Tab. 12 (video encoding strategy); wo/ JVPM row: Tab. 4",
+        "benchmark": WIDOWX,
+        "columns": COLUMNS,
+        "rows": {BASE: WO_JVPM, D._replace(encoding="per_frame"): (79.2, 62.5, 20.8, 95.8, 64.6), D: FULL},
+        "claims": "Tab. 12's per-frame row is a pretrained VQ-GAN applied to each frame, its tokens concatenated in "
+        "time; ours encodes each frame with the same VAE on its own (its image mode), so only the joint temporal "
+        "encoding differs. The paper also reports the training time per step: 3.53 s per-frame vs 3.28 s 3D VAE "
+        "(ours: docs/analyses.md, from the trials' pretrain stage times).",
+    },
     "frames": {
         "source": "Fig. 4 (frame density, indices of Tab. 16) and Fig. 5 (horizon); the 17/17 row: Tab. 5 (d); "
         "wo/ JVPM row: Tab. 4",
@@ -178,6 +195,12 @@ TABLES: dict[str, Table] = {
         ("recon_frame",),
         (BASE, D, D._replace(recon_frame="last")),
     ),
+    "encoding": Table(
+        "encoding",
+        "video encoding: each frame on its own vs the 3D VAE over the clip",
+        ("encoding",),
+        (BASE, D._replace(encoding="per_frame"), D),
+    ),
     "frames": Table(
         "frames",
         "frame density (17-frame window) and horizon",
@@ -216,6 +239,9 @@ def label(key: Variant | str, table: str) -> str:
         main, own = f"lambda = {key.recon_weight:g}", ("recon_weight",)
     elif table == "recon_frame":
         main, own = f"{key.recon_frame}-frame target", ("recon_frame",)
+    elif table == "encoding":
+        main = "each frame encoded on its own" if key.encoding == "per_frame" else "3D VAE over the clip"
+        own = ("encoding",)
     else:
         main = f"horizon {key.horizon}, " + (f"{key.frames} frames" if key.frames else "all frames")
         own = ("horizon", "frames")
@@ -386,6 +412,7 @@ def infer_table(keys: list[Variant]) -> str:
             ("lambda", ("recon_weight",)),
             ("recon_frame", ("recon_frame",)),
             ("frames", ("horizon", "frames")),
+            ("encoding", ("encoding",)),
         )
         if any(len({getattr(k, knob) for k in trained}) > 1 for knob in knobs)
     ]

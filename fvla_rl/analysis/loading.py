@@ -159,6 +159,7 @@ def load_tokenizer(entry: ModelEntry):
                 pretrained_path=tok_dir,
                 clip_frames=len(frame_offsets(entry.horizon, entry.frames)),
                 recon_frame=extra.get("recon_frame", "first"),
+                encoding=extra.get("encoding", "clip"),
             )
         )
     except FileNotFoundError as exc:

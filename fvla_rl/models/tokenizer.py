@@ -20,6 +20,12 @@ The Wan2.2 weights come from a local directory or an offline Hugging Face cache,
 
 The 4N+1 rule: the VAE encodes frames in causal blocks of 1, 4, 4, ...; diffusers silently drops the
 frames that do not fill a block, so the clip length is validated here instead.
+
+Encodings (Table 12): ``clip`` (the default) encodes each view's clip jointly, 4x compressed in time; ``per_frame``
+encodes every frame on its own (a 1-frame clip: the causal VAE's first block, its image mode) and concatenates the
+frames' latents in time, so T' = T and the clip has 4x-ish more tokens. The paper's single-frame baseline is a
+pretrained VQ-GAN; here the same VAE weights serve both, so the comparison isolates joint temporal encoding from the
+encoder's weights (``per_frame``'s first latent equals ``clip``'s, by causality).
 """
 
 from __future__ import annotations
@@ -40,6 +46,21 @@ log = logging.getLogger(__name__)
 WAN22_REPO = "Wan-AI/Wan2.2-TI2V-5B-Diffusers"
 SPATIAL_FACTOR = 16
 TEMPORAL_FACTOR = 4
+ENCODINGS = ("clip", "per_frame")  # Table 12: the 3D VAE over the clip, or each frame on its own
+
+
+def check_encoding(encoding: str) -> None:
+    if encoding not in ENCODINGS:
+        raise ValueError(
+            f"encoding must be one of {list(ENCODINGS)} (Table 12: 'clip' encodes each clip with the 3D VAE, "
+            f"'per_frame' each frame on its own), got {encoding!r}"
+        )
+
+
+def temporal_factor(encoding: str) -> int:
+    """Frames per latent frame of an ``encoding`` (past the first): 4 for ``clip``, 1 for ``per_frame``."""
+    check_encoding(encoding)
+    return TEMPORAL_FACTOR if encoding == "clip" else 1
 
 
 def wan_vae_config(preset: str, base_dim: int = 16, decoder_base_dim: int = 16, num_res_blocks: int = 1) -> dict:
@@ -131,6 +152,7 @@ class TokenizerConfig:
     clip_frames: int = 17
     recon_frame: Literal["first", "last"] = "first"  # Table 13: first (default) or last frame as V_t
     num_views: int = 2
+    encoding: Literal["clip", "per_frame"] = "clip"  # Table 12 (module docstring)
     allow_random: bool = False
     base_dim: int = 16  # compact widths only
     decoder_base_dim: int = 16
@@ -140,6 +162,7 @@ class TokenizerConfig:
         check_clip_frames(self.clip_frames)
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}")
+        check_encoding(self.encoding)
 
 
 def check_clip_frames(frames: int) -> None:
@@ -157,11 +180,19 @@ class VideoTokenizer(nn.Module):
     Always in eval mode, no gradients; ``.train()`` does not unfreeze it.
     """
 
-    def __init__(self, vae: nn.Module, clip_frames: int = 17, recon_frame: str = "first", num_views: int = 2):
+    def __init__(
+        self,
+        vae: nn.Module,
+        clip_frames: int = 17,
+        recon_frame: str = "first",
+        num_views: int = 2,
+        encoding: str = "clip",
+    ):
         super().__init__()
         check_clip_frames(clip_frames)
         self.vae = vae
         self.clip_frames, self.recon_frame, self.num_views = clip_frames, recon_frame, num_views
+        self.encoding, self.temporal_factor = encoding, temporal_factor(encoding)
         self.vae.requires_grad_(False).eval()
         cfg = vae.config
         self.register_buffer(
@@ -204,13 +235,22 @@ class VideoTokenizer(nn.Module):
         r_h, r_w = clip_pixels.shape[-2:]
         # [B, T, V, 3, R, R] -> [B*V, 3, T, R, R]
         video = self.to_unit_range(clip_pixels.permute(0, 2, 3, 1, 4, 5).reshape(b * v, 3, t, r_h, r_w))
-        z = self.encode(video)  # [B*V, C, T', h, w]
+        z = self.encode(video) if self.encoding == "clip" else self.encode_frames(video)  # [B*V, C, T', h, w]
         tokens = self.flatten(z, b)
         if self.recon_frame == "first":
             target = self.flatten(z[:, :, :1], b)  # causal: equals encoding frame 0 alone
+        elif self.encoding == "per_frame":
+            target = self.flatten(z[:, :, -1:], b)  # already the last frame alone
         else:
             target = self.flatten(self.encode(video[:, :, -1:]), b)
         return tokens, target
+
+    def encode_frames(self, video: torch.Tensor) -> torch.Tensor:
+        """``per_frame``: every frame of ``[N, 3, T, R, R]`` encoded on its own -> ``[N, C, T, R/16, R/16]``."""
+        n, c, t = video.shape[:3]
+        frames = video.permute(0, 2, 1, 3, 4).reshape(n * t, c, 1, *video.shape[-2:])
+        z = self.encode(frames)  # [N*T, C, 1, h, w]
+        return z.reshape(n, t, *z.shape[1:2], *z.shape[-2:]).permute(0, 2, 1, 3, 4)
 
     def flatten(self, z: torch.Tensor, batch: int) -> torch.Tensor:
         """``[B*V, C, T', h, w] -> [B, V*T'*h*w, C]`` (view-major, then time, then spatial)."""
@@ -243,7 +283,9 @@ class VideoTokenizer(nn.Module):
 
     def fingerprint(self) -> str:
         """Hash of the VAE config, weights and the tokenizer's options: keys the latent cache."""
-        options = json.dumps([self.weights_fingerprint(), self.clip_frames, self.recon_frame, self.num_views])
+        options = [self.weights_fingerprint(), self.clip_frames, self.recon_frame, self.num_views]
+        # the default encoding is left out, so the caches built before encodings existed keep their fingerprint
+        options = json.dumps(options + ([self.encoding] if self.encoding != "clip" else []))
         return hashlib.sha256(options.encode()).hexdigest()[:20]
 
 
@@ -257,4 +299,4 @@ def build_tokenizer(config: TokenizerConfig) -> VideoTokenizer:
         decoder_base_dim=config.decoder_base_dim,
         num_res_blocks=config.num_res_blocks,
     )
-    return VideoTokenizer(vae, config.clip_frames, config.recon_frame, config.num_views)
+    return VideoTokenizer(vae, config.clip_frames, config.recon_frame, config.num_views, config.encoding)

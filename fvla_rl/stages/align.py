@@ -119,7 +119,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.teacher import Teacher
-    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
+    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, temporal_factor
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import distributed
@@ -156,9 +156,16 @@ def align(cfg: AlignConfig) -> AlignResult:
         )
     use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0
     teacher, tokenizer, tok_dir = None, None, None
+    # the teacher's tokenizer options (recon_frame, Table 12's encoding); the baseline has no teacher: the defaults
+    extra = read_config(cfg.teacher, "jvpm").get("extra", {}) if use_teacher else {}
+    encoding = extra.get("encoding", "clip")
     # F_a has one token per motor token of M_f (N_a = N/2 of the store's clip geometry; 980 at the paper's),
     # so the baseline's student is the same network as the aligned one
-    n_motor = TokenLayout.from_clip(len(frame_offsets(cfg.horizon, cfg.frames)), store.meta.resolution).num_tokens // 2
+    clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
+    n_motor = (
+        TokenLayout.from_clip(clip_frames, store.meta.resolution, temporal_factor=temporal_factor(encoding)).num_tokens
+        // 2
+    )
     preset = replace(
         preset,
         student=replace(
@@ -168,7 +175,6 @@ def align(cfg: AlignConfig) -> AlignResult:
         ),
     )
     if use_teacher:
-        extra = read_config(cfg.teacher, "jvpm").get("extra", {})
         teacher = Teacher.from_pretrained(cfg.teacher, target_tokens=n_motor).to(device)
         width = teacher.encoder.config.width
         if preset.student.adapter.out_dim != width:
@@ -181,8 +187,9 @@ def align(cfg: AlignConfig) -> AlignResult:
             TokenizerConfig(
                 preset=preset.tokenizer.preset,
                 pretrained_path=tok_dir,
-                clip_frames=len(frame_offsets(cfg.horizon, cfg.frames)),
+                clip_frames=clip_frames,
                 recon_frame=extra.get("recon_frame", "first"),
+                encoding=encoding,
             )
         )
     tokens = cfg.tokens if use_teacher else "none"

@@ -61,6 +61,7 @@ class PipelineConfig:
     # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
     ablation: str = "d"
     recon_frame: str = "first"  # Tab. 13: the frame pretrain's visual stream reconstructs (first | last)
+    encoding: str = "clip"  # Tab. 12: clip (the 3D VAE over the window) | per_frame (each frame on its own)
     horizon: int = 17  # clip window in frames (4N+1; Fig. 5): tokenizer cache, pretrain, both students
     frames: int | None = None  # frame-index strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); None: every frame of the window
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
@@ -110,6 +111,9 @@ class PipelineConfig:
             )
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last' (Table 13), got {self.recon_frame!r}")
+        from fvla_rl.models.tokenizer import check_encoding
+
+        check_encoding(self.encoding)
         frame_offsets(
             self.horizon, self.frames
         )  # a horizon that is not 4N+1, or a strategy it cannot hold: the clear error now
@@ -162,7 +166,9 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     clip = ([f"horizon={cfg.horizon}"] if differs(cfg, "horizon") else []) + (
         [f"frames={cfg.frames}"] if differs(cfg, "frames") else []
     )
+    # recon_frame and Table 12's encoding (the cache's tokens, the teacher's layout): align reads both from the teacher
     target = [f"recon_frame={cfg.recon_frame}"] if differs(cfg, "recon_frame") else []
+    target += [f"encoding={cfg.encoding}"] if differs(cfg, "encoding") else []
     variant = (
         [f"ablation={cfg.ablation}"] if differs(cfg, "ablation") else []
     )  # the group choice, as `fvla pretrain ablation=c`

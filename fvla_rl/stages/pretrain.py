@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from fvla_rl.models.presets import ModelSizes, model_sizes
+from fvla_rl.models.tokenizer import check_encoding
 from fvla_rl.runs.train import TrainLoopConfig
 
 
@@ -52,6 +53,7 @@ class PretrainConfig(TrainLoopConfig):
     horizon: int = 17
     frames: int | None = None
     recon_frame: str = "first"  # first | last (config group `recon_frame`)
+    encoding: str = "clip"  # Table 12: clip (the 3D VAE over the window) | per_frame (each frame on its own)
 
     def __post_init__(self):
         from fvla_rl.models.gating import GatedEncoderConfig
@@ -61,6 +63,7 @@ class PretrainConfig(TrainLoopConfig):
         GatedEncoderConfig(ablation=self.ablation)  # variant (a) and unknown names: the clear error, now
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}")
+        check_encoding(self.encoding)
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(
                 f"tokens must be 'cache' (the latent cache of `fvla tokenizer`) or 'pixels', got {self.tokens!r}"
@@ -124,6 +127,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             pretrained_path=tok_dir,
             clip_frames=clip_frames,
             recon_frame=cfg.recon_frame,
+            encoding=cfg.encoding,
         )
     )
     samplers = sampler_generators(cfg, ranks)
@@ -146,7 +150,9 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
 
     # --- 2. model, loss, optimizer, run directory (resumed if it exists)
     preset = replace(preset, jvpm=replace(preset.jvpm, encoder=replace(preset.jvpm.encoder, ablation=cfg.ablation)))
-    layout = TokenLayout.from_clip(clip_frames, store.meta.resolution, tokenizer.num_views)  # the store's geometry
+    layout = TokenLayout.from_clip(  # the store's geometry
+        clip_frames, store.meta.resolution, tokenizer.num_views, temporal_factor=tokenizer.temporal_factor
+    )
     model = presets.build_jvpm(preset, layout=layout).to(device)
     rep = graphs.make_pretrain_representation(
         model.encoder, model.decoder, tokenizer.to(device) if cfg.tokens == "pixels" else None
@@ -182,6 +188,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
                 "step": cfg.steps,
                 "store": str(Path(store.path).resolve()),
                 "recon_frame": cfg.recon_frame,
+                "encoding": cfg.encoding,
                 "tokenizer_dir": str(Path(tok_dir).resolve()),
                 **({"stores": [str(Path(s.path).resolve()) for s in mix.stores]} if mix.is_mixture else {}),
             },

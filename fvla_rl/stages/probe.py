@@ -109,7 +109,7 @@ def random_like(tokenizer, seed: int = 0):
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         vae = type(tokenizer.vae).from_config(tokenizer.vae.config)
-    return VideoTokenizer(vae, tokenizer.clip_frames, tokenizer.recon_frame, tokenizer.num_views)
+    return VideoTokenizer(vae, tokenizer.clip_frames, tokenizer.recon_frame, tokenizer.num_views, tokenizer.encoding)
 
 
 def run_probe(

@@ -54,7 +54,14 @@ from fvla_rl.runs.rundir import git_revision
 from fvla_rl.data.clips import ClipSampler, frame_offsets, split_episodes, window_starts
 from fvla_rl.data.latents import LatentCache, build_store_cache, prune_replaced_caches
 from fvla_rl.data.store import EpisodeStore
-from fvla_rl.models.tokenizer import SPATIAL_FACTOR, TokenizerConfig, VideoTokenizer, build_tokenizer, check_clip_frames
+from fvla_rl.models.tokenizer import (
+    SPATIAL_FACTOR,
+    TokenizerConfig,
+    VideoTokenizer,
+    build_tokenizer,
+    check_clip_frames,
+    check_encoding,
+)
 from fvla_rl.models.tokenizer_fit import (
     fit_compact_vae,
     make_eval_clips,
@@ -77,6 +84,9 @@ class TokenizerStageConfig:
     horizon: int = 17  # window length (4N+1)
     frames: int | None = None  # frame-index strategy (2, 5, 9, 17; None = all frames of the window)
     recon_frame: str = "first"  # the reconstruction target V_t (Table 13): "first" or "last"
+    # Table 12: the latent cache's encoding, clip (the 3D VAE over the window) or per_frame (each frame on its own);
+    # not part of the fit: the same weights serve both
+    encoding: str = "clip"
     # fit (compact only)
     steps: int = 300
     batch_size: int = 4  # clips per step (each has 2 views)
@@ -114,6 +124,7 @@ class TokenizerStageConfig:
             )
         if self.recon_frame not in ("first", "last"):
             raise ValueError(f"recon_frame must be 'first' or 'last', got {self.recon_frame!r}.")
+        check_encoding(self.encoding)
         n = len(frame_offsets(self.horizon, self.frames))  # validates horizon (4N+1) and frames
         if self.fit_frames is not None:
             check_clip_frames(self.fit_frames)
@@ -204,6 +215,7 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
             pretrained_path=None if tok_dir is None else str(tok_dir),
             clip_frames=len(sampler.offsets),
             recon_frame=cfg.recon_frame,
+            encoding=cfg.encoding,
         )
     )
     if cfg.preset == "wan2.2":
@@ -217,6 +229,7 @@ def tokenizer_stage(cfg: TokenizerStageConfig) -> TokenizerStageResult:
             "preset": cfg.preset,
             "horizon": cfg.horizon,
             "frames": cfg.frames,
+            **({"encoding": cfg.encoding} if cfg.encoding != "clip" else {}),
         }
         cache, cache_built = build_store_cache(
             store,
@@ -349,7 +362,7 @@ def fit_compact(
 
         report["probe"] = probe_section(
             store,
-            VideoTokenizer(res.vae, len(sampler.offsets), cfg.recon_frame),
+            VideoTokenizer(res.vae, len(sampler.offsets), cfg.recon_frame, encoding=cfg.encoding),
             train_eps,
             held_eps,
             stride=cfg.probe_stride,

@@ -15,6 +15,8 @@ from fvla_rl.analysis.ablation import (
     WO_JVPM,
     build_table,
     format_markdown,
+    infer_table,
+    label,
     load_trials,
     main,
     variant_of,
@@ -219,6 +221,11 @@ def test_variants_are_the_knobs_that_reach_each_student():
     assert variant_of({"recon_weight": 0.5, "recon_frame": "last", "ablation": "c"}, "wo_jvpm") == BASE
     # ... but the clip strategy reaches it (its adapter has one query per motor token)
     assert variant_of({"horizon": 21}, "wo_jvpm") == BASE._replace(horizon=21)
+    # Table 12's encoding reaches the teacher only: the wo/ JVPM student of a per-frame trial is variant (a)
+    assert variant_of({"encoding": "per_frame"}) == D._replace(encoding="per_frame")
+    assert variant_of({"encoding": "per_frame"}, "wo_jvpm") == BASE
+    assert infer_table([BASE, D, D._replace(encoding="per_frame")]) == "encoding"
+    assert label(D._replace(encoding="per_frame"), "encoding") == "each frame encoded on its own"
 
 
 def test_the_frames_table_labels_density_and_horizon_and_states_what_the_paper_gives(tmp_path):

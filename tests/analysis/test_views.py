@@ -9,7 +9,7 @@ from fvla_rl.analysis import views_cli
 from tests.analysis.conftest import EPISODES
 
 
-def _reference(path, store, blind: bool, goal_blind: bool = False):
+def _reference(path, store, blind: bool, goal_blind: bool = False, goal_gain: float = 1.0):
     from fvla_rl.data.stats import store_statistics
     from fvla_rl.data.store import EpisodeStore
     from fvla_rl.models.normalizer import Normalizer
@@ -29,8 +29,11 @@ def _reference(path, store, blind: bool, goal_blind: bool = False):
             net.mlp[0].weight[:, : 2 * 16] = 0.0
         else:  # the view features weigh on the chunk (at random init they may hardly move it)
             net.mlp[0].weight[:, : 2 * 16] *= 20.0
-        if goal_blind:  # the goal slot of the proprio (its last 3 entries) does not reach the chunk
-            net.mlp[0].weight[:, 2 * 16 + width - 3 : 2 * 16 + width] = 0.0
+        from fvla_rl.envs.maniskill import PROPRIO_FIELDS
+
+        start, stop = PROPRIO_FIELDS["goal_pos"]
+        # goal_blind: the goal slot of the proprio does not reach the chunk; goal_gain: it weighs that much more
+        net.mlp[0].weight[:, 2 * 16 + start : 2 * 16 + stop] *= 0.0 if goal_blind else goal_gain
     FutureVLAPolicy(net.eval(), Normalizer.from_stats(**store_statistics(EpisodeStore.open(store), "quantile"))).save(
         path
     )
@@ -68,12 +71,9 @@ def test_a_directory_that_is_no_policy_is_one_error_line(models, tmp_path, capsy
 
 
 def test_a_swapped_goal_leaves_a_goal_blind_policy_unchanged_and_moves_one_that_reads_it(models, tmp_path):
-    from fvla_rl.envs.maniskill import PROPRIO_FIELDS
-
-    assert PROPRIO_FIELDS["goal_pos"][1] == max(end for _, end in PROPRIO_FIELDS.values())  # the goal is last
     store = models[0]
     blind = _reference(tmp_path / "blind", store, blind=False, goal_blind=True)
-    reads = _reference(tmp_path / "reads", store, blind=False)
+    reads = _reference(tmp_path / "reads", store, blind=False, goal_gain=10.0)
     out = tmp_path / "out"
     args = [str(blind), str(reads), "--store", str(store), "--labels", "blind,reads", "--holdout-fraction", "0.5"]
     assert views_cli.main([*args, "--out", str(out)]) == 0

@@ -33,6 +33,16 @@ def run(tmp_path, table: str, *overrides: str, env: dict | None = None) -> list[
     return [line.split("\x1f")[:-1] for line in log.read_text().splitlines()]
 
 
+def the_cache(calls, tmp_path, *expected: str) -> list[str]:
+    """The launcher's one tokenizer call: first (before any trial reads its cache), loading the store's own weights
+    without fitting, with ``expected`` among its overrides."""
+    (cache,) = [c for c in calls if c[:2] == ["-m", "fvla_rl.stages.tokenizer"]]
+    assert calls.index(cache) == 0
+    loaded = {"preset=wan2.2", f"pretrained_path={tmp_path}/store/tokenizer/compact", "horizon=17", "probe=false"}
+    assert loaded | set(expected) <= set(cache)
+    return cache
+
+
 def multiruns(calls):
     return [c for c in calls if c[:3] == ["-m", "fvla_rl.stages.pipeline", "-m"]]
 
@@ -68,16 +78,7 @@ def test_lambda_sweeps_three_values_and_seeds_and_a_shared_base_name_is_used(tmp
 
 def test_recon_frame_builds_the_last_frame_cache_from_the_stores_weights_without_refitting(tmp_path):
     calls = run(tmp_path, "recon_frame")
-    (cache,) = [c for c in calls if c[:2] == ["-m", "fvla_rl.stages.tokenizer"]]
-    assert calls.index(cache) == 0  # before any trial reads it
-    assert {
-        "preset=wan2.2",
-        f"pretrained_path={tmp_path}/store/tokenizer/compact",
-        "horizon=17",
-        "recon_frame=last",
-        "cache_stride=4",
-        "probe=false",
-    } <= set(cache)
+    cache = the_cache(calls, tmp_path, "recon_frame=last", "cache_stride=4")
     assert value(cache, "frames") is None and value(cache, "steps") is None  # every frame; nothing is fitted
     # Hydra's record goes into the tokenizer's output directory (its hydra.run.dir), not elsewhere
     assert (
@@ -171,3 +172,16 @@ def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_
     )
     assert value(trials, "eval_episodes") == "50" and trials[-1] == "align_steps=5"  # the caller's overrides come last
     assert calls[-1][:3] == ["-m", "fvla_rl.cli", "ablation-table"] and calls[-1][3] == f"{tmp_path}/sweeps/long"
+
+
+def test_encoding_builds_the_per_frame_cache_from_the_stores_weights_then_sweeps_both_encodings(tmp_path):
+    calls = run(tmp_path, "encoding")
+    the_cache(calls, tmp_path, "recon_frame=first", "encoding=per_frame")
+    base, variants = multiruns(calls)
+    assert value(base, "ablation") == "a" and value(variants, "encoding") == "clip,per_frame"
+    assert value(variants, "baseline") == "false" and calls[-1][-4:] == [
+        "--table",
+        "encoding",
+        "--out",
+        f"{tmp_path}/sweeps/encoding",
+    ]

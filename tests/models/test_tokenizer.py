@@ -179,3 +179,27 @@ def test_build_tokenizer_takes_its_config():
     assert (tok.vae.config.base_dim, tok.vae.config.num_res_blocks) == (8, 2)
     with pytest.raises(ValueError, match="recon_frame"):
         TokenizerConfig(recon_frame="middle")
+
+
+def test_per_frame_encoding_is_every_frame_encoded_alone_in_clip_order(tokenizer):
+    """Table 12: ``per_frame`` gives T latent frames per view, each the frame's own encoding; by causality its first
+    equals the clip encoding's; its last-frame target is the last frame alone; it keys another latent cache."""
+    from fvla_rl.models.gating import TokenLayout
+    from fvla_rl.models.tokenizer import temporal_factor
+
+    per_frame = VideoTokenizer(tokenizer.vae, clip_frames=5, recon_frame="last", encoding="per_frame")
+    x = clips()
+    tokens, target = per_frame(x)
+    assert tokens.shape == (2, 2 * 5 * 4, 48)  # 2 views x 5 latent frames x (32/16)^2 tokens: 2.5x the clip's 16
+    layout = TokenLayout.from_clip(5, 32, 2, temporal_factor=temporal_factor("per_frame"))
+    assert layout.num_tokens == tokens.shape[1] and per_frame.temporal_factor == 1
+    view1 = tokenizer.to_unit_range(x[:, :, 1].permute(0, 2, 1, 3, 4))  # [B, 3, T, R, R]
+    for t in range(5):  # view-major, then time, then space: view 1's frame t is its own one-frame encoding
+        alone = tokenizer.encode(view1[:, :, t : t + 1]).flatten(2).transpose(1, 2)
+        torch.testing.assert_close(tokens[:, 20 + 4 * t : 20 + 4 * (t + 1)], alone, atol=1e-5, rtol=1e-5)
+    clip_tokens, _ = tokenizer(x)
+    torch.testing.assert_close(tokens[:, :4], clip_tokens[:, :4], atol=1e-5, rtol=1e-5)  # causality: frame 0 alike
+    torch.testing.assert_close(target[:, 4:], tokens[:, 36:], atol=1e-5, rtol=1e-5)  # view 1's last frame
+    assert per_frame.fingerprint() != VideoTokenizer(tokenizer.vae, 5, "last").fingerprint()
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        TokenizerConfig("compact", encoding="2d")

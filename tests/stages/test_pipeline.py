@@ -111,7 +111,7 @@ def test_default_knobs_add_no_override_so_existing_stages_json_stay_valid(tmp_pa
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
     steps = stage_overrides(PipelineConfig(root=str(tmp_path)))
-    knobs = ("ablation=", "recon_frame=", "horizon=", "frames=", "model")
+    knobs = ("ablation=", "recon_frame=", "encoding=", "horizon=", "frames=", "model")
     assert not [o for overrides in steps.values() for o in overrides if o.startswith(knobs)]
     assert list(steps) == [
         "collect",
@@ -202,3 +202,13 @@ def test_recon_frame_and_clip_strategy_reach_every_stage_that_builds_or_reads_cl
         PipelineConfig(frames=3)
     with pytest.raises(ValueError, match="recon_frame"):
         PipelineConfig(recon_frame="middle")
+
+
+def test_the_encoding_reaches_the_tokenizer_cache_and_pretrain_and_align_reads_it_from_the_teacher(tmp_path):
+    from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
+
+    steps = stage_overrides(PipelineConfig(root=str(tmp_path), encoding="per_frame"))
+    for step, expected in (("tokenizer", True), ("pretrain", True), ("align_jvpm", False), ("align_wo_jvpm", False)):
+        assert ("encoding=per_frame" in steps[step]) is expected, step
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        PipelineConfig(encoding="vqgan")
