@@ -1,17 +1,27 @@
-"""PPO's env throughput against the same Ray collectors without learning: the learner's and the weight sync's
-share of an RL iteration.
+"""PPO's env throughput against the machine's limit: raw ManiSkill env loops with no policy, the same Ray collectors
+without learning, and the PPO loop in sync and async mode: where an RL iteration's time goes.
 
-Baseline: :func:`fvla_rl.collectors.rollouts.make_ray_collector` over the stage's macro-step envs and workers'
-actors (built as the stage builds them), batches pulled back to back, nothing learned or pushed. Then the
-`rl` stage itself (:func:`fvla_rl.stages.rl.rl`, evaluation off) with the same workers, batch size and seeds. Both
-skip their first batch (the workers' env start-up). env frames/s counts env steps (chunks x the steps each ran).
+1. **Raw env loops** (the machine's limit): ``workers`` Ray tasks, each stepping a plain ManiSkill gym env
+   (:func:`fvla_rl.envs.maniskill.make_gym_env`: the same two 64x64 camera views, lite wrist camera, renderer and
+   control mode) with random actions, no policy, no TorchRL, resetting when an episode ends.
+2. **Collectors alone**: :func:`fvla_rl.collectors.rollouts.make_ray_collector` over the stage's macro-step envs and
+   workers' actors (built as the stage builds them), batches pulled back to back, nothing learned or pushed: (1) plus
+   the policy's forward pass per chunk, TorchRL's env transforms and Ray's batch transfer.
+3. **PPO, sync** (the default): the `rl` stage itself (:func:`fvla_rl.stages.rl.rl`, evaluation off) with the same
+   workers, batch size and seeds: (2) plus the learner and the weight push, with the workers waiting for both.
+4. **PPO, async** (``sync=false``): the same, the workers collecting while the learner learns; its stale batches are
+   counted.
+
+Each skips its first batch (the workers' env start-up; for PPO also the critic-only iteration). env frames/s counts
+env steps (chunks x the steps each ran).
 
     python -m fvla_rl.benchmarks.rl [--quick] [--policy DIR] [--task PushCube] [--iterations 6] [--frames-per-batch 32]
 
 The policy is ``--policy DIR`` (a model directory of `fvla align`) or, by default, an untrained cpu-preset student
 (:func:`fvla_rl.benchmarks.evaluate.save_untrained_policy`): a trained one costs the same per step.
 
-Last lines: the phase table and ``ratio PPO/collectors = X.XX (learner + sync overhead Y%)``.
+Last lines: the phase table of both PPO modes, the rate table (each against the raw loops), ``ratio PPO/collectors =
+X.XX (learner + sync overhead Y%)``, ``ratio PPO/raw env = X.XX (target >= 0.8)`` and ``ratio async/sync = X.XX``.
 """
 
 from __future__ import annotations
@@ -64,12 +74,63 @@ def collectors_alone(cfg, batches: int) -> float:
         collector.shutdown()
 
 
+def _raw_loop(task: str, resolution: int, steps: int, seed: int) -> tuple[int, float]:
+    """One raw ManiSkill env loop: ``steps`` random-action env steps after 3 warm-up steps -> (steps, seconds)."""
+    import torch
+
+    from fvla_rl.envs.maniskill import make_gym_env
+
+    torch.set_num_threads(1)  # what every Ray worker of the stage runs with (EpisodeWorker)
+    env = make_gym_env(task, resolution=resolution)
+    try:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+        for _ in range(3):
+            env.step(env.action_space.sample())
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if bool((terminated | truncated).any()):
+                env.reset()
+        return steps, time.perf_counter() - t0
+    finally:
+        env.close()
+
+
+def raw_env_loops(task: str, resolution: int, workers: int, steps: int) -> float:
+    """env frames/s of ``workers`` raw env loops side by side (one Ray task each, one CPU): the machine's limit."""
+    import ray
+
+    loop = ray.remote(num_cpus=1)(_raw_loop)
+    results = ray.get([loop.remote(task, resolution, steps, w) for w in range(workers)])
+    return sum(n / seconds for n, seconds in results)
+
+
+def ppo_run(cfg) -> dict:
+    """The `rl` stage with ``cfg``: per-iteration phase seconds, env frames/s and stale batches over the timed
+    iterations (iteration 1, the warm-up with the env start-up and the critic-only update, is left out)."""
+    from fvla_rl.stages.rl import rl
+
+    res = rl(cfg)
+    rows = [json.loads(line) for line in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
+    timed = [r for r in rows if "time/collect_s" in r and r["step"] > 1]
+    phases = {name: sum(r[f"time/{name}_s"] for r in timed) / len(timed) for name in ("collect", "learn", "sync")}
+    wall = sum(phases.values())
+    fps = sum(
+        r["time/env_frames_per_s"] * (r["time/collect_s"] + r["time/learn_s"] + r["time/sync_s"]) for r in timed
+    ) / (wall * len(timed))
+    stale = max((r.get("rl/stale_batches", 0) for r in rows), default=0)
+    return {"phases": phases, "fps": fps, "timed": len(timed), "stale": stale}
+
+
 def main(argv=None) -> None:
+    from dataclasses import replace
+
     import ray
 
     from fvla_rl.benchmarks.evaluate import save_untrained_policy
     from fvla_rl.collectors.pool import init_ray
-    from fvla_rl.stages.rl import RLConfig, rl
+    from fvla_rl.stages.rl import RLConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="a smoke run: 2 timed iterations of 8 chunks, 16-step episodes")
@@ -110,24 +171,33 @@ def main(argv=None) -> None:
         )
         init_ray(num_cpus=args.workers)
         try:
+            # each raw loop steps as many env frames as one worker collects over the timed iterations
+            raw = raw_env_loops(cfg.task, cfg.resolution, cfg.workers, frames * args.execute_steps * iterations // 2)
             alone = collectors_alone(cfg, iterations)
-            res = rl(cfg)
+            runs = {"sync": ppo_run(cfg), "async": ppo_run(replace(cfg, sync=False, name="async"))}
         finally:
             ray.shutdown()
-        rows = [json.loads(line) for line in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
-    # iteration 1 is the warm-up (env start-up, the critic-only update); the PPO updates are the timed ones
-    timed = [r for r in rows if "time/collect_s" in r and r["step"] > 1]
-    phases = {name: sum(r[f"time/{name}_s"] for r in timed) / len(timed) for name in ("collect", "learn", "sync")}
-    wall = sum(phases.values())
-    ppo = sum(
-        r["time/env_frames_per_s"] * (r["time/collect_s"] + r["time/learn_s"] + r["time/sync_s"]) for r in timed
-    ) / (wall * len(timed))
-    print(f"\n| per PPO iteration ({len(timed)} timed) | seconds | share |\n| --- | ---: | ---: |")
-    for name, sec in phases.items():
-        print(f"| {name} | {sec:.2f} | {sec / wall:.0%} |")
-    print(f"\n| env frames/s | value |\n| --- | ---: |\n| collectors alone | {alone:.1f} |\n| PPO loop | {ppo:.1f} |")
+    for mode, run in runs.items():
+        wall = sum(run["phases"].values())
+        print(f"\n| per PPO iteration, {mode} ({run['timed']} timed) | seconds | share |\n| --- | ---: | ---: |")
+        for name, sec in run["phases"].items():
+            print(f"| {name} | {sec:.2f} | {sec / wall:.0%} |")
+    ppo, fast = runs["sync"]["fps"], runs["async"]["fps"]
+    print("\n| env frames/s | value | vs raw env |\n| --- | ---: | ---: |")
+    for name, fps in (
+        ("raw env loops (no policy)", raw),
+        ("collectors alone", alone),
+        ("PPO loop", ppo),
+        (f"PPO loop, async ({runs['async']['stale']} stale batches)", fast),
+    ):
+        print(f"| {name} | {fps:.1f} | {fps / raw:.2f} |")
     print(f"load average after {os.getloadavg()[0]:.2f}")
     print(f"ratio PPO/collectors = {ppo / alone:.2f} (learner + sync overhead {1 - ppo / alone:.0%})")
+    print(
+        f"ratio collectors/raw env = {alone / raw:.2f} (policy forward, TorchRL transforms, Ray: {1 - alone / raw:.0%})"
+    )
+    print(f"ratio PPO/raw env = {ppo / raw:.2f} (target >= 0.8)")
+    print(f"ratio async/sync = {fast / ppo:.2f}")
 
 
 if __name__ == "__main__":

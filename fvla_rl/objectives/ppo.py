@@ -42,8 +42,14 @@ from fvla_rl.objectives.macro import macro_gae_from_returns
 
 
 def _rows(batch: TensorDictBase) -> TensorDictBase:
-    """A batch as ``[W, T]`` (a single worker's ``[T]`` gets W = 1)."""
-    return batch.unsqueeze(0) if batch.ndim == 1 else batch
+    """The batch, which must be ``[W, T]``: the functions here fill it in place, and what they set on an unsqueezed
+    copy of a single worker's ``[T]`` batch would not reach the caller's (async collection yields those)."""
+    if batch.ndim != 2:
+        raise ValueError(
+            f"expected a [W, T] batch of worker rows, got batch size {list(batch.batch_size)}: give a single "
+            "worker's [T] batch as batch.unsqueeze(0) and keep that tensordict (the scores are written into it)"
+        )
+    return batch
 
 
 @torch.no_grad()

@@ -582,6 +582,8 @@ def train_iteration(
 
     t0 = time.perf_counter()
     batch = next(batches).to(state.device)
+    if batch.ndim == 1:  # async collection yields one worker's [T] row: as [1, T], scored and learned on in place
+        batch = batch.unsqueeze(0)
     t_collect = time.perf_counter() - t0
     executed = executed_steps(batch, cfg.execute_steps)
     acted = batch_policy_version(state, batch, cfg)

@@ -1,4 +1,5 @@
-"""`fvla bench rl` on the real simulator: the quick run prints the phase table, both env rates and their ratio."""
+"""`fvla bench rl` on the real simulator: the quick run prints both PPO modes' phase tables, the four env rates (raw
+env loops, collectors alone, PPO sync and async) and their ratios."""
 
 import re
 
@@ -7,14 +8,19 @@ import pytest
 from fvla_rl.benchmarks.rl import main
 
 
-@pytest.mark.slow  # the collectors alone, then the rl stage, on 2 Ray workers with ManiSkill envs (~2-4 min)
-def test_quick_run_prints_the_phases_both_rates_and_their_ratio(capsys):
+@pytest.mark.slow  # raw env loops, the collectors alone, then the rl stage twice, on 2 Ray workers (~3-5 min)
+def test_quick_run_prints_the_phases_the_rates_and_their_ratios(capsys):
     main(["--quick"])
     out = capsys.readouterr().out
-    phases = dict(re.findall(r"\| (collect|learn|sync) \| ([\d.]+) \|", out))
-    assert set(phases) == {"collect", "learn", "sync"} and float(phases["collect"]) > 0 and float(phases["learn"]) > 0
+    phases = re.findall(r"\| (collect|learn|sync) \| ([\d.]+) \|", out)
+    assert [name for name, _ in phases] == ["collect", "learn", "sync"] * 2  # sync mode, then async
+    assert all(float(sec) > 0 for name, sec in phases if name != "sync")
     alone = float(re.search(r"\| collectors alone \| ([\d.]+) \|", out).group(1))
     ppo = float(re.search(r"\| PPO loop \| ([\d.]+) \|", out).group(1))
     ratio = float(re.search(r"ratio PPO/collectors = ([\d.]+)", out).group(1))
-    assert alone > 0 and ppo > 0
+    raw = float(re.search(r"\| raw env loops \(no policy\) \| ([\d.]+) \|", out).group(1))
+    fast = float(re.search(r"\| PPO loop, async \(\d+ stale batches\) \| ([\d.]+) \|", out).group(1))
+    assert alone > 0 and ppo > 0 and raw > 0 and fast > 0
     assert ratio == pytest.approx(ppo / alone, rel=0.05)  # the printed rates are rounded to 0.1
+    assert float(re.search(r"ratio PPO/raw env = ([\d.]+)", out).group(1)) == pytest.approx(ppo / raw, rel=0.05)
+    assert float(re.search(r"ratio async/sync = ([\d.]+)", out).group(1)) == pytest.approx(fast / ppo, rel=0.05)

@@ -245,3 +245,9 @@ def test_the_critic_loss_compares_normalised_values_with_normalised_targets():
     )  # the targets are what the critic predicts
     flat[keys.VALUE_TARGET] = flat[keys.VALUE_TARGET] + actor.value.target_std  # one std off
     torch.testing.assert_close(loss(flat, actor_loss=False)["loss_critic"], torch.tensor(0.5), atol=1e-4, rtol=0)
+
+
+def test_a_single_workers_row_is_refused_rather_than_scored_into_a_copy():
+    b = batch([1, 2], [2, 3], [False, False], [False, False])[0]  # [T]: what async collection yields
+    with pytest.raises(ValueError, match=r"expected a \[W, T\] batch"):
+        score_batch(FakeActor(), b, chunk=8)
