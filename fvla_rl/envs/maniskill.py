@@ -2,7 +2,7 @@
 
 Each step yields the per-step layout of :mod:`fvla_rl.keys`: ``pixels`` ``[V=2, 3, R, R]`` uint8
 (third-person ``base_camera`` then wrist ``hand_camera``, robot ``panda_wristcam``), ``proprio``
-``[28]`` (qpos, qvel, the goal position ManiSkill hides from the cameras, the TCP pose: :data:`PROPRIO_FIELDS`),
+``[21]`` (qpos, qvel, then the goal position ManiSkill hides from the cameras: :data:`PROPRIO_DIM`),
 ``privileged_state`` ``[28]`` (TCP, object and goal poses read from the scene, :mod:`fvla_rl.envs.privileged`),
 ``("next", "success")`` and the task's ``instruction`` (NonTensorData).
 
@@ -47,18 +47,15 @@ from fvla_rl.envs import privileged
 # proprio: panda qpos (9), qvel (9), then the task's goal position (3) where ManiSkill hides the goal from the cameras
 # and hands it to visual policies in obs["extra"]["goal_pos"] (PickCube's green goal is hidden from every sensor
 # camera; ManiSkill's own RGB baselines read it this way), zeros where the task gives none in its visual obs modes
-# (PushCube's target is drawn in the scene), then the TCP pose (7: position, quaternion wxyz) that ManiSkill's rgb
-# observation carries in obs["extra"]["tcp_pose"] (the robot's forward kinematics, not the scene's state; zeros where a
-# task gives none). The layout only appends: a store collected before a field was appended holds a prefix (18 or 21)
-# and its policies read that prefix (fvla_rl.models.policy.read_observation).
+# (PushCube's target is drawn in the scene). A store collected before the goal was appended holds the first 18 and its
+# policies read those (fvla_rl.models.policy.read_observation).
 PROPRIO_FIELDS = {
     "qpos": [0, 9],
     "qvel": [9, 18],
     "goal_pos": [18, 21],
-    "tcp_pose": [21, 28],
 }  # recorded in the store (StoreMeta.proprio_fields)
-PROPRIO_DIM = max(stop for _, stop in PROPRIO_FIELDS.values())
-EXTRA_FIELDS = ("goal_pos", "tcp_pose")  # read from obs["extra"] in this order, zeros where a task gives none
+PROPRIO_DIM = PROPRIO_FIELDS["goal_pos"][1]
+GOAL_DIM = PROPRIO_DIM - PROPRIO_FIELDS["goal_pos"][0]
 GOAL_FIELDS = ("goal_pos",)  # what the task asks for, not the robot's state: proprio_dropout keeps them
 
 # One instruction per task, phrased like the task's success condition (ManiSkill ships none).
@@ -338,24 +335,17 @@ def make_gym_env(
 
 
 def two_views(obs: dict, xp) -> tuple:
-    """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., PROPRIO_DIM] float32: qpos, qvel, goal,
-    TCP pose)."""
+    """ManiSkill obs dict -> (pixels [..., V, 3, R, R] uint8, proprio [..., PROPRIO_DIM] float32: qpos, qvel, goal)."""
     views = [obs["sensor_data"][cam]["rgb"] for cam in keys.VIEWS]
     stack = xp.stack(views, axis=-4) if xp is np else xp.stack(views, dim=-4)
     pixels = stack.swapaxes(-1, -3).swapaxes(-1, -2) if xp is np else stack.permute(*range(stack.ndim - 3), -1, -3, -2)
     qpos, qvel = obs["agent"]["qpos"], obs["agent"]["qvel"]
-    extra = obs.get("extra") or {}
-    lead = qpos.shape[:-1]
-    parts = [qpos, qvel]
-    for name in EXTRA_FIELDS:
-        start, stop = PROPRIO_FIELDS[name]
-        value = extra.get(name)
-        if value is None:
-            value = np.zeros(lead + (stop - start,), np.float32) if xp is np else xp.zeros(lead + (stop - start,))
-        parts.append(value.reshape(lead + (stop - start,)))
+    goal = (obs.get("extra") or {}).get("goal_pos")
     if xp is np:
-        return pixels, np.concatenate(parts, -1).astype(np.float32)
-    return pixels, xp.cat([p.float().to(qpos.device) for p in parts], -1)
+        goal = np.zeros(qpos.shape[:-1] + (GOAL_DIM,), np.float32) if goal is None else goal
+        return pixels, np.concatenate([qpos, qvel, goal], -1).astype(np.float32)
+    goal = xp.zeros(qpos.shape[:-1] + (GOAL_DIM,), device=qpos.device) if goal is None else goal
+    return pixels, xp.cat([qpos.float(), qvel.float(), goal.float()], -1)
 
 
 def _obs_wrapper_cls():

@@ -34,8 +34,9 @@ class ReferenceConfig:
     layers: int = 2  # hidden MLP layers
     horizon: int = 16
     action_dim: int = 7
-    # the env's (envs.maniskill.PROPRIO_DIM: qpos, qvel, goal, TCP pose); the stage sets the store's; 0: none
-    proprio_dim: int = 28
+    proprio_dim: int = (
+        21  # the env's (envs.maniskill.PROPRIO_DIM: qpos, qvel, goal); the stage sets the store's; 0: none
+    )
     num_views: int = 2
     resolution: int = 64
 

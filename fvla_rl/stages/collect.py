@@ -201,15 +201,15 @@ class DeferredInterrupt:
 
 
 def check_proprio_layout(store: EpisodeStore) -> None:
-    """A store with episodes must hold the proprio this collector records (qpos, qvel, task goal, TCP pose), else every
-    new episode would be refused at its commit, minutes into the run."""
+    """A store with episodes must hold the proprio this collector records (qpos, qvel, task goal), else every new
+    episode would be refused at its commit, minutes into the run."""
     from fvla_rl.envs.maniskill import PROPRIO_DIM
 
     shape = (store.meta.row_schema.get(keys.PROPRIO) or [[None]])[0]
     if store.meta.episodes and shape[-1] != PROPRIO_DIM:
         raise StoreError(
             f"{store.path} holds {shape[-1]}-d proprio and this collector records {PROPRIO_DIM}-d (qpos, qvel, "
-            "the task goal the cameras cannot see, the TCP pose: fvla_rl.envs.maniskill.PROPRIO_FIELDS): it was "
+            "then the task goal the cameras cannot see, fvla_rl.envs.maniskill.PROPRIO_FIELDS): it was "
             "collected by an earlier version. Collect into a new store=... (policies trained on this one "
             "still evaluate: they read the first entries of the proprio)"
         )

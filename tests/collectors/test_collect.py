@@ -231,7 +231,7 @@ def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_ne
     commit, so collect refuses it upfront naming both widths; a new store records what each entry is."""
     import fvla_rl.collectors.pool as pool
     from fvla_rl.data.store import StoreError, StoreMeta
-    from fvla_rl.envs.maniskill import PROPRIO_DIM, PROPRIO_FIELDS
+    from fvla_rl.envs.maniskill import PROPRIO_FIELDS
 
     old = EpisodeStore.create(tmp_path / "old", StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
     ep = make_episode(5)
@@ -240,7 +240,7 @@ def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_ne
     old.close()
     monkeypatch.setattr(pool, "WorkerPool", _OutOfOrderPool)
     kw = dict(tasks=["PushCube"], episodes_per_task=2, workers=0, resolution=16, progress=False)
-    with pytest.raises(StoreError, match=f"holds 18-d proprio and this collector records {PROPRIO_DIM}-d"):
+    with pytest.raises(StoreError, match="holds 18-d proprio and this collector records 21-d"):
         collect(CollectConfig(store=str(tmp_path / "old"), **kw))
     assert len(EpisodeStore.open(tmp_path / "old")) == 1
     collect(CollectConfig(store=str(tmp_path / "new"), **kw))

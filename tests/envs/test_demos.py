@@ -5,7 +5,6 @@ import pytest
 
 from fvla_rl import keys
 from fvla_rl.envs.demos import SUPPORTED_DEMO_TASKS, DemoRecorder, supported_task
-from fvla_rl.envs.maniskill import PROPRIO_DIM
 
 R = 64
 
@@ -64,7 +63,7 @@ def test_pick_cube_demo_episode(pick_cube_demo):
     # the wrist camera moves with the arm: its view changes over the episode
     assert (pixels[0, 1].float() - pixels[-1, 1].float()).abs().mean() > 5
 
-    assert ep[keys.PROPRIO].shape == (L, PROPRIO_DIM)  # qpos, qvel, goal, TCP pose
+    assert ep[keys.PROPRIO].shape == (L, 21)  # qpos, qvel, goal
     action = ep[keys.ACTION].numpy()
     space = rec.action_space
     assert action.shape == (L, 7) and action.dtype == np.float32

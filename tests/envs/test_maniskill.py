@@ -3,8 +3,6 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.envs.maniskill import (
-    PROPRIO_DIM,
-    PROPRIO_FIELDS,
     TASK_INSTRUCTIONS,
     AssetMissingError,
     UnknownTaskError,
@@ -58,17 +56,10 @@ def test_two_views_and_proprio_shapes(env):
     td = env.rollout(3)
     assert td[keys.PIXELS].shape == (3, 2, 3, 32, 32)
     assert td[keys.PIXELS].dtype == torch.uint8
-    assert td[keys.PROPRIO].shape == (3, PROPRIO_DIM)
+    assert td[keys.PROPRIO].shape == (3, 21)
     # qpos, qvel, then PickCube's goal, which no sensor camera sees: the goal site's position, fixed over an episode
-    unwrapped = env.base_env._env.unwrapped
-    goal = unwrapped.goal_site.pose.p.reshape(-1).float()
-    start, stop = PROPRIO_FIELDS["goal_pos"]
-    assert torch.allclose(td[keys.PROPRIO][:, start:stop], goal.expand(3, 3), atol=1e-6) and goal.abs().sum() > 0
-    # then the TCP pose of the frame observed: the last frame's is the scene's TCP now
-    start, stop = PROPRIO_FIELDS["tcp_pose"]
-    tcp = unwrapped.agent.tcp_pose.raw_pose.reshape(-1).float()
-    assert torch.allclose(td[keys.NEXT, keys.PROPRIO][-1, start:stop], tcp, atol=1e-5)
-    assert not torch.allclose(td[keys.PROPRIO][0, start:stop], tcp, atol=1e-4)  # the arm moved
+    goal = env.base_env._env.unwrapped.goal_site.pose.p.reshape(-1).float()
+    assert torch.allclose(td[keys.PROPRIO][:, -3:], goal.expand(3, 3), atol=1e-6) and goal.abs().sum() > 0
     assert td[keys.ACTION].shape == (3, 7)  # pd_ee_delta_pose
     assert td[keys.NEXT, keys.SUCCESS].dtype == torch.bool
     # both views are real renders, and they differ (third-person vs wrist)
@@ -79,15 +70,15 @@ def test_two_views_and_proprio_shapes(env):
 
 @pytest.mark.slow  # builds a ManiSkill env
 def test_a_task_whose_goal_the_cameras_see_gets_zeros_in_the_goal_slot():
-    from fvla_rl.envs.maniskill import two_views
+    from fvla_rl.envs.maniskill import GOAL_DIM, two_views
 
     e = make_gym_env("PushCube", obs_mode="rgb", resolution=16)
     try:
         obs, _ = e.reset(seed=0)
         _, proprio = two_views(obs, torch)
-        start, stop = PROPRIO_FIELDS["goal_pos"]
-        assert proprio.shape[-1] == PROPRIO_DIM and proprio[..., start:stop].abs().sum() == 0
-        assert proprio[..., :start].abs().sum() > 0 and proprio[..., stop:].abs().sum() > 0  # robot state, TCP pose
+        assert (
+            proprio.shape[-1] == 21 and proprio[..., -GOAL_DIM:].abs().sum() == 0 and proprio[..., :18].abs().sum() > 0
+        )
     finally:
         e.close()
 

@@ -134,7 +134,7 @@ def test_an_unbatched_observation_prompts_the_backbone_with_the_instruction_text
 
 def test_a_policy_reads_the_proprio_prefix_it_was_trained_on_and_refuses_a_shorter_one():
     """The env's proprio only appends (qpos, qvel, then the task goal): a policy from an 18-d store reads the first 18
-    of a 21-d observation; fewer than it reads is an error naming both widths."""
+    of today's 21-d observation; fewer than it reads is an error naming both widths."""
     from tensordict import TensorDict
 
     from fvla_rl.models.policy import read_observation
