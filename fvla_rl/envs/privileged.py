@@ -79,7 +79,9 @@ def read_state_np(env, task: str) -> np.ndarray:
 
 
 # How far an episode got, from its privileged states (:func:`episode_progress`): thresholds in metres.
-REACHED_M = 0.03  # the TCP within 3 cm of the object's centre (PickCube / PushCube's cube has a 2 cm half-size)
+# the TCP within 5 cm of the object's centre: at a 4-cm cube's side (PushCube pushes from behind it, 2-4 cm from its
+# centre) or holding it (PickCube's grasp puts the TCP at the centre; lifted says whether it held)
+REACHED_M = 0.05
 LIFTED_M = 0.02  # the object's centre 2 cm above where it started
 NEAR_GOAL_M = 0.05  # the object's centre within 5 cm of the goal's (PickCube's success radius is 2.5 cm)
 
