@@ -95,9 +95,8 @@ def variant_of(config: dict, student: str = "jvpm") -> Variant:
     )
 
 
-D = Variant(
-    "d", 1.0, "first", 17, None
-)  # the paper's defaults: the full JVPM, lambda 1, first frame, 17 frames, 3D VAE
+# the paper's defaults: the full JVPM, lambda 1, first frame, 17 frames, 3D VAE over the clip
+D = Variant("d", 1.0, "first", 17, None)
 BASE = D._replace(ablation="a")  # no future guidance: the wo/ JVPM student (Tab. 5 (a), Tab. 4's wo/ JVPM)
 
 # --- the paper's numbers (FutureVLA.tex), FutureVLA-GT (GR00T-style head), SimplerEnv WidowX -----------------------

@@ -149,7 +149,7 @@ def load_tokenizer(entry: ModelEntry):
     geometry (``config.json`` ``extra.tokenizer_dir``, else the store's fitted compact VAE); AnalysisError when it does
     not load."""
     from fvla_rl.data.clips import frame_offsets
-    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer
+    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, recorded_options
 
     extra = entry.raw.get("extra", {})
     tok_dir = extra.get("tokenizer_dir") or str(Path(entry.store.path) / "tokenizer" / "compact")
@@ -158,8 +158,7 @@ def load_tokenizer(entry: ModelEntry):
             TokenizerConfig(
                 pretrained_path=tok_dir,
                 clip_frames=len(frame_offsets(entry.horizon, entry.frames)),
-                recon_frame=extra.get("recon_frame", "first"),
-                encoding=extra.get("encoding", "clip"),
+                **recorded_options(extra),
             )
         )
     except FileNotFoundError as exc:

@@ -135,9 +135,9 @@ class EpisodeWorker:
         """One closed-loop episode of the policy saved in ``policy_dir`` (:class:`FutureVLAPolicy`): every
         ``execute_steps`` env steps the policy replans, and TorchRL's ``MultiAction`` runs the k steps of the
         chunk as one macro-step. ``seed`` seeds the scene and the flow head's noise, so a job is reproducible.
-        ``info``: success, length (env steps), return; ``episode``: the frames at every replanning step
-        (for videos) when ``video``. A policy trained on a mixture of stores acts with the statistics of the
-        store holding ``task`` (or of ``normalizer_store``).
+        ``info``: success, length (env steps), return, progress (how far it got); ``episode``: the frames at every
+        replanning step (for videos) when ``video``. A policy trained on a mixture of stores acts with the statistics
+        of the store holding ``task`` (or of ``normalizer_store``).
         """
         from torchrl.envs.transforms import MultiAction
 
@@ -178,7 +178,7 @@ class EpisodeWorker:
         length = int(torch.as_tensor(env.base_env._env.unwrapped.elapsed_steps).reshape(-1)[0])
         success = bool(traj[keys.NEXT, keys.SUCCESS].any())
         # the scene at every replanning step and the last: how far the episode got (reached, lifted, near the goal)
-        states = torch.cat([traj[keys.PRIVILEGED_STATE], traj[keys.NEXT, keys.PRIVILEGED_STATE][-1:]])
+        states = _observed(traj, keys.PRIVILEGED_STATE)
         info = dict(
             length=length,
             success=success,
@@ -187,7 +187,7 @@ class EpisodeWorker:
             max_steps=steps,
             progress=episode_progress(states.numpy(), state_layout(env.task)),
         )
-        frames = torch.cat([traj[keys.PIXELS], traj[keys.NEXT, keys.PIXELS][-1:]]) if video else None
+        frames = _observed(traj, keys.PIXELS) if video else None
         return EpisodeResult(task, seed, self.worker_id, frames, True, info, time.perf_counter() - t0)
 
     def close(self) -> None:
@@ -196,6 +196,11 @@ class EpisodeWorker:
             owner.close()
         self._envs.clear()
         self._recorders.clear()
+
+
+def _observed(traj, key: str) -> torch.Tensor:
+    """``key`` of every observation of a rollout: each step's, then the one after the last step."""
+    return torch.cat([traj[key], traj[keys.NEXT, key][-1:]])
 
 
 def seeded_reset(env, seed: int):

@@ -458,7 +458,7 @@ def store_latent_cache(
         )
         # preset=wan2.2 is the stage's "load pretrained_path, fit nothing" path; it loads a fitted compact VAE too
         reuse = "" if own else f" preset=wan2.2 pretrained_path={tokenizer_dir}"
-        encoding = getattr(tokenizer, "encoding", "clip")
+        encoding = tokenizer.encoding
         raise FileNotFoundError(
             f"no latent cache of this tokenizer (horizon {horizon}, frames {frames}, encoding {encoding}) under "
             f"{root}: build it with `fvla tokenizer store={store.path}{reuse} horizon={horizon}"

@@ -63,6 +63,12 @@ def temporal_factor(encoding: str) -> int:
     return TEMPORAL_FACTOR if encoding == "clip" else 1
 
 
+def recorded_options(extra: dict) -> dict:
+    """The tokenizer options a pretrained teacher's model directory records in its ``extra`` (``recon_frame``,
+    ``encoding``), as :class:`TokenizerConfig` keywords; a directory from before an option existed gets its default."""
+    return {"recon_frame": extra.get("recon_frame", "first"), "encoding": extra.get("encoding", "clip")}
+
+
 def wan_vae_config(preset: str, base_dim: int = 16, decoder_base_dim: int = 16, num_res_blocks: int = 1) -> dict:
     """``AutoencoderKLWan`` constructor arguments for ``preset`` ("wan2.2" or "compact").
 

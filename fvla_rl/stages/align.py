@@ -119,7 +119,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.teacher import Teacher
-    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, temporal_factor
+    from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, recorded_options, temporal_factor
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import distributed
@@ -158,12 +158,14 @@ def align(cfg: AlignConfig) -> AlignResult:
     teacher, tokenizer, tok_dir = None, None, None
     # the teacher's tokenizer options (recon_frame, Table 12's encoding); the baseline has no teacher: the defaults
     extra = read_config(cfg.teacher, "jvpm").get("extra", {}) if use_teacher else {}
-    encoding = extra.get("encoding", "clip")
+    options = recorded_options(extra)
     # F_a has one token per motor token of M_f (N_a = N/2 of the store's clip geometry; 980 at the paper's),
     # so the baseline's student is the same network as the aligned one
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
     n_motor = (
-        TokenLayout.from_clip(clip_frames, store.meta.resolution, temporal_factor=temporal_factor(encoding)).num_tokens
+        TokenLayout.from_clip(
+            clip_frames, store.meta.resolution, temporal_factor=temporal_factor(options["encoding"])
+        ).num_tokens
         // 2
     )
     preset = replace(
@@ -188,8 +190,7 @@ def align(cfg: AlignConfig) -> AlignResult:
                 preset=preset.tokenizer.preset,
                 pretrained_path=tok_dir,
                 clip_frames=clip_frames,
-                recon_frame=extra.get("recon_frame", "first"),
-                encoding=encoding,
+                **options,
             )
         )
     tokens = cfg.tokens if use_teacher else "none"
