@@ -18,6 +18,7 @@ tokenizer_steps: 150      # the compact VAE's fit (null: conf/tokenizer.yaml's 3
 tokenizer_probe: false    # the tokenizer's linear probe (tokens -> object positions): a diagnostic, about a minute here
 pretrain_steps: 300
 align_steps: 1500          # validation seeds: 1,500 steps reached 15/20 on PushCube (docs/results.md)
+align_batch_size: 16      # both students' batch (align's batch_size); the long recipe uses 32 (docs/results.md "More demos")
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
 recon_weight: 1.0         # the paper's lambda (pretrain; Tab. 11)
 # the ablations' variant knobs (launchers/ablate_*.sh), passed on only where they differ from these defaults:

@@ -14,19 +14,22 @@
 # 4. `fvla ablation-table` over the trials: per policy, success pooled over the seeds with 95% intervals, each
 #    seed's success and their spread -> sweeps/$SWEEP_NAME/ablation.md (the rows (a) = wo/ JVPM, (d) = w/ JVPM).
 #
-# Environment: EPISODES (demos per task, default 100), SEEDS (default 0,1,2), LONG_ROOT (default runs/long),
+# Environment: EPISODES (demos per task, default 150), SEEDS (default 0,1,2), LONG_ROOT (default runs/long),
 # SWEEP_NAME (default long), FVLA_PYTHON (default .venv/bin/python). Further arguments are pipeline overrides for
-# every trial (defaults here: align_steps=3000 reference_steps=3300 pretrain_steps=600 eval_episodes=50).
+# every trial (defaults here: align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600
+# eval_episodes=50: the students' 150 demos x 3,000 steps x 32 were the first to place PickCube's cube on validation
+# seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
 # A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
 #
-# Expected wall time on the 2-core machine (docs/results.md "The long recipe"): collect ~17 min per 50 demos per
-# task, tokenizer ~5 min, per trial ~50-60 min (trainings ~30 min, 4 evaluations of 2 x 50 episodes ~25 min).
+# Expected wall time on the 2-core machine (docs/results.md "The long recipe"): collect ~16 min for 150 demos per
+# task (measured), tokenizer ~5 min, per trial ~60-70 min (pretrain ~5 min, the two students ~12 min each alone at
+# 3,000 x 32, two at a time, the reference ~5 min, 4 evaluations of 2 x 50 episodes ~25 min): ~3.5 h for 3 seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
 root=${LONG_ROOT:-runs/long}
 store=$root/store
-episodes=${EPISODES:-100}
+episodes=${EPISODES:-150}
 name=${SWEEP_NAME:-long}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
@@ -37,7 +40,7 @@ echo "[long] tokenizer + latent cache on $store"
 "$py" -m fvla_rl.stages.tokenizer "store=$store" steps=150 probe=false cache_stride=4
 status=0
 SWEEP_ROOT=${SWEEP_ROOT:-sweeps} launchers/sweep.sh "$name" pipeline "store=$store" "seed=${SEEDS:-0,1,2}" \
-  baseline=true references=true align_steps=3000 reference_steps=3300 pretrain_steps=600 eval_episodes=50 "$@" || status=1
+  baseline=true references=true align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600 eval_episodes=50 "$@" || status=1
 "$py" -m fvla_rl.cli ablation-table "${SWEEP_ROOT:-sweeps}/$name" --table gating --out "${SWEEP_ROOT:-sweeps}/$name" || status=1
 echo "[long] table: ${SWEEP_ROOT:-sweeps}/$name/ablation.md"
 exit "$status"

@@ -56,6 +56,9 @@ class PipelineConfig:
     tokenizer_probe: bool = False
     pretrain_steps: int = 300
     align_steps: int = 1500
+    # both students' batch (align's batch_size, 16): 32 with 150 demos per task gave the student PickCube 7/20
+    # validation scenes against 1-2/20 at 16 (docs/results.md "More demos"); the reference keeps its 32
+    align_batch_size: int = 16
     align_weight: float = 1.0  # beta of the w/ JVPM student (decays to 0); the baseline uses 0
     recon_weight: float = 1.0  # the paper's lambda (pretrain's recon_weight; Tab. 11)
     # Tab. 5 variant, pretrain's config group: a (no pretraining: the wo/ JVPM student only) | b | c | d
@@ -186,6 +189,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         + windows
         + ([f"pretrained_path={cfg.vlm_path}"] if paper else [])
         + clip
+        + ([f"batch_size={cfg.align_batch_size}"] if differs(cfg, "align_batch_size") else [])
     )
     limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
     evaluate = [

@@ -170,6 +170,7 @@ def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_
     assert (
         value(trials, "store") == store and value(trials, "seed") == "0,1,2" and value(trials, "references") == "true"
     )
+    assert value(trials, "align_batch_size") == "32" and value(trials, "align_steps") == "3000"  # then the caller's
     assert value(trials, "eval_episodes") == "50" and trials[-1] == "align_steps=5"  # the caller's overrides come last
     assert calls[-1][:3] == ["-m", "fvla_rl.cli", "ablation-table"] and calls[-1][3] == f"{tmp_path}/sweeps/long"
 

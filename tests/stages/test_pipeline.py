@@ -111,7 +111,7 @@ def test_default_knobs_add_no_override_so_existing_stages_json_stay_valid(tmp_pa
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
     steps = stage_overrides(PipelineConfig(root=str(tmp_path)))
-    knobs = ("ablation=", "recon_frame=", "encoding=", "horizon=", "frames=", "model")
+    knobs = ("ablation=", "recon_frame=", "encoding=", "horizon=", "frames=", "model", "batch_size=")
     assert not [o for overrides in steps.values() for o in overrides if o.startswith(knobs)]
     assert list(steps) == [
         "collect",
@@ -138,6 +138,16 @@ def test_sizes_reach_pretrain_and_both_students_and_no_other_stage(tmp_path):
     assert sized == {"pretrain", "align_jvpm", "align_wo_jvpm"}
     assert all("model.backbone.patch_size=4" in steps[name] for name in sized)
     assert compose_stage("align", steps["align_jvpm"]).model.head_width == 128  # what the stage then runs with
+
+
+def test_the_students_batch_reaches_both_students_only(tmp_path):
+    from fvla_rl.config import compose_stage
+    from fvla_rl.stages.pipeline import stage_overrides
+
+    steps = stage_overrides(compose_stage("pipeline", [f"root={tmp_path}", "align_batch_size=32"]))
+    batched = {name for name, overrides in steps.items() if "batch_size=32" in overrides}
+    assert batched == {"align_jvpm", "align_wo_jvpm"}  # pretrain and the reference keep their own
+    assert compose_stage("align", steps["align_wo_jvpm"]).batch_size == 32
 
 
 def test_gating_variant_reaches_pretrain_only_as_the_group_letter(tmp_path):
