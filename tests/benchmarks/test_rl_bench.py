@@ -14,7 +14,10 @@ def test_quick_run_prints_the_phases_the_rates_and_their_ratios(capsys):
     out = capsys.readouterr().out
     phases = re.findall(r"\| (collect|learn|sync) \| ([\d.]+) \|", out)
     assert [name for name, _ in phases] == ["collect", "learn", "sync"] * 2  # sync mode, then async
-    assert all(float(sec) > 0 for name, sec in phases if name != "sync")
+    sync_mode, async_mode = phases[:3], phases[3:]
+    assert all(float(sec) > 0 for name, sec in sync_mode if name != "sync")
+    # async: learning takes time; the wait for the next batch can print 0.00 (it was collected while learning)
+    assert float(async_mode[1][1]) > 0 and float(async_mode[0][1]) >= 0
     alone = float(re.search(r"\| collectors alone \| ([\d.]+) \|", out).group(1))
     ppo = float(re.search(r"\| PPO loop \| ([\d.]+) \|", out).group(1))
     ratio = float(re.search(r"ratio PPO/collectors = ([\d.]+)", out).group(1))
