@@ -54,6 +54,7 @@ COMPARED = (
     "execute_steps",
     "pretrain_steps",
     "align_steps",
+    "align_batch_size",
     "align_weight",
     "reference_steps",
     "window_stride",

@@ -66,7 +66,7 @@ def temporal_factor(encoding: str) -> int:
 def recorded_options(extra: dict) -> dict:
     """The tokenizer options a pretrained teacher's model directory records in its ``extra`` (``recon_frame``,
     ``encoding``), as :class:`TokenizerConfig` keywords; a directory from before an option existed gets its default."""
-    return {"recon_frame": extra.get("recon_frame", "first"), "encoding": extra.get("encoding", "clip")}
+    return {k: extra.get(k, getattr(TokenizerConfig, k)) for k in ("recon_frame", "encoding")}
 
 
 def wan_vae_config(preset: str, base_dim: int = 16, decoder_base_dim: int = 16, num_res_blocks: int = 1) -> dict:

@@ -213,6 +213,15 @@ def test_summaries_without_counts_are_pooled_from_rates_and_a_duplicate_seed_is_
     assert any("differ in eval_episodes" in w for w in t["warnings"])
 
 
+def test_trials_whose_students_trained_at_another_batch_are_warned_of(tmp_path):
+    sweep = tmp_path / "sweeps" / "lambda"
+    common = dict(seed=0, baseline=False, references=False)
+    trial(sweep, 0, {"jvpm": two(1, 0)}, recon_weight=0.5, **common)  # from before the knob: the default batch
+    trial(sweep, 1, {"jvpm": two(1, 0)}, recon_weight=1.5, align_batch_size=32, **common)
+    t = build_table(load_trials([sweep]), "lambda")
+    assert any("differ in align_batch_size (16, 32)" in w for w in t["warnings"])
+
+
 def test_variants_are_the_knobs_that_reach_each_student():
     # every frame of a 17-frame window is the default strategy, however it was written
     assert variant_of({"horizon": 17, "frames": 17}) == variant_of({}) == D
