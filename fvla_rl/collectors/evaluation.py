@@ -55,6 +55,44 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided Fisher's exact p of two success counts (k1 of n1 against k2 of n2): the probability, with the
+    margins fixed, of a table at most as likely as the observed one (the hypergeometric's, summed)."""
+    k, n = k1 + k2, n1 + n2
+    if not (0 <= k1 <= n1 and 0 <= k2 <= n2):
+        raise ValueError(f"success counts must lie in [0, n]: got {k1}/{n1} and {k2}/{n2}")
+    total = math.comb(n, k)
+    probs = [math.comb(n1, a) * math.comb(n2, k - a) / total for a in range(max(0, k - n2), min(k, n1) + 1)]
+    observed = math.comb(n1, k1) * math.comb(n2, k2) / total
+    return min(1.0, sum(p for p in probs if p <= observed * (1 + 1e-7)))
+
+
+def compare_results(before: dict, after: dict) -> dict:
+    """Two evaluations of the same seeds (RL's before and after): per task and overall the success counts, the
+    change in points and Fisher's exact p of the difference."""
+    out = {}
+    for name in [*after["tasks"], "overall"]:
+        b = before["overall"] if name == "overall" else before["tasks"].get(name)
+        a = after["overall"] if name == "overall" else after["tasks"][name]
+        if b is None:
+            continue
+        out[name] = {
+            "before": [b["successes"], b["episodes"]],
+            "after": [a["successes"], a["episodes"]],
+            "points": 100 * (a["success_rate"] - b["success_rate"]),
+            "fisher_p": fisher_exact(b["successes"], b["episodes"], a["successes"], a["episodes"]),
+        }
+    return out
+
+
+def format_comparison(comparison: dict) -> str:
+    return "\n".join(
+        f"{name:<22}{c['before'][0]}/{c['before'][1]} -> {c['after'][0]}/{c['after'][1]}"
+        f"  ({c['points']:+.0f} points, Fisher p = {c['fisher_p']:.3g})"
+        for name, c in comparison.items()
+    )
+
+
 def summarize(episodes: list[dict]) -> dict:
     n, s = len(episodes), sum(e["success"] for e in episodes)
     lo, hi = wilson_interval(s, n)

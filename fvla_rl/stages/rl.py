@@ -17,7 +17,8 @@ Run (defaults in ``conf/rl.yaml``)::
 Writes ``runs/rl/<name>/``: metrics (rollout/return, rollout/success_rate, train/clip_fraction, train/kl_approx,
 train/explained_variance, train/sigma, train/entropy, time/env_frames_per_s, time/collect_s, ...), plots,
 checkpoints (every ``checkpoint_every`` iterations: the actor with its noise scale and value head, optimiser,
-RNGs), ``eval_before.json`` / ``eval_after.json``, and ``model/``: the fine-tuned student with its normaliser,
+RNGs), ``eval_before.json`` / ``eval_after.json``, ``eval_gain.json`` (per task the change in points and Fisher's
+exact p on the same seeds), and ``model/``: the fine-tuned student with its normaliser,
 which `evaluate` loads.
 
 Per-head defaults: ``lr``, ``clip_epsilon`` and ``init_std`` left null take the head's value from
@@ -633,7 +634,8 @@ def rl(cfg: RLConfig) -> RLResult:
     stage shares its pieces instead (``open_run``, ``train_step``, the checkpoint writer)."""
     from tqdm.auto import tqdm
 
-    from fvla_rl.collectors.evaluation import eval_metrics, format_results
+    from fvla_rl.atomic import atomic_write_json
+    from fvla_rl.collectors.evaluation import compare_results, eval_metrics, format_comparison, format_results
     from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.normalizer import normalizer_from_extra
     from fvla_rl.models.policy import FutureVLAPolicy
@@ -720,8 +722,20 @@ def rl(cfg: RLConfig) -> RLResult:
         FutureVLAPolicy(actor.student, normalizers).save(model_dir)
         if seeds:
             after = evaluate(cfg, setup, seeds, run.path, model_dir, "after")
-            logger.log(eval_metrics(after), cfg.iterations)
-            print(f"before ({cfg.policy}):\n{format_results(before)}\nafter ({model_dir}):\n{format_results(after)}")
+            gain = compare_results(before, after)
+            atomic_write_json(run.path / "eval_gain.json", gain)
+            logger.log(
+                {
+                    **eval_metrics(after),
+                    "eval/gain_points": gain["overall"]["points"],
+                    "eval/fisher_p": gain["overall"]["fisher_p"],
+                },
+                cfg.iterations,
+            )
+            print(
+                f"before ({cfg.policy}):\n{format_results(before)}\nafter ({model_dir}):\n{format_results(after)}\n"
+                f"gain on the same seeds:\n{format_comparison(gain)}"
+            )
     finally:
         logger.close()
         plot_metrics(run.read_metrics(), run.path / "plots")

@@ -7,6 +7,7 @@ import pytest
 
 from fvla_rl.data.store import EpisodeStore, StoreMeta
 from fvla_rl.models.policy import FutureVLAPolicy
+from fvla_rl.collectors.evaluation import compare_results, fisher_exact, format_comparison
 from fvla_rl.stages.evaluate import EvaluateConfig, evaluate, wilson_interval
 from tests.models.conftest import tiny_student
 from tests.models.test_policy import env_units
@@ -42,6 +43,32 @@ def test_wilson_interval_is_sensible_at_the_extremes():
     assert lo == 0 and 0.2 < hi < 0.35
     lo, hi = wilson_interval(5, 10)
     assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-9
+
+
+def test_fisher_exact_matches_the_tea_tasting_table_and_scipy():
+    # Fisher's lady tasting tea: 3 of 4 against 1 of 4, two-sided p = 34/70
+    assert fisher_exact(3, 4, 1, 4) == pytest.approx(34 / 70)
+    assert fisher_exact(5, 10, 5, 10) == pytest.approx(1.0)
+    assert fisher_exact(0, 50, 50, 50) < 1e-20
+    stats = pytest.importorskip("scipy.stats")  # a second, independent route
+    for k1, n1, k2, n2 in [(15, 50, 20, 50), (15, 50, 26, 50), (2, 20, 7, 20), (0, 10, 3, 12), (9, 9, 1, 30)]:
+        expected = stats.fisher_exact([[k1, n1 - k1], [k2, n2 - k2]]).pvalue
+        assert fisher_exact(k1, n1, k2, n2) == pytest.approx(expected, rel=1e-9)
+    with pytest.raises(ValueError, match=r"\[0, n\]"):
+        fisher_exact(11, 10, 0, 10)
+
+
+def test_compare_results_gives_points_and_p_per_task_and_overall():
+    def results(k, n):
+        task = {"successes": k, "episodes": n, "success_rate": k / n}
+        return {"tasks": {"PickCube-v1": task}, "overall": dict(task)}
+
+    gain = compare_results(results(15, 50), results(20, 50))
+    assert set(gain) == {"PickCube-v1", "overall"}
+    assert gain["overall"]["before"] == [15, 50] and gain["overall"]["after"] == [20, 50]
+    assert gain["overall"]["points"] == pytest.approx(10.0)
+    assert gain["overall"]["fisher_p"] == pytest.approx(fisher_exact(15, 50, 20, 50))
+    assert "15/50 -> 20/50  (+10 points, Fisher p = " in format_comparison(gain)
 
 
 @pytest.mark.slow
