@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
-from fvla_rl.collectors.evaluation import wilson_interval
+from fvla_rl.collectors.evaluation import fisher_exact, wilson_interval
 
 # PipelineConfig fields a variant is made of
 KNOBS = ("ablation", "recon_weight", "recon_frame", "horizon", "frames", "encoding")
@@ -402,6 +402,27 @@ def pool(samples: list[Sample]) -> dict:
     return {"tasks": pooled, "overall": overall, "per_seed": per_seed, "spread": spread, "max_steps": limits}
 
 
+def base_of(key: Variant) -> Variant:
+    """Row (a), no future guidance, at ``key``'s clip strategy: what its wo/ JVPM students are (:func:`variant_of`)."""
+    return variant_of(key._asdict(), student="wo_jvpm")
+
+
+def add_versus_base(rows: list[dict]) -> None:
+    """Each trained variant's and the reference's pooled overall success against row (a) at the same clip strategy:
+    ``vs_a`` = the difference in points and Fisher's exact two-sided p (None without both rows)."""
+    by_key = {Variant(**r["key"]) if isinstance(r["key"], dict) else r["key"]: r for r in rows}
+    for key, r in by_key.items():
+        if key == DEMONSTRATOR or not r["overall"] or (isinstance(key, Variant) and key.ablation == "a"):
+            r["vs_a"] = None
+            continue
+        base = by_key.get(base_of(key) if isinstance(key, Variant) else BASE)
+        if not base or not base["overall"]:
+            r["vs_a"] = None
+            continue
+        (k1, n1), (k2, n2) = ((c["successes"], c["episodes"]) for c in (base["overall"], r["overall"]))
+        r["vs_a"] = {"points": 100 * (k2 / n2 - k1 / n1), "fisher_p": fisher_exact(k1, n1, k2, n2)}
+
+
 def infer_table(keys: list[Variant]) -> str:
     """The table whose knob the trials vary (variant (a) aside, which every launcher adds)."""
     trained = [k for k in keys if k.ablation != "a"]
@@ -505,6 +526,7 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             else {"tasks": {}, "overall": None, "per_seed": {}, "spread": None, "max_steps": []}
         )
         rows.append(row)
+    add_versus_base(rows)
     limits = {lim for r in rows for lim in r["max_steps"]}
     if len({lim.split(":")[0] for lim in limits}) < len(limits):
         warnings.append(
@@ -576,6 +598,7 @@ def format_markdown(t: dict) -> str:
         "overall (pooled)",
         "per seed (overall)",
         "spread",
+        "vs (a): points, Fisher p",
         "limit",
         f"paper {paper['columns'][-1]}",
     ]
@@ -603,6 +626,7 @@ def format_markdown(t: dict) -> str:
             _cell(r["overall"]),
             per_seed,
             spread,
+            "-" if not r.get("vs_a") else f"{r['vs_a']['points']:+.0f}, p {r['vs_a']['fisher_p']:.2g}",
             limits,
             "" if r["paper"] is None else f"{r['paper'][-1]:.1f}",
         ]

@@ -6,7 +6,7 @@ import statistics
 
 import pytest
 
-from fvla_rl.collectors.evaluation import wilson_interval
+from fvla_rl.collectors.evaluation import fisher_exact, wilson_interval
 from fvla_rl.analysis.ablation import (
     BASE,
     D,
@@ -149,6 +149,12 @@ def test_trials_group_by_variant_over_seeds_with_pooled_counts_wilson_intervals_
         "paper"
     ] == list(WO_JVPM)
     assert rows["(b) motor tokens only"]["paper"][-1] == 58.4 and rows["reference CNN"]["paper"] is None
+    # every trained row against (a), pooled: (d) 12/40 (seeds 0 and 2) against 3/60, the reference 15/60
+    d, ref = rows["(d) full JVPM (gated)"]["vs_a"], rows["reference CNN"]["vs_a"]
+    assert d["points"] == pytest.approx(100 * (12 / 40 - 3 / 60)) and d["fisher_p"] == fisher_exact(3, 60, 12, 40)
+    assert ref["points"] == pytest.approx(100 * (15 / 60 - 3 / 60)) and ref["fisher_p"] == fisher_exact(3, 60, 15, 60)
+    assert rows["(a) no future guidance (wo/ JVPM)"]["vs_a"] is None and rows["demonstrator (ceiling)"]["vs_a"] is None
+    assert f"| +25, p {d['fisher_p']:.2g} |" in format_markdown(t)
     assert t["paper"]["source"].startswith("Tab. 5") and "SimplerEnv WidowX" in t["paper"]["benchmark"]
 
 
