@@ -21,9 +21,10 @@
 # seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
 # A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
 #
-# Expected wall time on the 2-core machine (docs/results.md "The long recipe"): collect ~16 min for 150 demos per
-# task (measured), tokenizer ~5 min, per trial ~60-70 min (pretrain ~5 min, the two students ~12 min each alone at
-# 3,000 x 32, two at a time, the reference ~5 min, 4 evaluations of 2 x 50 episodes ~25 min): ~3.5 h for 3 seeds.
+# Wall time on the 2-core machine (measured, docs/results.md "The long recipe"): collect ~16 min for 150 demos per
+# task, tokenizer fit and latent cache 7 min, per trial 48-54 min while a PPO run shared the cores (pretrain 3.4 min,
+# the two students side by side 12.6 and 15.1 min with the reference 6.8 min after the first: ~19 min of training;
+# 4 evaluations of 2 x 50 episodes 4-9 min each): about 3 h for 3 seeds, less alone.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
