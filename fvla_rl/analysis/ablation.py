@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
-from fvla_rl.collectors.evaluation import fisher_exact, wilson_interval
+from fvla_rl.collectors.evaluation import difference, wilson_interval
 
 # PipelineConfig fields a variant is made of
 KNOBS = ("ablation", "recon_weight", "recon_frame", "horizon", "frames", "encoding")
@@ -402,25 +402,16 @@ def pool(samples: list[Sample]) -> dict:
     return {"tasks": pooled, "overall": overall, "per_seed": per_seed, "spread": spread, "max_steps": limits}
 
 
-def base_of(key: Variant) -> Variant:
-    """Row (a), no future guidance, at ``key``'s clip strategy: what its wo/ JVPM students are (:func:`variant_of`)."""
-    return variant_of(key._asdict(), student="wo_jvpm")
-
-
-def add_versus_base(rows: list[dict]) -> None:
-    """Each trained variant's and the reference's pooled overall success against row (a) at the same clip strategy:
-    ``vs_a`` = the difference in points and Fisher's exact two-sided p (None without both rows)."""
-    by_key = {Variant(**r["key"]) if isinstance(r["key"], dict) else r["key"]: r for r in rows}
-    for key, r in by_key.items():
-        if key == DEMONSTRATOR or not r["overall"] or (isinstance(key, Variant) and key.ablation == "a"):
-            r["vs_a"] = None
-            continue
-        base = by_key.get(base_of(key) if isinstance(key, Variant) else BASE)
-        if not base or not base["overall"]:
-            r["vs_a"] = None
-            continue
-        (k1, n1), (k2, n2) = ((c["successes"], c["episodes"]) for c in (base["overall"], r["overall"]))
-        r["vs_a"] = {"points": 100 * (k2 / n2 - k1 / n1), "fisher_p": fisher_exact(k1, n1, k2, n2)}
+def add_versus_base(keyed: list[tuple[Variant | str, dict]]) -> None:
+    """Each trained variant's and the reference's pooled overall success against row (a) at the same clip strategy
+    (what that trial's wo/ JVPM students are, :func:`variant_of`): ``vs_a`` = :func:`difference` (None without both
+    rows)."""
+    by_key = dict(keyed)
+    for key, r in keyed:
+        trained = key == REFERENCE or (isinstance(key, Variant) and key.ablation != "a")
+        base = by_key.get(variant_of(key._asdict(), student="wo_jvpm") if isinstance(key, Variant) else BASE)
+        ok = trained and r["overall"] and base and base["overall"]
+        r["vs_a"] = difference(base["overall"], r["overall"]) if ok else None
 
 
 def infer_table(keys: list[Variant]) -> str:
@@ -488,7 +479,7 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             "no reference rows (demonstrator, reference CNN): the launchers' base sweep (ablation=a references=true) "
             "gives them; without them the rows cannot be read against what this data allows"
         )
-    rows, missing = [], []
+    rows, missing, keyed = [], [], []
     for key in order:
         got = groups.get(key, {})
         if not got and not any(k == key for k, _ in pending):
@@ -526,7 +517,8 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             else {"tasks": {}, "overall": None, "per_seed": {}, "spread": None, "max_steps": []}
         )
         rows.append(row)
-    add_versus_base(rows)
+        keyed.append((key, row))
+    add_versus_base(keyed)
     limits = {lim for r in rows for lim in r["max_steps"]}
     if len({lim.split(":")[0] for lim in limits}) < len(limits):
         warnings.append(

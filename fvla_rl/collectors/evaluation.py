@@ -67,6 +67,13 @@ def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> float:
     return min(1.0, sum(p for p in probs if p <= observed * (1 + 1e-7)))
 
 
+def difference(before: dict, after: dict) -> dict:
+    """``after`` against ``before``, two success cells (``successes``, ``episodes``): the change in points and
+    Fisher's exact p."""
+    (k1, n1), (k2, n2) = ((c["successes"], c["episodes"]) for c in (before, after))
+    return {"points": 100 * (k2 / n2 - k1 / n1), "fisher_p": fisher_exact(k1, n1, k2, n2)}
+
+
 def compare_results(before: dict, after: dict) -> dict:
     """Two evaluations of the same seeds (RL's before and after): per task and overall the success counts, the
     change in points and Fisher's exact p of the difference."""
@@ -79,8 +86,7 @@ def compare_results(before: dict, after: dict) -> dict:
         out[name] = {
             "before": [b["successes"], b["episodes"]],
             "after": [a["successes"], a["episodes"]],
-            "points": 100 * (a["success_rate"] - b["success_rate"]),
-            "fisher_p": fisher_exact(b["successes"], b["episodes"], a["successes"], a["episodes"]),
+            **difference(b, a),
         }
     return out
 
