@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from fvla_rl.data.mixture import MixtureSource, StoreSpec, store_specs
+from fvla_rl.data.mixture import MixtureSource, StoreMixture, StoreSpec, store_specs
 from fvla_rl.data.stats import store_statistics
 from fvla_rl.models.checkpoint import load_weights, read_config
 from fvla_rl.models.normalizer import Normalizer, StoreNormalizers
@@ -146,6 +146,75 @@ def sampler_generators(cfg: TrainLoopConfig, ranks: Ranks) -> dict[str, torch.Ge
     names their states have in a checkpoint (``sampler``: the single-process sampler)."""
     gens = [torch.Generator().manual_seed(s) for s in stream_seeds(cfg.seed, ranks, cfg.grad_accum)]
     return {"sampler" if j == 0 else f"sampler_{j}": g for j, g in enumerate(gens)}
+
+
+@dataclass
+class TrainResult:
+    """What a training stage returns: its run directory, the saved model's directory, the final metrics and, where
+    ``eval_every`` ran, its best evaluation (``best.json``)."""
+
+    run_dir: Path
+    model_dir: Path
+    final: dict
+    best: dict | None = None
+
+    @property
+    def objective(self) -> float | None:
+        """The final held-out action loss (what a sweep of a training stage minimises)."""
+        return self.final.get("val/loss_action")
+
+
+@dataclass
+class TrainData:
+    """What every training stage opens the same way, in this order: this process's place in the job and its device,
+    the micro-batch size (the batch divided over ranks x grad_accum: a clear error first), the store mixture and its
+    first store, and the training-window generators (:func:`sampler_generators`)."""
+
+    ranks: Ranks
+    device: torch.device
+    micro: int
+    mix: StoreMixture
+    samplers: dict[str, torch.Generator]
+
+    @property
+    def store(self):
+        return self.mix.stores[0]
+
+    @classmethod
+    def open(cls, cfg: TrainLoopConfig) -> "TrainData":
+        ranks, device = distributed.init_ranks(setup_device(cfg))  # under torchrun: this rank's windows
+        micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
+        mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
+        return cls(ranks, device, micro, mix, sampler_generators(cfg, ranks))
+
+    def windows(self, cfg, tokenizer, frames: int | None, tokens: str, **source) -> tuple[list, list]:
+        """One stream of training windows per sampler (micro-batches) and ``cfg.val_batches`` fixed held-out batches
+        of ``cfg.batch_size`` (their own generator, seed + 1: validation curves comparable across steps and runs),
+        every one drawn by ``StoreMixture.clip_source`` with the same ``source`` options (pixels, stride, caches...).
+        """
+        streams = [
+            self.mix.clip_source(tokenizer, "train", self.micro, cfg.horizon, frames, tokens, g, **source)
+            for g in self.samplers.values()
+        ]
+        held = self.mix.clip_source(
+            tokenizer,
+            "held_out",
+            cfg.batch_size,
+            cfg.horizon,
+            frames,
+            tokens,
+            torch.Generator().manual_seed(cfg.seed + 1),
+            **source,
+        )
+        return streams, [held.sample() for _ in range(cfg.val_batches)]
+
+    def finish(self, stage: str, cfg: TrainLoopConfig, final: dict, best: dict | None = None) -> TrainResult:
+        """After the loop: wait for every rank, leave the process group, and the stage's result (its run directory
+        ``run_root/<stage>/<name>``)."""
+        run_path = Path(cfg.run_root) / stage / cfg.name
+        distributed.barrier(self.ranks)
+        distributed.shutdown(self.ranks)
+        return TrainResult(run_path, run_path / "model", final, best)
 
 
 def open_run(

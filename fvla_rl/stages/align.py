@@ -41,11 +41,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 
 from fvla_rl.models.presets import ModelSizes, model_sizes
+from fvla_rl.runs.train import TrainResult
 from fvla_rl.stages.policy_training import PolicyTrainConfig
 
 
@@ -88,31 +88,17 @@ class AlignConfig(PolicyTrainConfig):
             raise ValueError(f"teacher_cache_dtype must be float16 or float32, got {self.teacher_cache_dtype!r}")
 
 
-@dataclass
-class AlignResult:
-    run_dir: Path
-    model_dir: Path
-    final: dict
-    best: dict | None = None  # best.json of eval_every (None when off)
-
-    @property
-    def objective(self) -> float | None:
-        """The final held-out action loss (what a sweep of this stage minimises)."""
-        return self.final.get("val/loss_action")
-
-
-def align(cfg: AlignConfig) -> AlignResult:
+def align(cfg: AlignConfig) -> TrainResult:
     from dataclasses import replace
 
     from fvla_rl.runs import ray_train
 
     if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
         run_dir, final = ray_train.run_on_ray_train("align", align, cfg)
-        return AlignResult(run_dir, run_dir / "model", final)
+        return TrainResult(run_dir, run_dir / "model", final)
 
     from fvla_rl.data.clips import frame_offsets
     from fvla_rl.data.latents import store_latent_cache
-    from fvla_rl.data.mixture import StoreMixture
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.gating import TokenLayout
@@ -123,15 +109,7 @@ def align(cfg: AlignConfig) -> AlignResult:
     from fvla_rl.objectives import AlignLoss
     from fvla_rl.schedules import cosine_decay, make_lr_scheduler
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import (
-        TrainLoop,
-        fit,
-        make_normalizer,
-        open_run,
-        sampler_generators,
-        setup_device,
-        uses_bf16,
-    )
+    from fvla_rl.runs.train import TrainData, TrainLoop, fit, make_normalizer, open_run, uses_bf16
     from fvla_rl.stages.policy_training import (
         PeriodicEvaluation,
         augment_generator,
@@ -141,10 +119,8 @@ def align(cfg: AlignConfig) -> AlignResult:
     )
 
     # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
-    ranks, device = distributed.init_ranks(setup_device(cfg))
-    micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
-    mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
-    store = mix.stores[0]
+    data = TrainData.open(cfg)
+    ranks, device, mix, store, samplers = data.ranks, data.device, data.mix, data.store, data.samplers
     evaluation = PeriodicEvaluation(cfg, store, ranks)  # eval_every on the first store's tasks: seeds checked now
     preset = presets.get_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
@@ -206,38 +182,10 @@ def align(cfg: AlignConfig) -> AlignResult:
             for s in mix.stores
         ]
         teacher = None
-    samplers = sampler_generators(cfg, ranks)
     # the windows of every student (and of the reference): the same stride and generators whatever beta is
-    streams = [
-        mix.clip_source(
-            tokenizer,
-            "train",
-            micro,
-            cfg.horizon,
-            cfg.frames,
-            tokens,
-            g,
-            pixels=True,
-            tokenizer_dir=tok_dir,
-            caches=caches,
-            stride=cfg.window_stride,
-        )
-        for g in samplers.values()
-    ]
-    held = mix.clip_source(
-        tokenizer,
-        "held_out",
-        cfg.batch_size,
-        cfg.horizon,
-        cfg.frames,
-        tokens,
-        torch.Generator().manual_seed(cfg.seed + 1),
-        pixels=True,
-        tokenizer_dir=tok_dir,
-        caches=caches,
-        stride=cfg.window_stride,
+    streams, val_batches = data.windows(
+        cfg, tokenizer, cfg.frames, tokens, pixels=True, tokenizer_dir=tok_dir, caches=caches, stride=cfg.window_stride
     )
-    val_batches = [held.sample() for _ in range(cfg.val_batches)]
     normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
     # --- 2. student, loss, optimizer, run directory
@@ -303,10 +251,7 @@ def align(cfg: AlignConfig) -> AlignResult:
         )
     finally:
         evaluation.close()
-    run_path = Path(cfg.run_root) / "align" / cfg.name
-    distributed.barrier(ranks)
-    distributed.shutdown(ranks)
-    return AlignResult(run_path, run_path / "model", final, evaluation.best.best if evaluation.best else None)
+    return data.finish("align", cfg, final, evaluation.best.best if evaluation.best else None)
 
 
 def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):

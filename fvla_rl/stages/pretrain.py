@@ -34,7 +34,7 @@ import torch
 
 from fvla_rl.models.presets import ModelSizes, model_sizes
 from fvla_rl.models.tokenizer import check_encoding
-from fvla_rl.runs.train import TrainLoopConfig
+from fvla_rl.runs.train import TrainLoopConfig, TrainResult
 
 
 @dataclass
@@ -70,30 +70,16 @@ class PretrainConfig(TrainLoopConfig):
             )
 
 
-@dataclass
-class PretrainResult:
-    run_dir: Path
-    model_dir: Path
-    step: int
-    final: dict
-
-    @property
-    def objective(self) -> float | None:
-        """The final held-out action loss (what a sweep of this stage minimises)."""
-        return self.final.get("val/loss_action")
-
-
-def pretrain(cfg: PretrainConfig) -> PretrainResult:
+def pretrain(cfg: PretrainConfig) -> TrainResult:
     from dataclasses import replace
 
     from fvla_rl.runs import ray_train
 
     if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
         run_dir, final = ray_train.run_on_ray_train("pretrain", pretrain, cfg)
-        return PretrainResult(run_dir, run_dir / "model", cfg.steps, final)
+        return TrainResult(run_dir, run_dir / "model", final)
 
     from fvla_rl.data.clips import frame_offsets
-    from fvla_rl.data.mixture import StoreMixture
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.gating import TokenLayout
     from fvla_rl.models.normalizer import normalizer_extra
@@ -102,22 +88,12 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
     from fvla_rl.objectives import PretrainLoss
     from fvla_rl.schedules import make_lr_scheduler
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import (
-        TrainLoop,
-        fit,
-        make_normalizer,
-        open_run,
-        sampler_generators,
-        setup_device,
-        uses_bf16,
-    )
+    from fvla_rl.runs.train import TrainData, TrainLoop, fit, make_normalizer, open_run, uses_bf16
 
     # --- 1. data: the store(s), each one's split, the tokenizer, batches of training / held-out windows
     # (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
-    ranks, device = distributed.init_ranks(setup_device(cfg))
-    micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
-    mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)  # several stores: same geometry, checked
-    store = mix.stores[0]
+    data = TrainData.open(cfg)
+    ranks, device, mix, store, samplers = data.ranks, data.device, data.mix, data.store, data.samplers
     tok_dir = cfg.tokenizer_dir or str(Path(store.path) / "tokenizer" / "compact")
     preset = presets.get_preset(cfg.model, head=cfg.head)
     clip_frames = len(frame_offsets(cfg.horizon, cfg.frames))
@@ -130,22 +106,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             encoding=cfg.encoding,
         )
     )
-    samplers = sampler_generators(cfg, ranks)
-    streams = [
-        mix.clip_source(tokenizer, "train", micro, cfg.horizon, cfg.frames, cfg.tokens, g, tokenizer_dir=tok_dir)
-        for g in samplers.values()
-    ]
-    held = mix.clip_source(
-        tokenizer,
-        "held_out",
-        cfg.batch_size,
-        cfg.horizon,
-        cfg.frames,
-        cfg.tokens,
-        torch.Generator().manual_seed(cfg.seed + 1),
-        tokenizer_dir=tok_dir,
-    )
-    val_batches = [held.sample() for _ in range(cfg.val_batches)]  # fixed held-out batches: comparable val curves
+    streams, val_batches = data.windows(cfg, tokenizer, cfg.frames, cfg.tokens, tokenizer_dir=tok_dir)
     normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
     # --- 2. model, loss, optimizer, run directory (resumed if it exists)
@@ -216,10 +177,7 @@ def pretrain(cfg: PretrainConfig) -> PretrainResult:
             save=save,
         )
     )
-    run_path = Path(cfg.run_root) / "pretrain" / cfg.name
-    distributed.barrier(ranks)
-    distributed.shutdown(ranks)
-    return PretrainResult(run_path, run_path / "model", cfg.steps, final)
+    return data.finish("pretrain", cfg, final)
 
 
 SCHEMA = PretrainConfig  # what conf/pretrain.yaml is checked against (tests/test_config.py)

@@ -20,10 +20,10 @@ Run (defaults in ``conf/reference.yaml``)::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 
+from fvla_rl.runs.train import TrainResult
 from fvla_rl.stages.policy_training import PolicyTrainConfig
 
 
@@ -46,34 +46,13 @@ class ReferenceStageConfig(PolicyTrainConfig):
     val_every: int = 250
 
 
-@dataclass
-class ReferenceResult:
-    run_dir: Path
-    model_dir: Path
-    final: dict
-    best: dict | None = None
-
-    @property
-    def objective(self) -> float | None:
-        return self.final.get("val/loss_action")
-
-
-def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
-    from fvla_rl.data.mixture import StoreMixture
+def reference(cfg: ReferenceStageConfig) -> TrainResult:
     from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.reference import ReferenceConfig, ReferencePolicyNet
     from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.objectives import BCLoss
     from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import (
-        TrainLoop,
-        fit,
-        make_normalizer,
-        open_run,
-        sampler_generators,
-        setup_device,
-        uses_bf16,
-    )
+    from fvla_rl.runs.train import TrainData, TrainLoop, fit, make_normalizer, open_run, uses_bf16
     from fvla_rl.schedules import make_lr_scheduler
     from fvla_rl.stages.policy_training import (
         PeriodicEvaluation,
@@ -84,28 +63,10 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
     )
 
     # --- 1. data: the students' split, windows and normaliser
-    ranks, device = distributed.init_ranks(setup_device(cfg))
-    micro = distributed.micro_batch_size(cfg.batch_size, ranks, cfg.grad_accum)
-    mix = StoreMixture.open(cfg.store_specs(), cfg.holdout_fraction)
-    store = mix.stores[0]
+    data = TrainData.open(cfg)
+    ranks, device, mix, store, samplers = data.ranks, data.device, data.mix, data.store, data.samplers
     evaluation = PeriodicEvaluation(cfg, store, ranks)
-    samplers = sampler_generators(cfg, ranks)
-    streams = [
-        mix.clip_source(None, "train", micro, cfg.horizon, None, "none", g, pixels=True, stride=cfg.window_stride)
-        for g in samplers.values()
-    ]
-    held = mix.clip_source(
-        None,
-        "held_out",
-        cfg.batch_size,
-        cfg.horizon,
-        None,
-        "none",
-        torch.Generator().manual_seed(cfg.seed + 1),
-        pixels=True,
-        stride=cfg.window_stride,
-    )
-    val_batches = [held.sample() for _ in range(cfg.val_batches)]
+    streams, val_batches = data.windows(cfg, None, None, "none", pixels=True, stride=cfg.window_stride)
     normalizer = make_normalizer(mix, cfg.norm_mode)
 
     # --- 2. network, loss, optimiser, run directory
@@ -164,10 +125,7 @@ def reference(cfg: ReferenceStageConfig) -> ReferenceResult:
         )
     finally:
         evaluation.close()
-    run_path = Path(cfg.run_root) / "reference" / cfg.name
-    distributed.barrier(ranks)
-    distributed.shutdown(ranks)
-    return ReferenceResult(run_path, run_path / "model", final, evaluation.best.best if evaluation.best else None)
+    return data.finish("reference", cfg, final, evaluation.best.best if evaluation.best else None)
 
 
 SCHEMA = ReferenceStageConfig  # what conf/reference.yaml is checked against (tests/test_config.py)
