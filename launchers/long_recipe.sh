@@ -25,6 +25,9 @@
 # task, tokenizer fit and latent cache 7 min, per trial 48-54 min while a PPO run shared the cores (pretrain 3.4 min,
 # the two students side by side 12.6 and 15.1 min with the reference 6.8 min after the first: ~19 min of training;
 # 4 evaluations of 2 x 50 episodes 4-9 min each): about 3 h for 3 seeds, less alone.
+# EPISODES=100 (the acting-policies issue's demo budget; measured 2026-12-23, docs/results.md "At the issue's
+# budget"): collect ~17 min, per trial 40 min alone; the w/ JVPM student loses 6 points on PushCube (86%) and 8 on
+# PickCube (29%) against 150 demos, which is why 150 stays the default.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
