@@ -150,13 +150,16 @@ def sampler_generators(cfg: TrainLoopConfig, ranks: Ranks) -> dict[str, torch.Ge
 
 @dataclass
 class TrainResult:
-    """What a training stage returns: its run directory, the saved model's directory, the final metrics and, where
-    ``eval_every`` ran, its best evaluation (``best.json``)."""
+    """What a training stage returns: its run directory, the final metrics and, where ``eval_every`` ran, its best
+    evaluation (``best.json``); the saved model is ``run_dir/model``."""
 
     run_dir: Path
-    model_dir: Path
     final: dict
     best: dict | None = None
+
+    @property
+    def model_dir(self) -> Path:
+        return self.run_dir / "model"
 
     @property
     def objective(self) -> float | None:
@@ -214,7 +217,7 @@ class TrainData:
         run_path = Path(cfg.run_root) / stage / cfg.name
         distributed.barrier(self.ranks)
         distributed.shutdown(self.ranks)
-        return TrainResult(run_path, run_path / "model", final, best)
+        return TrainResult(run_path, final, best)
 
 
 def open_run(

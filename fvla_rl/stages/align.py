@@ -95,7 +95,7 @@ def align(cfg: AlignConfig) -> TrainResult:
 
     if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
         run_dir, final = ray_train.run_on_ray_train("align", align, cfg)
-        return TrainResult(run_dir, run_dir / "model", final)
+        return TrainResult(run_dir, final)
 
     from fvla_rl.data.clips import frame_offsets
     from fvla_rl.data.latents import store_latent_cache
@@ -251,7 +251,7 @@ def align(cfg: AlignConfig) -> TrainResult:
         )
     finally:
         evaluation.close()
-    return data.finish("align", cfg, final, evaluation.best.best if evaluation.best else None)
+    return data.finish("align", cfg, final, evaluation.best_record)
 
 
 def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):

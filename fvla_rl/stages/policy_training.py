@@ -184,11 +184,15 @@ class PeriodicEvaluation:
 
         return after_log
 
+    @property
+    def best_record(self) -> dict | None:
+        """The best evaluation so far (``best.json``); None when ``eval_every`` is off or none has run."""
+        return self.best.best if self.best is not None else None
+
     def close(self) -> None:
         if self.evaluator is not None:
             self.evaluator.close()
-        if self.best is not None and self.best.best is not None:
-            b = self.best.best
+        if (b := self.best_record) is not None:
             print(
                 f"model_best: step {b['step']}, success {b['success_rate']:.0%} on {b['episodes']} validation episodes "
                 f"({self.best.dir})"

@@ -77,7 +77,7 @@ def pretrain(cfg: PretrainConfig) -> TrainResult:
 
     if cfg.ray_workers and not ray_train.in_ray_train():  # the same function on Ray Train workers
         run_dir, final = ray_train.run_on_ray_train("pretrain", pretrain, cfg)
-        return TrainResult(run_dir, run_dir / "model", final)
+        return TrainResult(run_dir, final)
 
     from fvla_rl.data.clips import frame_offsets
     from fvla_rl.models import graphs, presets

@@ -125,7 +125,7 @@ def reference(cfg: ReferenceStageConfig) -> TrainResult:
         )
     finally:
         evaluation.close()
-    return data.finish("reference", cfg, final, evaluation.best.best if evaluation.best else None)
+    return data.finish("reference", cfg, final, evaluation.best_record)
 
 
 SCHEMA = ReferenceStageConfig  # what conf/reference.yaml is checked against (tests/test_config.py)
