@@ -6,6 +6,9 @@ defaults:
   - _self_
   - model: cpu   # cpu (this file's values) | paper (every stage at the paper preset: set vae_path and vlm_path)
   - head: oft    # oft | flow, for pretrain and both students (oft: the cpu student reads its image tokens, docs/results.md "Levers")
+  # the ablations' variant knobs (launchers/ablate_*.sh) that are pretrain's groups, passed on only where they differ:
+  - ablation: d      # Tab. 5: a (no pretraining: only the wo/ JVPM student) | b motor only | c no gate | d full
+  - recon_frame: first   # Tab. 13: first | last (tokenizer cache and pretrain)
 
 root: runs/pipeline
 store: null               # an existing store (with its tokenizer + latent cache): skip collect and tokenizer (sweeps share one)
@@ -21,9 +24,7 @@ align_steps: 1500          # validation seeds: 1,500 steps reached 15/20 on Push
 align_batch_size: 16      # both students' batch (align's batch_size); the long recipe uses 32 (docs/results.md "More demos")
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
 recon_weight: 1.0         # the paper's lambda (pretrain; Tab. 11)
-# the ablations' variant knobs (launchers/ablate_*.sh), passed on only where they differ from these defaults:
-ablation: d               # Tab. 5, pretrain's group: a (no pretraining: only the wo/ JVPM student) | b motor only | c no gate | d full
-recon_frame: first        # Tab. 13: first | last (tokenizer cache and pretrain)
+# the ablations' other variant knobs (launchers/ablate_*.sh), passed on only where they differ from these defaults:
 horizon: 17               # clip window in frames, 4N+1 (Fig. 5): tokenizer cache, pretrain, both students
 frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); null: every frame of the window
 encoding: clip            # Tab. 12: clip | per_frame (each frame encoded alone): tokenizer cache and pretrain

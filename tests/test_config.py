@@ -5,12 +5,14 @@ a stage's Hydra app writes its record inside the directory the run writes, and n
 import os
 import subprocess
 import sys
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
 
 from fvla_rl.config import CONF_PACKAGE, compose_stage, conf_dir
+from fvla_rl.models.gating import LETTERS
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -102,6 +104,8 @@ def test_every_group_option_composes_and_sets_the_fields_its_file_writes(stage, 
         return
     cfg = compose_stage(stage, [f"{group}={option}"])
     for key, value in written.items():
+        if (stage, key) == ("pipeline", "ablation"):  # the pipeline keeps the letter it passes on to pretrain
+            value = LETTERS[value]
         assert _holds(getattr(cfg, key), value), (key, getattr(cfg, key), value)
 
 
@@ -118,7 +122,7 @@ def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
         "tokenizer": {"model", "recon_frame"},
         "pretrain": {"model", "head", "ablation", "recon_frame"},
         "align": {"model", "head"},
-        "pipeline": {"model", "head"},
+        "pipeline": {"model", "head", "ablation", "recon_frame"},
         "rl": {"model"},
         "evaluate": set(),
         "reference": set(),
@@ -140,6 +144,22 @@ def test_the_options_are_found_where_the_stages_look_and_each_default_exists():
     assert option_dirs == used  # no option directory that no stage reads
     # the model options of pretrain and align are one directory, not two copies
     assert group_roots("pretrain") == group_roots("align") == [CONF, CONF / "pretrain_align"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_a_field_named_like_a_group_is_set_from_the_command_line(stage):
+    # Hydra reads `name=value` as a group choice wherever a group `name/` is on the stage's search path, so a schema
+    # field of that name must be one of the stage's groups: otherwise `fvla pipeline ablation=c` fails with "Could not
+    # override 'ablation'. No match in the defaults list" (the ablation launchers' first command did).
+    from fvla_rl.config import register_stage
+
+    visible = {d.name for root in group_roots(stage) for d in root.iterdir() if d.is_dir() and any(d.glob("*.yaml"))}
+    named = {f.name for f in dataclass_fields(register_stage(stage))} & visible
+    assert named <= set(stage_groups(stage)), (stage, sorted(named - set(stage_groups(stage))))
+    for group in named:
+        for option in group_options(stage, group):
+            if (stage, group, option) not in REFUSED:
+                compose_stage(stage, [f"{group}={option}"])  # composes (the values: the test above)
 
 
 def test_the_paper_preset_carries_the_papers_training_values_and_the_command_line_wins():

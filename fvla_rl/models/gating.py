@@ -48,6 +48,8 @@ ABLATIONS: dict[str, str] = {
     "split_no_gate": "(c) split + reconstruction, no cross-attention/gate",
     "full": "(d) full FutureVLA",
 }
+LETTERS: dict[str, str] = {"no_future": "a", "motor_only": "b", "split_no_gate": "c", "full": "d"}  # Table 5's rows,
+# the options of the `ablation` config group (conf/ablation/<letter>.yaml sets the name)
 
 
 @dataclass(frozen=True)

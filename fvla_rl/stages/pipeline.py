@@ -101,9 +101,14 @@ class PipelineConfig:
                 "model=paper runs every stage at the paper preset: give vae_path=<Wan2.2 VAE dir> and "
                 "vlm_path=<Qwen3-VL-4B-Instruct dir> (neither can be downloaded here)."
             )
-        if self.ablation not in ABLATION_LETTERS:
+        from fvla_rl.models.gating import LETTERS
+
+        # `ablation=c` on the command line is pretrain's group choice (conf/ablation/c.yaml), which writes the variant's
+        # name; the pipeline keeps the letter it passes on (and records), so both are accepted
+        self.ablation = LETTERS.get(self.ablation, self.ablation)
+        if self.ablation not in LETTERS.values():
             raise ValueError(
-                f"ablation is a Table 5 variant letter, as pretrain's config group: one of {sorted(ABLATION_LETTERS)} "
+                f"ablation is a Table 5 variant letter, as pretrain's config group: one of {sorted(LETTERS.values())} "
                 "(a: no pretraining, b: motor tokens only, c: split without the gate, d: full JVPM), "
                 f"got {self.ablation!r}"
             )
@@ -120,14 +125,6 @@ class PipelineConfig:
         frame_offsets(
             self.horizon, self.frames
         )  # a horizon that is not 4N+1, or a strategy it cannot hold: the clear error now
-
-
-ABLATION_LETTERS = (
-    "a",
-    "b",
-    "c",
-    "d",
-)  # pretrain's `ablation` group (conf/ablation/<letter>.yaml); a: nothing to pretrain
 
 
 def differs(cfg: PipelineConfig, name: str) -> bool:

@@ -186,3 +186,30 @@ def test_encoding_builds_the_per_frame_cache_from_the_stores_weights_then_sweeps
         "--out",
         f"{tmp_path}/sweeps/encoding",
     ]
+
+
+def each_trial(call: list[str], tmp_path) -> list[list[str]]:
+    """The pipeline overrides of a multirun call, one list per value of each swept key (the others at their first
+    value); Hydra's own keys left out, the trial directory's interpolation filled in."""
+    given = [o for o in call[3:] if not o.startswith("hydra.")]
+    pairs = [o.split("=", 1) for o in given]
+    fixed = [f"{k}={v.split(',')[0] if k != 'tasks' else v}" for k, v in pairs]
+    fixed = [o.replace("${hydra:job.num}", "0") for o in fixed]
+    trials = [fixed]
+    for i, (k, v) in enumerate(pairs):
+        if k != "tasks" and "," in v:
+            trials += [fixed[:i] + [f"{k}={one}"] + fixed[i + 1 :] for one in v.split(",")[1:]]
+    return trials
+
+
+@pytest.mark.parametrize("table", ["gating", "lambda", "recon_frame", "frames", "encoding"])
+def test_every_trial_a_launcher_starts_composes_in_the_pipelines_config(tmp_path, table):
+    # the stub above never parses the overrides: Hydra does, and `ablation=c` is a group choice there (it failed
+    # with "Could not override 'ablation'" until the pipeline listed pretrain's groups)
+    from fvla_rl.config import compose_stage
+
+    calls = run(tmp_path, table)
+    for call in multiruns(calls):
+        for overrides in each_trial(call, tmp_path):
+            cfg = compose_stage("pipeline", overrides)
+            assert cfg.store == f"{tmp_path}/store", overrides

@@ -151,13 +151,16 @@ def test_the_students_batch_reaches_both_students_only(tmp_path):
 
 
 def test_gating_variant_reaches_pretrain_only_as_the_group_letter(tmp_path):
-    from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
+    from fvla_rl.config import compose_stage
+    from fvla_rl.stages.pipeline import stage_overrides
 
-    steps = stage_overrides(
-        PipelineConfig(
-            root=str(tmp_path), store=str(tmp_path / "s"), ablation="c", seed=2, baseline=False, references=False
-        )
+    # from the command line, as launchers/ablate_gating.sh gives it (`ablation=c` is pretrain's group choice)
+    cfg = compose_stage(
+        "pipeline",
+        [f"root={tmp_path}", f"store={tmp_path / 's'}", "ablation=c", "seed=2", "baseline=false", "references=false"],
     )
+    assert cfg.ablation == "c"
+    steps = stage_overrides(cfg)
     assert list(steps) == ["pretrain", "align_jvpm", "evaluate_jvpm"]
     assert "ablation=c" in steps["pretrain"] and "seed=2" in steps["pretrain"] and "seed=2" in steps["align_jvpm"]
     assert not any(o.startswith("ablation=") for o in steps["align_jvpm"] + steps["evaluate_jvpm"])
@@ -179,7 +182,8 @@ def test_variant_a_trains_no_teacher_and_reports_the_wo_jvpm_student(tmp_path):
     with pytest.raises(ValueError, match="variant a is the baseline"):
         PipelineConfig(ablation="a", baseline=False)
     with pytest.raises(ValueError, match="variant letter"):
-        PipelineConfig(ablation="full")
+        PipelineConfig(ablation="e")
+    assert PipelineConfig(ablation="full").ablation == "d"  # the group's value, as conf/ablation/d.yaml writes it
 
     def result(s, n):
         task = {"success_rate": s / n, "successes": s, "episodes": n, "ci95": [0.0, 1.0]}
@@ -194,9 +198,12 @@ def test_variant_a_trains_no_teacher_and_reports_the_wo_jvpm_student(tmp_path):
 
 
 def test_recon_frame_and_clip_strategy_reach_every_stage_that_builds_or_reads_clips(tmp_path):
+    from fvla_rl.config import compose_stage
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
-    steps = stage_overrides(PipelineConfig(root=str(tmp_path), recon_frame="last", horizon=9, frames=5))
+    steps = stage_overrides(
+        compose_stage("pipeline", [f"root={tmp_path}", "recon_frame=last", "horizon=9", "frames=5"])
+    )
     for step in ("tokenizer", "pretrain"):
         assert {"recon_frame=last", "horizon=9", "frames=5"} <= set(steps[step]), step
     for step in (
