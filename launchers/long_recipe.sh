@@ -26,8 +26,9 @@
 # the two students side by side 12.6 and 15.1 min with the reference 6.8 min after the first: ~19 min of training;
 # 4 evaluations of 2 x 50 episodes 4-9 min each): about 3 h for 3 seeds, less alone.
 # EPISODES=100 (the acting-policies issue's demo budget; measured 2026-12-23, docs/results.md "At the issue's
-# budget"): collect ~17 min, per trial 40 min alone; the w/ JVPM student loses 6 points on PushCube (86%) and 8 on
-# PickCube (29%) against 150 demos, which is why 150 stays the default.
+# budget"): collect ~17 min, per trial 40 min alone; over 3 training seeds the w/ JVPM student reaches PushCube 86%
+# and PickCube 21% (150 demos, 2 seeds: 92%, 37%), which is why 150 stays the default. Another seed later: its own
+# SWEEP_NAME (a sweep of SEEDS=2 alone numbers its trial trial_0, where seed 0's finished trial would be reused).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
