@@ -28,7 +28,7 @@
 # EPISODES=100 (the acting-policies issue's demo budget; measured 2026-12-23, docs/results.md "At the issue's
 # budget"): collect ~17 min, per trial 40 min alone; over 3 training seeds the w/ JVPM student reaches PushCube 86%
 # and PickCube 21% (150 demos, 2 seeds: 92%, 37%), which is why 150 stays the default. Another seed later: its own
-# SWEEP_NAME (a sweep of SEEDS=2 alone numbers its trial trial_0, where seed 0's finished trial would be reused).
+# SWEEP_NAME (a sweep of SEEDS=2 alone numbers its trial trial_0: seed 0's directory, which refuses another seed).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
