@@ -38,6 +38,7 @@ class EpisodeWorker:
         worker_id: recorded with every episode (provenance).
         resolution, control_mode, lite_wrist_camera, render_backend: passed to the envs (None: this machine's
             default; collect and evaluation pass the store's render settings, so every worker renders alike).
+        settle_steps: collect's, for demos recorded with frames (:class:`~fvla_rl.envs.demos.DemoRecorder`).
     """
 
     def __init__(
@@ -47,8 +48,10 @@ class EpisodeWorker:
         control_mode: str = "pd_ee_delta_pose",
         lite_wrist_camera: bool | None = None,
         render_backend: str | None = None,
+        settle_steps: int = 0,
     ):
         self.worker_id = worker_id
+        self.settle_steps = settle_steps  # demos recorded with frames go on this many steps after their first success
         self.env_kwargs = dict(
             resolution=resolution,
             control_mode=control_mode,
@@ -71,7 +74,10 @@ class EpisodeWorker:
         t0 = time.perf_counter()
         rec = self._recorders.get((task, frames))
         if rec is None:
-            rec = self._recorders[task, frames] = DemoRecorder(task, **self.env_kwargs, frames=frames)
+            settle = self.settle_steps if frames else 0  # the demonstrator row of an evaluation ends at its success
+            rec = self._recorders[task, frames] = DemoRecorder(
+                task, **self.env_kwargs, frames=frames, settle_steps=settle
+            )
         res = rec.record(seed)
         info = dict(
             planner_success=res.planner_success,

@@ -140,6 +140,9 @@ class StoreMeta:
     # What each proprio entry is: {field: [start, stop)}, e.g. ManiSkill's {"qpos": [0, 9], "qvel": [9, 18], "goal_pos":
     # [18, 21]} (fvla_rl.envs.maniskill.PROPRIO_FIELDS). None: not recorded (imported data, older stores).
     proprio_fields: dict | None = None
+    # Steps each demo goes on after its first success (`fvla collect settle_steps`, fvla_rl.envs.demos). None: not
+    # recorded (imported data, stores collected before it was: their demos end at the first success).
+    settle_steps: int | None = None
     provenance: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 

@@ -39,8 +39,12 @@ Episode-end convention: the episode ends at the **first** step of the converted 
 the task reports success (that frame gets ``("next", "done")`` = ``("next", "terminated")`` =
 ``("next", "success")`` = True; ``truncated`` is always False). This is what ManiSkill's own envs do
 under the policy (``terminated = success``), so demo episodes and online episodes end the same way,
-and frames after success (a planner still settling) never appear as non-terminal. Executions that
-never reach success are discarded (``converted_success=False``, ``episode=None``). Envs are built
+and frames after success (a planner still settling) never appear as non-terminal. With
+``settle_steps=K > 0`` the recording goes on for K steps after the first success instead: the rest of
+the plan (PickCube's ends 3-8 steps after its first success), then a hold action (no end-effector
+motion, the last gripper command), so the demo shows the policy what to do once the task is done:
+stay (the last frame is the terminal one; ``success`` is the task's flag at each step).
+Executions that never reach success are discarded (``converted_success=False``, ``episode=None``). Envs are built
 with a huge ``max_episode_steps`` because planned demos often run longer than a task's limit.
 
 mplib note: mplib 0.1.1 segfaults inside ``mplib.Planner`` under numpy >= 2 (a crash, not an
@@ -158,19 +162,35 @@ class DemoResult:
 def demo_refusal(episode, min_demo_steps: int) -> str | None:
     """Why a converted demo is refused as a demonstration, or None to keep it.
 
-    An episode ends at its first successful step, so one shorter than ``min_demo_steps`` frames succeeded within
-    its first few actions: the scene was solved at (or next to) reset, e.g. a PickCube goal placed where the cube
+    An episode whose first successful step comes before ``min_demo_steps`` frames succeeded within its first few
+    actions: the scene was solved at (or next to) reset, e.g. a PickCube goal placed where the cube
     already lies. Such an episode is marked successful but shows no behaviour to imitate, so it is not stored
     (``fvla collect`` counts it and records the seed in the store's ``refused_seeds``).
     ``episode``: a TensorDict ``[L]`` as :meth:`DemoRecorder.record` returns.
     """
-    length = int(episode.batch_size[0])
+    length = first_success(episode)
     if length < min_demo_steps:
         return (
             f"succeeded after {length} step(s), fewer than min_demo_steps={min_demo_steps}: the scene was solved "
             "at or near reset, so the episode shows nothing to imitate"
         )
     return None
+
+
+def first_success(episode) -> int:
+    """Frames up to and including the first successful step of a recorded demo (its length without settle steps)."""
+    success = episode[keys.NEXT, keys.SUCCESS].reshape(-1)
+    return int(success.int().argmax()) + 1 if bool(success.any()) else int(success.numel())
+
+
+def hold_action(control_mode: str, last: np.ndarray) -> np.ndarray:
+    """The action that keeps the arm where it is after ``last``: no motion in a delta mode, the last target in an
+    absolute one; the gripper keeps its last command either way."""
+    if "delta" not in control_mode:
+        return last.copy()
+    hold = np.zeros_like(last)
+    hold[-1] = last[-1]
+    return hold
 
 
 class _DemoComplete(Exception):
@@ -227,15 +247,17 @@ def _frame_recorder_cls():
 
         ``start(obs)`` sets the first frame's observation; each ``step`` appends the action taken at
         the current frame and its outcome, then the next observation. Raises :class:`_DemoComplete`
-        after the first successful step.
+        ``settle_steps`` steps after the first successful one (0: at it).
         """
 
         task: str = ""  # canonical id: picks the fields of the privileged state
         frames: bool = True  # False: a state-only env, only actions / rewards / successes are recorded
+        settle_steps: int = 0  # steps recorded after the first success
 
         def start(self, obs):
             self.pixels, self.proprio, self.states = [], [], []
             self.actions, self.rewards, self.successes = [], [], []
+            self.first_success: int | None = None  # steps up to and including the first successful one
             self._add_obs(obs)
 
         def _add_obs(self, obs):
@@ -253,7 +275,9 @@ def _frame_recorder_cls():
             self.actions.append(_to_np(action).astype(np.float32).reshape(-1))
             self.rewards.append(float(_to_np(reward).reshape(-1)[0]))
             self.successes.append(_flag(info, keys.SUCCESS))
-            if self.successes[-1]:
+            if self.first_success is None and self.successes[-1]:
+                self.first_success = len(self.successes)
+            if self.first_success is not None and len(self.successes) >= self.first_success + self.settle_steps:
                 raise _DemoComplete
             self._add_obs(obs)
             return obs, reward, terminated, truncated, info
@@ -274,6 +298,7 @@ class DemoRecorder:
 
     ``frames=False`` re-executes in a state-only env (nothing rendered, no episode returned): what the demonstrator
     row of an evaluation needs, since rendering does not change the physics; ``length`` is then the executed steps.
+    ``settle_steps``: steps recorded after the first success (the module docstring's episode-end convention).
     """
 
     def __init__(
@@ -285,6 +310,7 @@ class DemoRecorder:
         reconfigure: bool = True,
         render_backend: str | None = None,
         frames: bool = True,
+        settle_steps: int = 0,
     ):
         self.task = supported_task(task)
         self.frames = frames
@@ -321,7 +347,7 @@ class DemoRecorder:
                 render_backend=render_backend,
             )
         )
-        self._target.task, self._target.frames = self.task, frames
+        self._target.task, self._target.frames, self._target.settle_steps = self.task, frames, settle_steps
         self.make_seconds = time.perf_counter() - t0
 
     @property
@@ -388,6 +414,10 @@ class DemoRecorder:
                 self._plan_raw.reset(seed=seed, **fresh)
                 self._plan_raw.unwrapped.set_state_dict(initial_state)
                 from_pd_joint_pos(self.control_mode, actions, self._plan_raw, target)
+            if target.first_success is not None:  # the plan ended while settling: hold until settle_steps are done
+                hold = hold_action(self.control_mode, target.actions[-1])
+                while True:
+                    target.step(hold)
         except _DemoComplete:
             result["converted_success"] = True
         if not result["converted_success"]:
@@ -427,6 +457,7 @@ __all__ = [
     "DemoResult",
     "SUPPORTED_DEMO_TASKS",
     "demo_refusal",
+    "first_success",
     "supported_task",
     "solution_for",
     "PROPRIO_DIM",

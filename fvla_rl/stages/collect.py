@@ -56,6 +56,8 @@ class CollectConfig:
     max_attempts_factor: int = 3  # give up on a task after factor * episodes_per_task + 5 failed seeds
     # a demo that succeeds in fewer frames was solved at (or next to) reset: refused, its seed recorded (refused_seeds)
     min_demo_steps: int = 5
+    # steps recorded after a demo's first success (the rest of the plan, then holding still): 0 ends it at the success
+    settle_steps: int = 0
     store_max_frames: int = 200_000
     ray_address: str | None = None  # e.g. "auto" to join a running Ray cluster
     progress: bool = True
@@ -106,6 +108,11 @@ class CollectConfig:
             raise ValueError(
                 f"min_demo_steps={self.min_demo_steps}: it must be >= 1 (demos shorter than this many frames are "
                 "refused; 1 keeps every demo)."
+            )
+        if self.settle_steps < 0:
+            raise ValueError(
+                f"settle_steps={self.settle_steps}: it must be >= 0 (steps recorded after a demo's first success; 0 "
+                "ends the demo at it)."
             )
         if self.store_max_frames <= 0:
             raise ValueError(f"store_max_frames must be positive, got {self.store_max_frames}.")
@@ -215,6 +222,17 @@ def check_proprio_layout(store: EpisodeStore) -> None:
         )
 
 
+def check_settle_steps(store: EpisodeStore, cfg: CollectConfig) -> None:
+    """A store's demos all end the same way: a rerun with another ``settle_steps`` is refused before any work."""
+    recorded = store.meta.settle_steps or 0  # None: collected before it was recorded; its demos end at the success
+    if store.meta.episodes and recorded != cfg.settle_steps:
+        raise StoreError(
+            f"the demos in {store.path} were recorded with settle_steps={recorded} and this command asks for "
+            f"settle_steps={cfg.settle_steps}: one store's demos end one way. Pass settle_steps={recorded} to continue "
+            "it, or collect into a new store=... path."
+        )
+
+
 def collect(cfg: CollectConfig) -> EpisodeStore:
     """Collect demonstrations into ``cfg.store`` until every task has ``episodes_per_task``.
 
@@ -263,8 +281,10 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
 
     render = render_for(store, cfg)
     check_proprio_layout(store)
+    check_settle_steps(store, cfg)
     if not store.meta.episodes:
         store.meta.render, store.meta.proprio_fields = render, PROPRIO_FIELDS
+        store.meta.settle_steps = cfg.settle_steps
         store.commit()
     elif store.meta.render is None:  # its episodes' settings are unknown: recording ours would claim them for all
         log.warning(
@@ -275,7 +295,7 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
         )
     pool = WorkerPool(
         cfg.workers,
-        dict(resolution=cfg.resolution, control_mode=cfg.control_mode, **render),
+        dict(resolution=cfg.resolution, control_mode=cfg.control_mode, settle_steps=cfg.settle_steps, **render),
         ray_address=cfg.ray_address,
     )
     bar = tqdm(total=total, desc="collect", unit="ep", disable=not cfg.progress, dynamic_ncols=True)

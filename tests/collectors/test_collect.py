@@ -224,6 +224,33 @@ def test_continuing_a_store_renders_as_it_was_rendered_or_is_refused_naming_both
     assert len(s) == 3 and s.meta.render is None  # its older episodes' settings stay unknown, not claimed
 
 
+def test_settle_steps_reach_the_workers_are_recorded_and_a_rerun_with_others_is_refused(tmp_path, monkeypatch):
+    import json
+
+    import fvla_rl.collectors.pool as pool
+    from fvla_rl.data.store import StoreError
+
+    monkeypatch.setattr(pool, "WorkerPool", _OutOfOrderPool)
+    kw = dict(
+        tasks=["PushCube"], episodes_per_task=1, workers=0, resolution=16, progress=False, store=str(tmp_path / "s")
+    )
+    collect(CollectConfig(settle_steps=16, **kw))
+    assert _OutOfOrderPool.worker_kwargs["settle_steps"] == 16
+    assert EpisodeStore.open(tmp_path / "s").meta.settle_steps == 16
+    with pytest.raises(StoreError, match="recorded with settle_steps=16 and this command asks for settle_steps=0"):
+        collect(CollectConfig(**{**kw, "episodes_per_task": 2}))
+    assert len(EpisodeStore.open(tmp_path / "s")) == 1  # nothing added
+    collect(CollectConfig(settle_steps=16, **{**kw, "episodes_per_task": 2}))
+    assert len(EpisodeStore.open(tmp_path / "s")) == 2
+
+    meta = tmp_path / "s" / "meta.json"  # a store from before the record: its demos end at their first success
+    meta.write_text(json.dumps({k: v for k, v in json.loads(meta.read_text()).items() if k != "settle_steps"}))
+    with pytest.raises(StoreError, match="recorded with settle_steps=0"):
+        collect(CollectConfig(settle_steps=16, **{**kw, "episodes_per_task": 3}))
+    with pytest.raises(ValueError, match="settle_steps=-1: it must be >= 0"):
+        CollectConfig(settle_steps=-1, **kw)
+
+
 def test_a_store_of_the_older_proprio_layout_is_refused_before_any_demo_and_a_new_one_records_its_fields(
     tmp_path, monkeypatch, make_episode
 ):

@@ -34,6 +34,20 @@ def test_a_demo_that_succeeds_within_min_demo_steps_frames_is_refused_and_a_long
     assert demo_refusal(make_episode(5), 5) is None and demo_refusal(make_episode(68), 5) is None
     assert demo_refusal(solved_at_reset, 1) is None  # min_demo_steps=1 keeps every demo
 
+    # a demo recorded with settle steps is judged by its first success, not by its length
+    settled = make_episode(20)
+    settled[keys.NEXT, keys.SUCCESS][2:] = True  # solved on the 3rd step, then 17 settle steps
+    reason = demo_refusal(settled, 5)
+    assert reason is not None and "after 3 step(s)" in reason
+
+
+def test_the_hold_action_keeps_the_arm_and_the_gripper_command():
+    from fvla_rl.envs.demos import hold_action
+
+    last = np.array([0.3, -0.1, 0.2, 0.0, 0.1, -0.4, -1.0], np.float32)
+    assert hold_action("pd_ee_delta_pose", last).tolist() == [0, 0, 0, 0, 0, 0, -1.0]  # no motion, gripper closed
+    assert hold_action("pd_joint_pos", last).tolist() == last.tolist()  # an absolute target: the last one again
+
 
 @pytest.fixture(scope="module")
 def pick_cube_demo():
@@ -80,6 +94,32 @@ def test_pick_cube_demo_episode(pick_cube_demo):
     assert bool(done[-1]) and not bool(done[:-1].any())  # done only at the end
     assert bool(nxt[keys.SUCCESS][-1, 0]) and not bool(nxt[keys.SUCCESS][:-1].any())  # ends at first success
     assert not bool(nxt[keys.TRUNCATED].any())
+
+
+@pytest.mark.slow  # ~25 s: two env builds and one rendered episode
+def test_settle_steps_record_past_the_first_success_holding_the_cube_at_the_goal(pick_cube_demo):
+    """settle_steps=K: the same demo up to its first success, then K more steps (the rest of the plan, then the hold
+    action) in which the task stays solved; done only at the last frame."""
+    from fvla_rl.envs.demos import first_success
+    from fvla_rl.envs.privileged import state_layout
+
+    _, plain = pick_cube_demo
+    rec = DemoRecorder("PickCube", resolution=R, settle_steps=12)
+    try:
+        res = rec.record(seed=0)
+    finally:
+        rec.close()
+    ep, n = res.episode, plain.length
+    assert res.converted_success and res.length == n + 12 and first_success(ep) == n
+    assert np.allclose(ep[keys.ACTION][:n].numpy(), plain.episode[keys.ACTION].numpy())  # the same demo up to it
+    nxt = ep[keys.NEXT]
+    assert bool(nxt[keys.SUCCESS][n - 1 :, 0].all()) and not bool(nxt[keys.SUCCESS][: n - 1].any())
+    assert bool(nxt[keys.DONE][-1, 0]) and not bool(nxt[keys.DONE][:-1].any())
+    layout = state_layout("PickCube-v1")
+    state = ep[keys.PRIVILEGED_STATE]
+    cube, goal = state[:, slice(*layout["cube"])][:, :3], state[:, slice(*layout["goal"])][:, :3]
+    assert float((cube - goal)[n:].norm(dim=-1).max()) < 0.025  # the cube stays within PickCube's goal radius
+    assert np.allclose(ep[keys.ACTION][-1, :6].numpy(), 0) and float(ep[keys.ACTION][-1, 6]) < 0  # held, gripper shut
 
 
 @pytest.mark.slow  # ~15 s: a state-only env build and one unrendered episode
