@@ -15,7 +15,7 @@ control_mode: pd_ee_delta_pose
 lite_wrist_camera: null   # null: the store's recorded setting when continuing one, else on under software rendering (no CUDA)
 seed: 0
 min_demo_steps: 5         # a demo that succeeds in fewer frames (solved at reset) is refused; its seed is recorded and skipped on reruns
-settle_steps: 0           # steps recorded after a demo's first success (the rest of the plan, then holding still); 0: it ends there
+settle_steps: 0           # steps recorded after a demo's first success (rest of the plan, then holding still; docs/data-engine.md); 0: it ends there
 store_max_frames: 200000  # capacity, fixed when the store is created
 ray_address: null
 progress: true

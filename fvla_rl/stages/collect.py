@@ -10,9 +10,11 @@ workers or the order in which they finish. Episodes are committed in that job or
 finishes early waits for the jobs before it), so a task keeps its lowest successful seeds and a
 store's content depends only on the config, also across an interrupted run and its rerun.
 Re-running the same command continues up to ``episodes_per_task`` (seeds already stored, known
-to fail, or refused are skipped): no duplicates. A demo shorter than ``min_demo_steps`` frames (it
+to fail, or refused are skipped): no duplicates. A demo that succeeds within ``min_demo_steps`` frames (it
 succeeded within its first few actions: the scene was solved at reset) is refused as a
 demonstration: not stored, counted, and its seed recorded in the store's ``refused_seeds``.
+``settle_steps=K`` records K more steps after each demo's first success (docs/data-engine.md "Settle
+steps"); a store's demos all end one way, so a rerun with another K is refused.
 Ctrl-C or a killed worker leaves whole episodes only (the store commits an episode by rewriting
 meta.json atomically); a dead worker is replaced and its episode redone. ``workers=0`` runs one
 worker in this process without Ray.
@@ -381,6 +383,7 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
             failed=failed,
             refused=refused,
             min_demo_steps=cfg.min_demo_steps,
+            settle_steps=cfg.settle_steps,
             worker_restarts=pool.restarts,
         )
     )
