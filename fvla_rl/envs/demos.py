@@ -194,7 +194,7 @@ def hold_action(control_mode: str, last: np.ndarray) -> np.ndarray:
 
 
 class _DemoComplete(Exception):
-    """Raised from inside the conversion loop at the first success: the demo ends there."""
+    """Raised from inside the conversion loop ``settle_steps`` steps after the first success: the demo ends there."""
 
 
 def _gym():
