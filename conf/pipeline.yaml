@@ -20,7 +20,7 @@ resolution: 64
 tokenizer_steps: 150      # the compact VAE's fit (null: conf/tokenizer.yaml's 300): minutes go to demos and training
 tokenizer_probe: false    # the tokenizer's linear probe (tokens -> object positions): a diagnostic, about a minute here
 pretrain_steps: 300
-align_steps: 1500          # validation seeds: 1,500 steps reached 15/20 on PushCube (docs/results.md)
+align_steps: 1000          # at patch 4 (conf/pipeline/model/cpu.yaml): 20/30 PushCube validation scenes, 1,500 steps 17/30 (docs/results.md)
 align_batch_size: 16      # both students' batch (align's batch_size); the long recipe uses 32 (docs/results.md "More demos")
 align_weight: 1.0         # beta of the w/ JVPM student (cosine-decayed to 0); the baseline runs with 0
 recon_weight: 1.0         # the paper's lambda (pretrain; Tab. 11)
@@ -30,10 +30,10 @@ frames: null              # frame strategy 2 | 5 | 9 | 17 (Tab. 16, Fig. 4); nul
 encoding: clip            # Tab. 12: clip | per_frame (each frame encoded alone): tokenizer cache and pretrain
 baseline: true            # also the wo/ JVPM student (beta = 0) and its evaluation
 references: true          # the table's reference rows: the demonstrator (motion planner, same seeds) and the CNN reference policy
-reference_steps: 1650     # the reference's steps at batch 32: a student's 1,500 steps at batch 16 in wall time (0.24 s vs 0.25 s a step)
+reference_steps: 2500     # the reference's steps at batch 32: a patch-4 student's 1,000 steps at batch 16 in wall time (0.145 s vs 0.35-0.38 s a step)
 proprio_dropout: 0.3       # the students' (align): a third of training samples with their proprio at its mean, so the views must carry the rest
 window_stride: 4          # the latent cache's stride and the windows every policy trains on
-concurrent: 2             # training steps side by side, one process each (one core each); 1: one after the other
+concurrent: 2             # the tokenizer fit and the trainings side by side, one process (one core) each; 1: one after the other
 vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretrained_path)
 vlm_path: null    # model=paper: the Qwen3-VL-4B-Instruct directory (align's pretrained_path)
 eval_episodes: 10

@@ -19,6 +19,9 @@
 # every trial (defaults here: align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600
 # eval_episodes=50: the students' 150 demos x 3,000 steps x 32 were the first to place PickCube's cube on validation
 # seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
+# model.backbone.patch_size=8: the students' 16 visual tokens per view, at which every number below was measured (the
+# main job's students see 64, patch 4, since 2026-12-24: a student step 2.5x longer, not yet measured at 3,000 x 32
+# here, where it would need a reference of ~8,000 steps for the same wall time; pass model.backbone.patch_size=4 to try).
 # A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
 #
 # Wall time on the 2-core machine (measured, docs/results.md "The long recipe"): collect ~16 min for 150 demos per
@@ -45,7 +48,8 @@ echo "[long] tokenizer + latent cache on $store"
 "$py" -m fvla_rl.stages.tokenizer "store=$store" steps=150 probe=false cache_stride=4
 status=0
 SWEEP_ROOT=${SWEEP_ROOT:-sweeps} launchers/sweep.sh "$name" pipeline "store=$store" "seed=${SEEDS:-0,1,2}" \
-  baseline=true references=true align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600 eval_episodes=50 "$@" || status=1
+  baseline=true references=true align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600 eval_episodes=50 \
+  model.backbone.patch_size=8 "$@" || status=1
 "$py" -m fvla_rl.cli ablation-table "${SWEEP_ROOT:-sweeps}/$name" --table gating --out "${SWEEP_ROOT:-sweeps}/$name" || status=1
 echo "[long] table: ${SWEEP_ROOT:-sweeps}/$name/ablation.md"
 exit "$status"

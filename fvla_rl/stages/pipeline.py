@@ -55,7 +55,7 @@ class PipelineConfig:
     # the tokenizer's linear probe (tokens -> object positions): a diagnostic, ~1 min here
     tokenizer_probe: bool = False
     pretrain_steps: int = 300
-    align_steps: int = 1500
+    align_steps: int = 1000  # at the students' patch 4 (conf/pipeline/model/cpu.yaml; docs/results.md)
     # both students' batch (align's batch_size, 16): 32 with 150 demos per task gave the student PickCube 7/20
     # validation scenes against 1-2/20 at 16 (docs/results.md "More demos"); the reference keeps its 32
     align_batch_size: int = 16
@@ -70,18 +70,19 @@ class PipelineConfig:
     baseline: bool = True  # also train and evaluate the wo/ JVPM student (beta = 0)
     # the table's reference rows: the demonstrator on the same seeds and the CNN reference policy
     references: bool = True
-    # the reference's steps at batch 32: a student's 1500 steps at batch 16 in wall time (measured)
-    reference_steps: int = 1650
+    # the reference's steps at batch 32: a patch-4 student's 1000 steps at batch 16 in wall time (measured)
+    reference_steps: int = 2500
     window_stride: int = 4  # the latent cache's stride (tokenizer cache_stride) and the windows of every policy
-    concurrent: int = 2  # training steps run side by side as processes (pretrain, both students, reference); 1: in turn
+    concurrent: int = 2  # steps side by side as processes (tokenizer fit, pretrain, students, reference); 1: in turn
     # oft: the cpu preset's OFT student reads its image tokens through a readout and acts on them (docs/results.md
     # "Levers": 9/20 PushCube validation scenes against 2/20 for the flow student, which ignores its views)
     head: str = "oft"
     # the students' proprio_dropout (align): with the image readout 13/20 PushCube validation scenes against 9/20
     # without (docs/results.md "Levers"); the reference keeps its proprio on every sample, as measured
     proprio_dropout: float = 0.3
-    # every stage's scale: model=cpu|paper (config group `model`); pretrain and align also get the sizes set here
-    # (model.width=... model.backbone.patch_size=..., fvla_rl.models.presets.ModelSizes)
+    # every stage's scale: model=cpu|paper (config group `model`; conf/pipeline/model/cpu.yaml gives the students patch
+    # 4); pretrain and align also get the sizes set here (model.width=..., fvla_rl.models.presets.ModelSizes), the
+    # backbone's (model.backbone.patch_size=...) only align
     model: ModelSizes = field(default_factory=ModelSizes)
     vae_path: str | None = None  # model=paper: the Wan2.2 VAE directory
     vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
@@ -158,7 +159,9 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     # the CPU scale is every stage's default; model=paper is passed on with the weights it needs
     paper = cfg.model.name == "paper"
     model = ["model=paper"] if paper else []
-    sizes = size_overrides(cfg.model)  # pretrain's and the students' sizes where they differ from the preset's
+    sizes = size_overrides(cfg.model)  # the students' sizes where they differ from the preset's
+    # pretrain's: the backbone's belong to the student alone (pretrain builds no VLM)
+    pretrain_sizes = [o for o in sizes if not o.startswith("model.backbone.")]
     windows = [f"window_stride={cfg.window_stride}"]
     # the clip strategy decides the latent cache (its fingerprint) and the token count of M_f and F_a: every stage
     # that builds or reads clips gets it; recon_frame changes the cache's target (tokenizer) and what pretrain
@@ -228,7 +231,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         ]
         + common
         + (model + [f"tokenizer_dir={cfg.vae_path}"] if paper else [])
-        + sizes
+        + pretrain_sizes
         + variant
         + target
         + clip,
@@ -360,8 +363,11 @@ def make_summary(cfg: PipelineConfig, done: dict, results: dict[str, dict]) -> d
     return summary
 
 
-TRAINING = ("pretrain", "align_jvpm", "align_wo_jvpm", "reference")  # the steps that train (one core each)
-NEEDS = {"align_jvpm": "pretrain"}  # the w/ JVPM student's teacher is pretrain's model
+# the steps that train (one core each): with concurrent > 1 they run side by side as processes, each when the step it
+# needs has finished. The tokenizer fit is one of them: the reference and the wo/ JVPM student read only the frames,
+# so they train beside it instead of leaving a core idle for its minutes (docs/stages/pipeline.md).
+TRAINING = ("tokenizer", "pretrain", "align_jvpm", "align_wo_jvpm", "reference")
+NEEDS = {"pretrain": "tokenizer", "align_jvpm": "pretrain"}  # pretrain reads the latent cache; the student its teacher
 
 
 def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):

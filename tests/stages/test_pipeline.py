@@ -127,17 +127,34 @@ def test_default_knobs_add_no_override_so_existing_stages_json_stay_valid(tmp_pa
     ]
 
 
-def test_sizes_reach_pretrain_and_both_students_and_no_other_stage(tmp_path):
+def test_sizes_reach_pretrain_and_both_students_the_backbones_only_the_students(tmp_path):
     from fvla_rl.config import compose_stage
     from fvla_rl.stages.pipeline import stage_overrides
 
     steps = stage_overrides(
-        compose_stage("pipeline", [f"root={tmp_path}", "model.head_width=128", "model.backbone.patch_size=4"])
+        compose_stage("pipeline", [f"root={tmp_path}", "model.head_width=128", "model.backbone.patch_size=2"])
     )
     sized = {name for name, overrides in steps.items() if "model.head_width=128" in overrides}
     assert sized == {"pretrain", "align_jvpm", "align_wo_jvpm"}
-    assert all("model.backbone.patch_size=4" in steps[name] for name in sized)
-    assert compose_stage("align", steps["align_jvpm"]).model.head_width == 128  # what the stage then runs with
+    patched = {name for name, overrides in steps.items() if "model.backbone.patch_size=2" in overrides}
+    assert patched == {"align_jvpm", "align_wo_jvpm"}  # pretrain builds no VLM backbone
+    student = compose_stage("align", steps["align_jvpm"]).model  # what the stage then runs with
+    assert student.head_width == 128 and student.backbone.patch_size == 2
+
+
+def test_the_main_jobs_students_see_64_tokens_per_view_and_model_paper_keeps_its_backbone(tmp_path):
+    """conf/pipeline/model/cpu.yaml gives the students patch 4 (docs/results.md "The main job's students: patch 4");
+    the cpu preset's other users keep its 8, and model=paper's pretrained backbone gets no tiny size."""
+    from fvla_rl.config import compose_stage
+    from fvla_rl.models.presets import PRESETS
+    from fvla_rl.stages.pipeline import stage_overrides
+
+    steps = stage_overrides(compose_stage("pipeline", [f"root={tmp_path}"]))
+    assert compose_stage("align", steps["align_wo_jvpm"]).model.backbone.patch_size == 4
+    assert not [o for o in steps["pretrain"] if o.startswith("model.")]
+    assert PRESETS["cpu"].backbone.patch_size == 8 and compose_stage("align", []).model.backbone.patch_size == 8
+    paper = compose_stage("pipeline", [f"root={tmp_path}", "model=paper", "vae_path=v", "vlm_path=l"])
+    assert not [o for o in stage_overrides(paper)["align_jvpm"] if o.startswith("model.backbone")]
 
 
 def test_the_students_batch_reaches_both_students_only(tmp_path):
