@@ -18,6 +18,7 @@ fvla analyze robustness MODEL_DIR [...] --out DIR   Tab. 14: M_f and action drif
 fvla analyze views POLICY_DIR [...]   does a policy act on its views or on its proprio alone? (docs/analyses.md)
 fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
 fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
+fvla sweep-time SWEEP_DIR [...]          the sweeps' wall time at the full step counts, from a short run of them
 fvla ablation-table SWEEP_DIR [...] [--table gating|lambda|recon_frame|frames] [--json]
                                          an ablation table over variants x training seeds, beside the paper's
                                          numbers (ablation.md / ablation.json; launchers/ablate_*.sh)
@@ -155,6 +156,7 @@ COMMANDS = {
     "analyze": _analyze,
     "store-summary": _store_summary,
     "sweep-summary": _sweep_summary,
+    "sweep-time": _main_of("fvla_rl.analysis.sweep_time"),
     "ablation-table": _main_of("fvla_rl.analysis.ablation"),
     "export-video": _export_video,
     "import-lerobot": _main_of("fvla_rl.data.lerobot"),
