@@ -14,10 +14,12 @@
 # weights, loaded, not refitted (launchers/ablate_common.sh ablate_cache). Table: sweeps/encoding/ablation.md and .json,
 # with each trial's pretrain time per step in the trials' stages.json. Environment: launchers/ablate_common.sh.
 #
-# Expected wall time on the 2-core machine at the CPU defaults: an ESTIMATE (see launchers/ablate_gating.sh), not a
-# measured run: the per-frame cache ~2-4 min (17 single-frame encodings per window instead of one 17-frame clip), ~7-12
-# min per clip trial and more per per-frame trial (3.4x the clip tokens: docs/analyses.md "Ablations" gives the measured
-# step times), ~11-17 min per base trial; 3 base + 6 variant trials: about 1.3-2.5 h.
+# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, the students 1,000 at patch 4,
+# the reference 2,500, 10 test episodes per task on PickCube + PushCube, limit 100), MEASURED on a short run of this
+# launcher and scaled to those steps by `fvla sweep-time` (2026-12-24, AMD EPYC 2 cores, alone; docs/analyses.md
+# "Ablations", wall times): a base trial 10.3 min (shared by every launcher with BASE_NAME), the per-frame cache ~2-3 min, a clip
+# trial 10.6 min, a per-frame trial 19.6 min (pretrain 4.3x, the student 1.3x a clip trial's: 3.4x the tokens);
+# 3 base + 6 variant trials: about 2.1 h (1.6 h with a shared, finished BASE_NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source launchers/ablate_common.sh

@@ -18,11 +18,12 @@
 # Table: sweeps/frames/ablation.md and .json (`fvla ablation-table sweeps/frames_base sweeps/frames
 # sweeps/frames_horizon --table frames`). Environment: launchers/ablate_common.sh.
 #
-# Expected wall time on the 2-core machine at the CPU defaults: an ESTIMATE from the per-stage times in
-# docs/benchmarks.md and docs/stages/reference.md (see launchers/ablate_gating.sh), not a measured run: six caches
-# ~10 min (docs/stages/tokenizer.md: ~9 s per 90 windows of 17 frames), ~7-12 min per variant trial (more for 21-frame
-# clips, less for 5), ~11-17 min per base trial; 3 base + 21 variant trials: about 3-5 h (2.5-4.5 h with a shared,
-# finished BASE_NAME).
+# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, the students 1,000 at patch 4,
+# the reference 2,500, 10 test episodes per task on PickCube + PushCube, limit 100), MEASURED on a short run of this
+# launcher and scaled to those steps by `fvla sweep-time` (2026-12-24, AMD EPYC 2 cores, alone; docs/analyses.md
+# "Ablations", wall times): the six caches ~7 min, a base trial 10.3 min (shared by every launcher with BASE_NAME),
+# a density trial 9.7-11.5 min (2, 5, 9, 17 frames), a horizon trial 9.5-10.7 min (9, 13, 21); 3 base + 21 variant
+# trials: about 4.3 h (3.7 h with a shared, finished BASE_NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source launchers/ablate_common.sh

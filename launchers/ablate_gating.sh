@@ -14,13 +14,12 @@
 # `fvla tokenizer`); relative paths are from the repository root. No trial recollects or refits anything.
 # Table: sweeps/gating/ablation.md and .json (`fvla ablation-table sweeps/gating_base sweeps/gating --table gating`).
 #
-# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, align 1000, reference 1500,
-# 10 test episodes per task on PickCube + PushCube, limit 100): an ESTIMATE from the per-stage times in
-# docs/benchmarks.md ("The pipeline": pretrain 129-179 s, align 24-62 s per 200 steps, evaluate 78-117 s per 20
-# episodes at the old 50-step limit, up to ~2x at 100) and docs/stages/reference.md (~0.2 s per reference step),
-# not a measured run: a variant trial (pretrain -> align -> 1 evaluation) ~7-12 min, a base trial (wo/ JVPM student beside
-# the reference, then 3 evaluations) ~11-17 min; 3 base + 9 variant trials: about 1.5-2.7 h (1-1.8 h with a shared,
-# finished BASE_NAME). model=paper: no GPU figures exist yet (docs/benchmarks.md).
+# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, the students 1,000 at patch 4,
+# the reference 2,500, 10 test episodes per task on PickCube + PushCube, limit 100), MEASURED on a short run of this
+# launcher and scaled to those steps by `fvla sweep-time` (2026-12-24, AMD EPYC 2 cores, alone; docs/analyses.md
+# "Ablations", wall times): a base trial 10.3 min (shared by every launcher with BASE_NAME), a variant trial 9.5-10.6 min;
+# 3 base + 9 variant trials: about 2.0 h (1.5 h with a shared, finished BASE_NAME). model=paper: no GPU figures
+# exist yet (docs/benchmarks.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source launchers/ablate_common.sh

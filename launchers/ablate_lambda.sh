@@ -12,10 +12,11 @@
 # Table: sweeps/lambda/ablation.md and .json (`fvla ablation-table sweeps/lambda_base sweeps/lambda --table lambda`).
 # Environment (SEEDS, SWEEP_NAME, BASE_NAME, SWEEP_ROOT): launchers/ablate_common.sh.
 #
-# Expected wall time on the 2-core machine at the CPU defaults: an ESTIMATE from the per-stage times in
-# docs/benchmarks.md and docs/stages/reference.md (see launchers/ablate_gating.sh), not a measured run: ~7-12 min per
-# lambda trial, ~11-17 min per base trial; 3 base + 9 lambda trials: about 1.5-2.7 h (1-1.8 h with a shared, finished
-# BASE_NAME).
+# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, the students 1,000 at patch 4,
+# the reference 2,500, 10 test episodes per task on PickCube + PushCube, limit 100), MEASURED on a short run of this
+# launcher and scaled to those steps by `fvla sweep-time` (2026-12-24, AMD EPYC 2 cores, alone; docs/analyses.md
+# "Ablations", wall times): a base trial 10.3 min (shared by every launcher with BASE_NAME), a lambda trial 10.7-10.9 min;
+# 3 base + 9 lambda trials: about 2.1 h (1.6 h with a shared, finished BASE_NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source launchers/ablate_common.sh

@@ -14,10 +14,11 @@
 # (the pipeline fits 150 steps, the stage's default is 300) and delete the caches of the old weights.
 # Table: sweeps/recon_frame/ablation.md and .json. Environment: launchers/ablate_common.sh.
 #
-# Expected wall time on the 2-core machine at the CPU defaults: an ESTIMATE from the per-stage times in
-# docs/benchmarks.md and docs/stages/reference.md (see launchers/ablate_gating.sh), not a measured run: the cache
-# ~1-2 min (docs/stages/tokenizer.md: ~9 s per 90 windows), ~7-12 min per variant trial, ~11-17 min per base trial;
-# 3 base + 6 variant trials: about 1.2-2.1 h (0.7-1.3 h with a shared, finished BASE_NAME).
+# Expected wall time on the 2-core machine at the CPU defaults (pretrain 300 steps, the students 1,000 at patch 4,
+# the reference 2,500, 10 test episodes per task on PickCube + PushCube, limit 100), MEASURED on a short run of this
+# launcher and scaled to those steps by `fvla sweep-time` (2026-12-24, AMD EPYC 2 cores, alone; docs/analyses.md
+# "Ablations", wall times): a base trial 10.3 min (shared by every launcher with BASE_NAME), the last-frame cache ~1.5 min, a
+# variant trial 10.6-10.9 min; 3 base + 6 variant trials: about 1.6 h (1.1 h with a shared, finished BASE_NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source launchers/ablate_common.sh

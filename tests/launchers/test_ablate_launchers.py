@@ -4,6 +4,7 @@ without training anything (milliseconds; the stub records its arguments and exit
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -132,10 +133,11 @@ def test_a_store_without_a_tokenizer_is_refused_before_anything_runs(tmp_path):
 
 
 @pytest.mark.parametrize("table", ["gating", "lambda", "recon_frame", "frames"])
-def test_every_launcher_header_states_its_command_and_an_estimated_time(table):
+def test_every_launcher_header_states_its_command_and_its_measured_time(table):
     head = (REPO / "launchers" / f"ablate_{table}.sh").read_text().split("set -euo", 1)[0]
     assert f"launchers/ablate_{table}.sh STORE [pipeline overrides...]" in head
-    assert "ESTIMATE" in head and "not a measured run" in head
+    assert "MEASURED on a short run" in head and "fvla sweep-time" in head and "ESTIMATE" not in head
+    assert re.search(r"about \d+(\.\d)? h", head)  # the whole table's hours at 3 training seeds
 
 
 def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_that_store_and_tables_them(tmp_path):
