@@ -23,14 +23,6 @@ import json
 import statistics
 from pathlib import Path
 
-# the pipeline's training steps and the run directory each writes under a trial's root
-RUN_DIRS = {
-    "pretrain": "pretrain/default",
-    "align_jvpm": "align/jvpm",
-    "align_wo_jvpm": "align/wo_jvpm",
-    "reference": "reference/cnn",
-}
-
 
 def step_seconds(run_dir: Path) -> float:
     """Seconds per optimizer step of a training run: its batch over its median logged samples per second."""
@@ -46,6 +38,13 @@ def step_seconds(run_dir: Path) -> float:
     return batch / statistics.median(rates)
 
 
+def run_dir(trial: Path, step: str, overrides: list[str]) -> Path:
+    """The run directory a training step of a pipeline trial wrote: ``<trial>/<stage>/<name>``, the name from its
+    recorded overrides (``default`` without one), as the pipeline passes ``run_root=<its root>``."""
+    names = [o.split("=", 1)[1] for o in overrides if o.startswith("name=")]
+    return trial / step.split("_")[0] / (names[-1] if names else "default")
+
+
 def scaled_stages(trial: Path, steps: dict[str, int], evaluations: dict[str, float] | None = None) -> dict[str, float]:
     """Seconds of each step of a finished pipeline trial at ``steps`` (training step -> steps) and the evaluations'
     ``evaluations`` seconds (by step name); steps without a target keep their measured seconds."""
@@ -53,8 +52,8 @@ def scaled_stages(trial: Path, steps: dict[str, int], evaluations: dict[str, flo
     out = {}
     for step, record in done.items():
         seconds = record["seconds"]
-        if step in RUN_DIRS and step in steps:
-            run = trial / RUN_DIRS[step]
+        if step in steps:
+            run = run_dir(trial, step, record["overrides"])
             per_step = step_seconds(run)
             ran = json.loads((run / "config.json").read_text())["steps"]
             seconds = max(seconds - ran * per_step, 0.0) + steps[step] * per_step
@@ -67,17 +66,15 @@ def scaled_stages(trial: Path, steps: dict[str, int], evaluations: dict[str, flo
 def trial_wall(seconds: dict[str, float], slots: int) -> float:
     """Wall seconds of a trial whose steps take ``seconds``: the trainings side by side in ``slots`` as the pipeline
     schedules them (in order, each after the step it needs), every other step after them, one at a time."""
-    from fvla_rl.stages.pipeline import NEEDS, TRAINING
+    from fvla_rl.stages.pipeline import TRAINING, ready
 
     waiting = [s for s in TRAINING if s in seconds]
     running: dict[str, float] = {}  # step -> the time it ends
     now = 0.0
     while waiting or running:
-        for step in list(waiting):
+        for step in ready(waiting, running):
             if len(running) >= max(slots, 1):
                 break
-            if NEEDS.get(step) in waiting or NEEDS.get(step) in running:
-                continue
             waiting.remove(step)
             running[step] = now + seconds[step]
         first = min(running, key=running.get)
@@ -127,12 +124,11 @@ def main(argv: list[str] | None = None) -> int:
         for trial in found:
             summary = json.loads((trial / "summary.json").read_text()) if (trial / "summary.json").exists() else {}
             slots = summary.get("config", {}).get("concurrent", d.concurrent)
-            measured = json.loads((trial / "stages.json").read_text())
-            at = scaled_stages(trial, steps, evaluations)
+            measured, at = scaled_stages(trial, {}), scaled_stages(trial, steps, evaluations)
             rows.append(
                 {
                     "trial": f"{sweep.name}/{trial.name}",
-                    "measured_s": round(trial_wall({k: v["seconds"] for k, v in measured.items()}, slots), 1),
+                    "measured_s": round(trial_wall(measured, slots), 1),
                     "scaled_s": round(trial_wall(at, slots), 1),
                     "stages_s": {k: round(v, 1) for k, v in at.items()},
                 }

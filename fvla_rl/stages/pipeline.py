@@ -370,6 +370,11 @@ TRAINING = ("tokenizer", "pretrain", "align_jvpm", "align_wo_jvpm", "reference")
 NEEDS = {"pretrain": "tokenizer", "align_jvpm": "pretrain"}  # pretrain reads the latent cache; the student its teacher
 
 
+def ready(waiting, running) -> list[str]:
+    """The steps of ``waiting`` (in order) whose prerequisite in :data:`NEEDS` is neither waiting nor running."""
+    return [s for s in waiting if NEEDS.get(s) not in waiting and NEEDS.get(s) not in running]
+
+
 def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
     """Run the training ``steps`` as ``fvla <stage>`` processes, at most ``slots`` at a time and each after the step it
     needs (:data:`NEEDS`); yields ``(step, seconds)`` as each one finishes. Each process logs to
@@ -383,7 +388,7 @@ def train_concurrently(steps: dict[str, list[str]], slots: int, root: Path):
     waiting, running, finished = dict(steps), {}, set()
     try:
         while waiting or running:
-            for step in [s for s in waiting if NEEDS.get(s) not in waiting and NEEDS.get(s) not in running]:
+            for step in ready(waiting, running):
                 if len(running) >= slots:
                     break
                 stage = step.split("_")[0]

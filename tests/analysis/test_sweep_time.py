@@ -16,7 +16,9 @@ def write_run(run, steps, batch, samples_per_s):
 
 def write_trial(root, stages, concurrent=2):
     root.mkdir(parents=True, exist_ok=True)
-    (root / "stages.json").write_text(json.dumps({k: {"overrides": [], "seconds": v} for k, v in stages.items()}))
+    names = {"align_jvpm": ["name=jvpm"], "align_wo_jvpm": ["name=wo_jvpm"], "reference": ["name=cnn"]}  # as recorded
+    record = {k: {"overrides": [f"run_root={root}", *names.get(k, [])], "seconds": v} for k, v in stages.items()}
+    (root / "stages.json").write_text(json.dumps(record))
     (root / "summary.json").write_text(json.dumps({"config": {"concurrent": concurrent}}))
 
 
