@@ -1,17 +1,25 @@
 # Sourced by launchers/ablate_*.sh (not run on its own): what every ablation launcher does the same way.
 #
 # Each launcher trains, on ONE shared store (collected and tokenized once, e.g. `fvla pipeline`'s runs/pipeline/store):
-#   the base sweep   sweeps/<BASE_NAME>/   ablation=a (no future guidance: the wo/ JVPM student only) with the reference
-#                                          rows (demonstrator + reference CNN), x the training seeds
-#   its variants     sweeps/<SWEEP_NAME>/  (and more sweeps where one multirun cannot express the grid), x the seeds,
-#                                          baseline=false references=false: the w/ JVPM student of each variant only
-# then `fvla ablation-table` over them -> sweeps/<SWEEP_NAME>/ablation.{md,json}. Every trial is a `fvla pipeline`
-# through launchers/sweep.sh (Hydra multirun, basic launcher: a pipeline trial starts its own Ray evaluation workers)
-# and is evaluated on the same held-out test seeds (evaluate's 100000..), whatever its training seed.
+#   the base sweep   sweeps/<BASE_NAME>/   the pipeline at its defaults, x the training seeds: the wo/ JVPM student
+#                                          (no future guidance: Tab. 5 (a)), the w/ JVPM student at the paper's
+#                                          defaults (the full gated JVPM, lambda 1, first-frame target, 17 frames,
+#                                          the 3D VAE over the clip: Tab. 5 (d) = Tab. 11 lambda 1 = Tab. 13 first =
+#                                          Tab. 12 clip = Fig. 4's 17 frames = Fig. 5's horizon 17) and the reference
+#                                          rows (demonstrator + reference CNN)
+#   its variants     sweeps/<SWEEP_NAME>/  the table's other values only (and more sweeps where one multirun cannot
+#                                          express the grid), x the seeds, baseline=false references=false: the w/
+#                                          JVPM student of each variant
+# then `fvla ablation-table` over them -> sweeps/<SWEEP_NAME>/ablation.{md,json} (a row is keyed by its trial's
+# resolved settings, so the default row comes from the base sweep whichever table reads it). Every trial is a
+# `fvla pipeline` through launchers/sweep.sh (Hydra multirun, basic launcher: a pipeline trial starts its own Ray
+# evaluation workers) and is evaluated on the same held-out test seeds (evaluate's 100000..), whatever its training
+# seed.
 #
 # Environment: SEEDS (training seeds, default 0,1,2), SWEEP_NAME (default: the table's name), BASE_NAME (default
-# <SWEEP_NAME>_base; give every launcher the same one, e.g. BASE_NAME=ablate_base, to train the base once for all
-# tables on one store: a later launcher finds its trials finished with the same settings and reuses them),
+# <SWEEP_NAME>_base; give every launcher the same one, e.g. BASE_NAME=ablate_base, to train the base, and with it the
+# default row of every table, once for all tables on one store: a later launcher finds its trials finished with the
+# same settings and reuses them),
 # SWEEP_ROOT (default sweeps), FVLA_PYTHON (default .venv/bin/python). Further arguments are pipeline overrides for
 # every trial (e.g. pretrain_steps=3000, or model=paper vae_path=DIR vlm_path=DIR); pick the seeds with SEEDS, not seed=.
 #
@@ -69,8 +77,8 @@ ablate_sweep() {  # ablate_sweep NAME [pipeline overrides...]: one multirun of p
   launchers/sweep.sh "$sweep" pipeline "store=$store" "seed=$seeds" "$@" ${overrides[@]+"${overrides[@]}"} || failed=1
 }
 
-ablate_base() {  # the wo/ JVPM student (variant a) and the reference rows, per seed
-  ablate_sweep "$base" ablation=a baseline=true references=true
+ablate_base() {  # the pipeline at its defaults, per seed: the wo/ JVPM student (a), the default w/ JVPM row, references
+  ablate_sweep "$base" baseline=true references=true
 }
 
 ablate_table() {  # the table over every sweep this launcher ran, beside the paper's numbers

@@ -269,3 +269,40 @@ def test_the_command_writes_markdown_and_json_and_an_empty_directory_is_a_one_li
     (tmp_path / "empty").mkdir()
     assert main([str(tmp_path / "empty")]) == 2
     assert "hydra.sweep.dir" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "table, variants, default_label",
+    [
+        ("gating", [{"ablation": "b"}, {"ablation": "c"}], "(d) full JVPM (gated)"),
+        ("lambda", [{"recon_weight": 0.5}, {"recon_weight": 1.5}], "lambda = 1"),
+        ("recon_frame", [{"recon_frame": "last"}], "first-frame target"),
+        ("encoding", [{"encoding": "per_frame"}], "3D VAE over the clip"),
+        ("frames", [{"frames": 2}, {"horizon": 9}], "horizon 17, all frames"),
+    ],
+)
+def test_the_base_sweep_at_the_pipelines_defaults_gives_every_tables_default_row(
+    tmp_path, table, variants, default_label
+):
+    # the launchers' base is the pipeline at its defaults: both students and the references, shared by every table
+    base, var = tmp_path / "ablate_base", tmp_path / table
+    for seed in (0, 1):
+        rows = {
+            "demonstrator": two(9, 10),
+            "reference": two(1, 8),
+            "wo_jvpm": two(0, 3 + seed),
+            "jvpm": two(2, 5 + seed),
+        }
+        trial(base, seed, rows, seed=seed)
+    for i, knobs in enumerate(variants):
+        trial(var, i, {"jvpm": two(0, 1)}, seed=0, baseline=False, references=False, **knobs)
+    t = build_table(load_trials([base, var]), table)
+    rows = {r["label"]: r for r in t["rows"]}
+    default = rows[default_label]
+    assert default["seeds"] == [0, 1] and default["overall"]["successes"] == 2 + 5 + 2 + 6
+    assert default["paper"] == list(FULL)
+    (a,) = [r for label_, r in rows.items() if "(a)" in label_]
+    assert a["overall"]["successes"] == 3 + 4 and a["seeds"] == [0, 1]
+    assert "reference CNN" in rows and "demonstrator (ceiling)" in rows
+    assert len([r for r in t["rows"] if r["seeds"]]) == 2 + len(variants) + 1  # (a), default, variants, reference
+    assert not t["warnings"]

@@ -52,13 +52,14 @@ def value(call, key):
     return next((o.split("=", 1)[1] for o in call if o.startswith(f"{key}=")), None)
 
 
-def test_gating_runs_the_base_with_the_reference_rows_then_b_c_d_over_three_seeds_then_the_table(tmp_path):
+def test_gating_runs_the_pipeline_at_its_defaults_as_the_base_then_b_c_over_three_seeds_then_the_table(tmp_path):
     calls = run(tmp_path, "gating", "pretrain_steps=7")
     base, variants = multiruns(calls)
     sweeps = tmp_path / "sweeps"
-    assert value(base, "ablation") == "a" and value(base, "references") == "true" and value(base, "baseline") == "true"
+    # the base is the pipeline at its defaults: (a) = its wo/ JVPM student, (d) = its w/ JVPM student, the references
+    assert value(base, "ablation") is None and value(base, "references") == "true" and value(base, "baseline") == "true"
     assert value(base, "root") == f"{sweeps}/gating_base/trial_${{hydra:job.num}}" and value(base, "seed") == "0,1,2"
-    assert value(variants, "ablation") == "b,c,d" and value(variants, "seed") == "0,1,2"
+    assert value(variants, "ablation") == "b,c" and value(variants, "seed") == "0,1,2"
     assert value(variants, "baseline") == "false" and value(variants, "references") == "false"
     assert all(
         value(c, "store") == str(tmp_path / "store") and value(c, "pretrain_steps") == "7" for c in (base, variants)
@@ -69,11 +70,11 @@ def test_gating_runs_the_base_with_the_reference_rows_then_b_c_d_over_three_seed
     assert not [c for c in calls if "fvla_rl.stages.tokenizer" in c]  # the gate changes no token: no cache to build
 
 
-def test_lambda_sweeps_three_values_and_seeds_and_a_shared_base_name_is_used(tmp_path):
+def test_lambda_sweeps_the_two_values_off_the_default_and_a_shared_base_name_is_used(tmp_path):
     calls = run(tmp_path, "lambda", env={"BASE_NAME": "ablate_base", "SEEDS": "0,1"})
     base, variants = multiruns(calls)
     assert value(base, "experiment") == "ablate_base" and value(base, "seed") == "0,1"
-    assert value(variants, "recon_weight") == "0.5,1.0,1.5" and value(variants, "experiment") == "lambda"
+    assert value(variants, "recon_weight") == "0.5,1.5" and value(variants, "experiment") == "lambda"  # 1: the base
     assert calls[-1][3:5] == [f"{tmp_path}/sweeps/ablate_base", f"{tmp_path}/sweeps/lambda"]
 
 
@@ -86,7 +87,8 @@ def test_recon_frame_builds_the_last_frame_cache_from_the_stores_weights_without
         value(cache, "out") == f"{tmp_path}/store/tokenizer/ablate_h17_fall_last"
         and value(cache, "hydra.run.dir") is None
     )
-    assert value(multiruns(calls)[1], "recon_frame") == "first,last"
+    base, variants = multiruns(calls)
+    assert value(base, "recon_frame") is None and value(variants, "recon_frame") == "last"  # first: the base's
 
 
 def test_frames_builds_six_caches_then_the_density_and_horizon_sweeps(tmp_path):
@@ -105,7 +107,8 @@ def test_frames_builds_six_caches_then_the_density_and_horizon_sweeps(tmp_path):
         ("21", None, "2"),
     ]
     base, density, horizon = multiruns(calls)
-    assert value(density, "frames") == "2,5,9,17" and value(density, "horizon") is None
+    assert value(base, "frames") is None and value(base, "horizon") is None  # all 17 of 17: the base's w/ JVPM row
+    assert value(density, "frames") == "2,5,9" and value(density, "horizon") is None
     assert value(horizon, "horizon") == "9,13,21" and value(horizon, "frames") is None
     assert calls[-1][3:7] == [
         f"{tmp_path}/sweeps/frames_base",
@@ -182,7 +185,7 @@ def test_encoding_builds_the_per_frame_cache_from_the_stores_weights_then_sweeps
     calls = run(tmp_path, "encoding")
     the_cache(calls, tmp_path, "recon_frame=first", "encoding=per_frame")
     base, variants = multiruns(calls)
-    assert value(base, "ablation") == "a" and value(variants, "encoding") == "clip,per_frame"
+    assert value(base, "encoding") is None and value(variants, "encoding") == "per_frame"  # clip: the base's
     assert value(variants, "baseline") == "false" and calls[-1][-4:] == [
         "--table",
         "encoding",
