@@ -62,6 +62,11 @@ COMPARED = (
     "model",
     "store",
 )
+# settings that only some trials use: compared among those (a variant sweep trains no reference, (a) no teacher)
+USED_WHEN = {
+    "reference_steps": lambda c: c.get("references", True),
+    "pretrain_steps": lambda c: c.get("ablation", "d") != "a",
+}
 
 
 class Variant(NamedTuple):
@@ -525,7 +530,8 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             f"the rows were measured at different episode limits ({sorted(limits)}): they are not comparable"
         )
     for setting in COMPARED:
-        values = {json.dumps(c.get(setting), sort_keys=True) for _, c in trials.configs}
+        used = USED_WHEN.get(setting, lambda c: True)
+        values = {json.dumps(c.get(setting), sort_keys=True) for _, c in trials.configs if used(c)}
         if len(values) > 1:
             warnings.append(f"trials differ in {setting} ({', '.join(sorted(values))}): their rows are not comparable")
     tasks = sorted({t for r in rows for t in r["tasks"]})

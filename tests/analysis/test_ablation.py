@@ -228,6 +228,18 @@ def test_trials_whose_students_trained_at_another_batch_are_warned_of(tmp_path):
     assert any("differ in align_batch_size (16, 32)" in w for w in t["warnings"])
 
 
+def test_a_setting_is_compared_only_among_the_trials_that_use_it(tmp_path):
+    # the variants' trials train no reference and (a) no teacher: their reference / pretrain steps are not a difference
+    base, var = tmp_path / "base", tmp_path / "lambda"
+    trial(base, 0, {"reference": two(1, 5), "wo_jvpm": two(0, 3)}, seed=0, ablation="a", reference_steps=3300)
+    trial(var, 0, {"jvpm": two(1, 4)}, seed=0, baseline=False, references=False, pretrain_steps=600)
+    trial(var, 1, {"jvpm": two(1, 4)}, seed=0, baseline=False, references=False, recon_weight=1.5, pretrain_steps=600)
+    assert not build_table(load_trials([base, var]), "lambda")["warnings"]
+    trial(var, 2, {"jvpm": two(1, 4)}, seed=0, baseline=False, references=False, recon_weight=0.5, pretrain_steps=60)
+    (warning,) = build_table(load_trials([base, var]), "lambda")["warnings"]
+    assert "differ in pretrain_steps (60, 600)" in warning
+
+
 def test_variants_are_the_knobs_that_reach_each_student():
     # every frame of a 17-frame window is the default strategy, however it was written
     assert variant_of({"horizon": 17, "frames": 17}) == variant_of({}) == D
