@@ -20,8 +20,9 @@
 # eval_episodes=50: the students' 150 demos x 3,000 steps x 32 were the first to place PickCube's cube on validation
 # seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
 # model.backbone.patch_size=8: the students' 16 visual tokens per view, at which every number below was measured (the
-# main job's students see 64, patch 4, since 2026-12-24: a student step 2.5x longer, not yet measured at 3,000 x 32
-# here, where it would need a reference of ~8,000 steps for the same wall time; pass model.backbone.patch_size=4 to try).
+# main job's students see 64, patch 4, since 2026-12-24; here, on validation scenes at 100 demos, patch 4 lost PickCube:
+# 14/50 -> 6/50 at 3,000 x 32, 4/50 at 1,500 x 32, PushCube 42 -> 41 and 47; docs/results.md "The main job's patch 4
+# in the long recipe").
 # A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
 #
 # Wall time on the 2-core machine (measured, docs/results.md "The long recipe"): collect ~16 min for 150 demos per
