@@ -104,6 +104,19 @@ def test_a_sweep_trial_pipeline_reads_a_shared_store_and_can_leave_out_the_basel
         compose_stage("pipeline", ["model=paper"])
 
 
+def test_a_base_trial_of_variant_a_is_extended_in_place_by_the_default_trial(tmp_path):
+    # the ablation launchers' base was `ablation=a` until it became the pipeline at its defaults: every step the old
+    # trial ran has the same settings in the new one, so a rerun reuses them and adds only the teacher's chain
+    from fvla_rl.config import compose_stage
+    from fvla_rl.stages.pipeline import stage_overrides
+
+    given = ["store=/s", f"root={tmp_path}", "seed=1"]
+    old = stage_overrides(compose_stage("pipeline", [*given, "ablation=a"]))
+    new = stage_overrides(compose_stage("pipeline", given))
+    assert all(new[step] == o for step, o in old.items())
+    assert sorted(set(new) - set(old)) == ["align_jvpm", "evaluate_jvpm", "pretrain"]
+
+
 # --- the ablations' variant knobs (launchers/ablate_*.sh), built from explicit arguments (no YAML, no training)
 
 
