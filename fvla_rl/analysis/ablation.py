@@ -62,10 +62,11 @@ COMPARED = (
     "model",
     "store",
 )
-# settings that only some trials use: compared among those (a variant sweep trains no reference, (a) no teacher)
+# settings that only some trials use, compared among those (what expected_keys says a trial evaluates): the
+# reference's steps where it trains the reference, the teacher's where it has a pretrained variant's row
 USED_WHEN = {
-    "reference_steps": lambda c: c.get("references", True),
-    "pretrain_steps": lambda c: c.get("ablation", "d") != "a",
+    "reference_steps": lambda c: REFERENCE in expected_keys(c),
+    "pretrain_steps": lambda c: any(isinstance(k, Variant) and k.ablation != "a" for k in expected_keys(c)),
 }
 
 
