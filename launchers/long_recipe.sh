@@ -33,6 +33,9 @@
 # budget"): collect ~17 min, per trial 40 min alone; over 3 training seeds the w/ JVPM student reaches PushCube 86%
 # and PickCube 21% (150 demos, 2 seeds: 92%, 37%), which is why 150 stays the default. Another seed later: its own
 # SWEEP_NAME (a sweep of SEEDS=2 alone numbers its trial trial_0: seed 0's directory, which refuses another seed).
+# recon_weight=0.5 (the teacher's lambda; default 1, the paper's): at EPISODES=100 over 3 seeds PickCube 21% -> 41% on
+# the test seeds, 24% -> 44% on validation (p = 0.0004 each), PushCube 86% -> 80% / 87% -> 86%; not the default until
+# measured at 150 demos (docs/results.md "λ = 0.5 at 100 demos").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
