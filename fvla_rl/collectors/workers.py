@@ -191,7 +191,7 @@ class EpisodeWorker:
             ret=float(traj[keys.NEXT, keys.REWARD].sum()),
             replans=traj.batch_size[0],
             max_steps=steps,
-            progress=episode_progress(states.numpy(), state_layout(env.task)),
+            progress=episode_progress(states.numpy(), state_layout(env.task), env.task),
         )
         frames = _observed(traj, keys.PIXELS) if video else None
         return EpisodeResult(task, seed, self.worker_id, frames, True, info, time.perf_counter() - t0)

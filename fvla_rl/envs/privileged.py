@@ -83,14 +83,29 @@ def read_state_np(env, task: str) -> np.ndarray:
 # centre) or holding it (PickCube's grasp puts the TCP at the centre; lifted says whether it held)
 REACHED_M = 0.05
 LIFTED_M = 0.02  # the object's centre 2 cm above where it started
-NEAR_GOAL_M = 0.05  # the object's centre within 5 cm of the goal's (PickCube's success radius is 2.5 cm)
+NEAR_GOAL_MARGIN_M = 0.025  # near the goal: the object within 2.5 cm past the task's success radius (PickCube: 5 cm)
 
 
-def episode_progress(states: np.ndarray, layout: dict[str, list[int]]) -> dict[str, float] | None:
+# Task -> (the coordinates its success measures the object's distance to the goal in, the radius it succeeds within),
+# as ManiSkill's ``evaluate()`` judges it: PickCube the 3-D distance to its goal site, the goal regions drawn on the
+# table the distance in the table's plane. A task not listed: :data:`DEFAULT_GOAL_RULE`.
+GOAL_RULES: dict[str, tuple[int, float]] = {
+    "PickCube-v1": (3, 0.025),
+    "PushCube-v1": (2, 0.1),
+    "PullCube-v1": (2, 0.1),
+    "PokeCube-v1": (2, 0.05),
+    "RollBall-v1": (2, 0.1),
+}
+DEFAULT_GOAL_RULE = (3, 0.025)  # the 3-D distance and PickCube's radius: "near" is within 5 cm
+
+
+def episode_progress(states: np.ndarray, layout: dict[str, list[int]], task: str | None = None) -> dict | None:
     """How far one episode got, read from its privileged states ``[T, STATE_DIM]`` (world frame, metres) under the
     task's ``layout``: the closest the TCP came to the task's first object (``tcp_to_object_min``), the highest the
     object rose above its start (``lift_max``), and, where the task has a ``goal`` field, the object's closest and
-    final distance to it (``object_to_goal_min``, ``object_to_goal_final``). None for a task without an object."""
+    final distance to it (``object_to_goal_min``, ``object_to_goal_final``) as the task's success measures it
+    (:data:`GOAL_RULES`: in the table's plane for PushCube's goal region) and the distance that counts as near it
+    (``near_goal_m``: the success radius + :data:`NEAR_GOAL_MARGIN_M`). None for a task without an object."""
     pos = position_slices(layout)
     objects = [name for name in layout if name not in (TCP, "goal")]
     if not objects or len(states) == 0:
@@ -101,15 +116,18 @@ def episode_progress(states: np.ndarray, layout: dict[str, list[int]]) -> dict[s
         "lift_max": float((obj[:, 2] - obj[0, 2]).max()),
     }
     if "goal" in layout:
-        to_goal = np.linalg.norm(obj - states[:, pos["goal_pos"]], axis=-1)
+        dims, radius = GOAL_RULES.get(task, DEFAULT_GOAL_RULE)
+        to_goal = np.linalg.norm((obj - states[:, pos["goal_pos"]])[:, :dims], axis=-1)
         out["object_to_goal_min"], out["object_to_goal_final"] = float(to_goal.min()), float(to_goal[-1])
+        out["near_goal_m"] = radius + NEAR_GOAL_MARGIN_M
     return out
 
 
 def summarize_progress(runs: list[dict]) -> dict | None:
     """Over the runs of one task that carry ``progress`` (:func:`episode_progress`) and failed: how many reached the
-    object, lifted it and came near the goal (:data:`REACHED_M`, :data:`LIFTED_M`, :data:`NEAR_GOAL_M`), and the mean
-    closest distance to the goal. None when no failed run has it."""
+    object, lifted it and came near the goal (:data:`REACHED_M`, :data:`LIFTED_M`, each run's ``near_goal_m``; 5 cm
+    for a run recorded before it had one), and the mean closest distance to the goal. None when no failed run has
+    it."""
     failed = [r["progress"] for r in runs if not r["success"] and r.get("progress")]
     if not failed:
         return None
@@ -118,10 +136,12 @@ def summarize_progress(runs: list[dict]) -> dict | None:
         "reached": sum(p["tcp_to_object_min"] < REACHED_M for p in failed),
         "lifted": sum(p["lift_max"] > LIFTED_M for p in failed),
     }
-    goal = [p["object_to_goal_min"] for p in failed if "object_to_goal_min" in p]
+    goal = [p for p in failed if "object_to_goal_min" in p]
     if goal:
-        out["near_goal"] = sum(d < NEAR_GOAL_M for d in goal)
-        out["object_to_goal_min_mean"] = float(np.mean(goal))
+        near = [p.get("near_goal_m", DEFAULT_GOAL_RULE[1] + NEAR_GOAL_MARGIN_M) for p in goal]
+        out["near_goal"] = sum(p["object_to_goal_min"] < m for p, m in zip(goal, near))
+        out["near_goal_m"] = max(near)  # one task's runs share it
+        out["object_to_goal_min_mean"] = float(np.mean([p["object_to_goal_min"] for p in goal]))
     return out
 
 
@@ -133,7 +153,7 @@ def format_progress(task: str, s: dict) -> str:
     )
     if "near_goal" in s:
         line += (
-            f", {s['near_goal']} brought it within {NEAR_GOAL_M * 100:.0f} cm of the goal "
+            f", {s['near_goal']} brought it within {s.get('near_goal_m', 0.05) * 100:g} cm of the goal "
             f"(closest {s['object_to_goal_min_mean'] * 100:.1f} cm on average)"
         )
     return line

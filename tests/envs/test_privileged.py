@@ -120,7 +120,25 @@ def test_episode_progress_reads_reach_lift_and_goal_distance_from_the_states():
     assert p["lift_max"] == pytest.approx(0.16, abs=1e-6)
     assert p["object_to_goal_min"] == pytest.approx(0.02, abs=1e-6)
     assert p["object_to_goal_final"] == pytest.approx(math.hypot(0.1, 0.18), abs=1e-6)
+    assert p["near_goal_m"] == pytest.approx(0.05)  # PickCube's 2.5 cm radius + the margin
     assert episode_progress(_trajectory(tcp, cube, goal)[:, :7], {"tcp": [0, 7]}) is None  # no object: nothing
+
+
+def test_a_goal_region_on_the_table_is_reached_in_the_tables_plane():
+    """PushCube succeeds when the cube's centre is within 10 cm of the goal region's in x-y (ManiSkill's evaluate);
+    the region lies on the table and the cube's centre 2 cm above it, so a 3-D distance would never read 0."""
+    from fvla_rl.envs.privileged import episode_progress
+
+    tcp = [[0.0, 0, 0.02], [0.05, 0, 0.02]]
+    cube = [[0.02, 0, 0.02], [0.09, 0.03, 0.02]]  # pushed to 9 cm short in x, 3 cm aside: x-y 0.03 from the goal
+    goal = [[0.12, 0.03, 0.001]] * 2
+    p = episode_progress(_trajectory(tcp, cube, goal), state_layout("PushCube-v1"), "PushCube-v1")
+    assert p["object_to_goal_min"] == pytest.approx(0.03, abs=1e-6)
+    assert p["near_goal_m"] == pytest.approx(0.125)
+    # the same states read as a task without a rule: the 3-D distance and PickCube's threshold
+    q = episode_progress(_trajectory(tcp, cube, goal), state_layout("PushCube-v1"))
+    assert q["object_to_goal_min"] == pytest.approx(math.hypot(0.03, 0.019), abs=1e-6)
+    assert q["near_goal_m"] == pytest.approx(0.05)
 
 
 def test_progress_summary_counts_what_the_failed_episodes_got_to():
@@ -139,8 +157,14 @@ def test_progress_summary_counts_what_the_failed_episodes_got_to():
         "failures": 2,
         "reached": 1,
         "lifted": 1,
-        "near_goal": 1,
+        "near_goal": 1,  # runs without their own near_goal_m (recorded before it) count within 5 cm
+        "near_goal_m": pytest.approx(0.05),
         "object_to_goal_min_mean": pytest.approx(0.17),
     }
     assert "of 2 failed episodes, 1 reached the object" in format_progress("PickCube-v1", s)
+    assert "1 brought it within 5 cm of the goal" in format_progress("PickCube-v1", s)
     assert summarize_progress(runs[:1]) is None
+    # a run's own threshold counts: PushCube's 12.5 cm takes the far run's 0.3 m out, the 4 cm one in
+    push = [{"success": False, "progress": {**r["progress"], "near_goal_m": 0.125}} for r in runs[1:3]]
+    s = summarize_progress(push)
+    assert s["near_goal"] == 1 and "within 12.5 cm of the goal" in format_progress("PushCube-v1", s)
