@@ -14,34 +14,34 @@
 # 4. `fvla ablation-table` over the trials: per policy, success pooled over the seeds with 95% intervals, each
 #    seed's success and their spread -> sweeps/$SWEEP_NAME/ablation.md (the rows (a) = wo/ JVPM, (d) = w/ JVPM).
 #
-# Environment: EPISODES (demos per task, default 150), SEEDS (default 0,1,2), LONG_ROOT (default runs/long),
-# SWEEP_NAME (default long), FVLA_PYTHON (default .venv/bin/python). Further arguments are pipeline overrides for
-# every trial (defaults here: align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600
-# eval_episodes=50: the students' 150 demos x 3,000 steps x 32 were the first to place PickCube's cube on validation
-# seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
+# Environment: EPISODES (demos per task, default 100: the acting-policies issue's budget), SEEDS (default 0,1,2),
+# LONG_ROOT (default runs/long), SWEEP_NAME (default long), FVLA_PYTHON (default .venv/bin/python). Further arguments
+# are pipeline overrides for every trial (defaults here: align_steps=3000 align_batch_size=32 reference_steps=3300
+# pretrain_steps=600 eval_episodes=50 recon_weight=0.5: the students' 3,000 steps x 32 were the first to place
+# PickCube's cube on validation seeds, 7/20 against 1-2/20 with 50 demos or batch 16; docs/results.md "More demos").
+# recon_weight=0.5 (the teacher's lambda; the paper's is 1, `recon_weight=1.0` restores it): at 100 demos over 3
+# training seeds the w/ JVPM student's PickCube 24% -> 44% on validation scenes (p = 0.0004), PushCube 87% -> 86%;
+# on the test scenes 21% -> 41% and 86% -> 80% (docs/results.md "λ = 0.5 at 100 demos", "The long recipe's
+# defaults").
 # model.backbone.patch_size=8: the students' 16 visual tokens per view, at which every number below was measured (the
 # main job's students see 64, patch 4, since 2026-12-24; here, on validation scenes at 100 demos, patch 4 lost PickCube:
 # 14/50 -> 6/50 at 3,000 x 32, 4/50 at 1,500 x 32, PushCube 42 -> 41 and 47; docs/results.md "The main job's patch 4
 # in the long recipe").
 # A rerun of the same command resumes: collect and the tokenizer skip what is done, finished trials are reused.
 #
-# Wall time on the 2-core machine (measured, docs/results.md "The long recipe"): collect ~16 min for 150 demos per
-# task, tokenizer fit and latent cache 7 min, per trial 48-54 min while a PPO run shared the cores (pretrain 3.4 min,
-# the two students side by side 12.6 and 15.1 min with the reference 6.8 min after the first: ~19 min of training;
-# 4 evaluations of 2 x 50 episodes 4-9 min each): about 3 h for 3 seeds, less alone.
-# EPISODES=100 (the acting-policies issue's demo budget; measured 2026-12-23, docs/results.md "At the issue's
-# budget"): collect ~17 min, per trial 40 min alone; over 3 training seeds the w/ JVPM student reaches PushCube 86%
-# and PickCube 21% (150 demos, 2 seeds: 92%, 37%), which is why 150 stays the default. Another seed later: its own
-# SWEEP_NAME (a sweep of SEEDS=2 alone numbers its trial trial_0: seed 0's directory, which refuses another seed).
-# recon_weight=0.5 (the teacher's lambda; default 1, the paper's): at EPISODES=100 over 3 seeds PickCube 21% -> 41% on
-# the test seeds, 24% -> 44% on validation (p = 0.0004 each), PushCube 86% -> 80% / 87% -> 86%; not the default until
-# measured at 150 demos (docs/results.md "λ = 0.5 at 100 demos").
+# Wall time on the 2-core machine (measured, docs/results.md "At the issue's budget"): collect ~17 min for 100 demos
+# per task, tokenizer fit and latent cache 7.5 min, per trial 40 min alone (pretrain 3.5 min, the two students side
+# by side 13-16 min with the reference 8-10 min after the first: ~22 min of training; 4 evaluations of 2 x 50
+# episodes, 15 min): about 2.5 h for 3 seeds.
+# EPISODES=150 recon_weight=1.0 (the defaults until 2026-12-24, outside the issue's budget; 2 seeds): w/ JVPM PushCube
+# 92%, PickCube 37%; lambda 0.5 is unmeasured at 150 demos. Another seed later: its own SWEEP_NAME (a sweep of SEEDS=2
+# alone numbers its trial trial_0: seed 0's directory, which refuses another seed).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${FVLA_PYTHON:-.venv/bin/python}
 root=${LONG_ROOT:-runs/long}
 store=$root/store
-episodes=${EPISODES:-150}
+episodes=${EPISODES:-100}
 name=${SWEEP_NAME:-long}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
@@ -53,7 +53,7 @@ echo "[long] tokenizer + latent cache on $store"
 status=0
 SWEEP_ROOT=${SWEEP_ROOT:-sweeps} launchers/sweep.sh "$name" pipeline "store=$store" "seed=${SEEDS:-0,1,2}" \
   baseline=true references=true align_steps=3000 align_batch_size=32 reference_steps=3300 pretrain_steps=600 eval_episodes=50 \
-  model.backbone.patch_size=8 "$@" || status=1
+  model.backbone.patch_size=8 recon_weight=0.5 "$@" || status=1
 "$py" -m fvla_rl.cli ablation-table "${SWEEP_ROOT:-sweeps}/$name" --table gating --out "${SWEEP_ROOT:-sweeps}/$name" || status=1
 echo "[long] table: ${SWEEP_ROOT:-sweeps}/$name/ablation.md"
 exit "$status"

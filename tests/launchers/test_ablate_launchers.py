@@ -178,6 +178,7 @@ def test_the_long_recipe_collects_fits_the_tokenizer_then_sweeps_three_seeds_on_
     assert value(trials, "align_batch_size") == "32" and value(trials, "align_steps") == "3000"  # then the caller's
     assert value(trials, "eval_episodes") == "50" and trials[-1] == "align_steps=5"  # the caller's overrides come last
     assert value(trials, "model.backbone.patch_size") == "8"  # its measured setting, not the main job's patch 4
+    assert value(trials, "recon_weight") == "0.5"  # the teacher's lambda measured at the recipe's 100 demos
     assert calls[-1][:3] == ["-m", "fvla_rl.cli", "ablation-table"] and calls[-1][3] == f"{tmp_path}/sweeps/long"
 
 
