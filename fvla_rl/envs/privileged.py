@@ -97,6 +97,7 @@ GOAL_RULES: dict[str, tuple[int, float]] = {
     "RollBall-v1": (2, 0.1),
 }
 DEFAULT_GOAL_RULE = (3, 0.025)  # the 3-D distance and PickCube's radius: "near" is within 5 cm
+DEFAULT_NEAR_GOAL_M = DEFAULT_GOAL_RULE[1] + NEAR_GOAL_MARGIN_M  # also a run recorded before near_goal_m was
 
 
 def episode_progress(states: np.ndarray, layout: dict[str, list[int]], task: str | None = None) -> dict | None:
@@ -138,7 +139,7 @@ def summarize_progress(runs: list[dict]) -> dict | None:
     }
     goal = [p for p in failed if "object_to_goal_min" in p]
     if goal:
-        near = [p.get("near_goal_m", DEFAULT_GOAL_RULE[1] + NEAR_GOAL_MARGIN_M) for p in goal]
+        near = [p.get("near_goal_m", DEFAULT_NEAR_GOAL_M) for p in goal]
         out["near_goal"] = sum(p["object_to_goal_min"] < m for p, m in zip(goal, near))
         out["near_goal_m"] = max(near)  # one task's runs share it
         out["object_to_goal_min_mean"] = float(np.mean([p["object_to_goal_min"] for p in goal]))
@@ -153,7 +154,7 @@ def format_progress(task: str, s: dict) -> str:
     )
     if "near_goal" in s:
         line += (
-            f", {s['near_goal']} brought it within {s.get('near_goal_m', 0.05) * 100:g} cm of the goal "
+            f", {s['near_goal']} brought it within {s.get('near_goal_m', DEFAULT_NEAR_GOAL_M) * 100:g} cm of the goal "
             f"(closest {s['object_to_goal_min_mean'] * 100:.1f} cm on average)"
         )
     return line
