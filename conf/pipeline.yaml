@@ -38,7 +38,9 @@ vae_path: null    # model=paper: the Wan2.2 VAE directory (the tokenizer's pretr
 vlm_path: null    # model=paper: the Qwen3-VL-4B-Instruct directory (align's pretrained_path)
 eval_episodes: 10
 eval_max_steps: null      # the episode limit; null: the imitation limit (100 for PushCube / PickCube)
+eval_seed: 100000         # every row's first scene seed: the test scenes; levers are chosen on the validation scenes (200000)
 execute_steps: 8
+ema_decay: 0.0            # the students' and the reference's moving average of the weights, saved as their model (0: off)
 seed: 0
 logger: wandb             # offline: files under each run directory
 progress: true

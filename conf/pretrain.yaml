@@ -32,6 +32,7 @@ weight_decay: 0.01
 warmup_steps: 30
 min_lr_ratio: 0.1
 grad_clip: 1.0
+ema_decay: 0.0            # > 0: a moving average of the weights, validated as val_ema/* and saved as the model (model_raw: the last step's)
 norm_mode: quantile       # quantile (q01/q99 -> [-1, 1]) | mean_std
 holdout_fraction: 0.1
 val_every: 50

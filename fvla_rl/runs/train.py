@@ -1,12 +1,13 @@
 """The pieces every training stage's loop is made of (the loop itself stays in the stage, readable top to
 bottom): the shared config fields, device / thread setup, resume from a run directory, bf16 autocast on
 CUDA, one optimiser step with the NaN check and gradient clipping, the logged metrics of a step,
-validation losses."""
+validation losses, the moving average of the weights (``ema_decay``)."""
 
 from __future__ import annotations
 
+import copy
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -57,6 +58,9 @@ class TrainLoopConfig:
     warmup_steps: int = 30
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
+    # > 0: keep an exponential moving average of the weights (decay warmed up as min(ema_decay, (1 + t) / (10 + t)));
+    # it is checkpointed, validated as val_ema/*, and saved as the run's model (the last step's weights: model_raw)
+    ema_decay: float = 0.0
     norm_mode: str = "quantile"  # quantile (q01/q99 -> [-1, 1]) | mean_std
     holdout_fraction: float = 0.1
     val_every: int = 50
@@ -86,6 +90,8 @@ class TrainLoopConfig:
             raise ValueError("steps, batch_size and grad_accum must be >= 1")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0: off; e.g. 0.999), got {self.ema_decay}")
         if min(self.checkpoint_every, self.val_every, self.log_every) < 1:
             raise ValueError("checkpoint_every, val_every and log_every must be >= 1")
         self.stores = [s if isinstance(s, StoreSpec) else StoreSpec(**s) for s in self.stores]  # Hydra gives dicts
@@ -406,6 +412,41 @@ def validation_losses(loss_fn, module: torch.nn.Module, batches, prepare=lambda 
     return {f"val/{k}": sum(float(o[k]) for o in outs) / len(outs) for k in outs[0].keys()}
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights: a frozen copy of the model whose parameters follow the
+    trained ones after every optimiser step, ``avg <- avg + (1 - d_t) * (w - avg)`` with the decay warmed up as
+    ``d_t = min(decay, (1 + t) / (10 + t))`` at step ``t``, so the first steps do not keep the random initialisation
+    and the sequence depends on the step alone (a resume goes on from the checkpointed copy). Buffers are copied,
+    not averaged (they are running statistics already)."""
+
+    NAME = "ema"  # the copy's model directory in a checkpoint
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.module = copy.deepcopy(model).eval().requires_grad_(False)
+
+    def decay_at(self, step: int) -> float:
+        return min(self.decay, (1 + step) / (10 + step))
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        avg = [p for p in self.module.parameters() if p.is_floating_point()]
+        new = [p.detach() for p in model.parameters() if p.is_floating_point()]
+        torch._foreach_lerp_(avg, new, 1.0 - self.decay_at(step))
+        for b_avg, b in zip(self.module.buffers(), model.buffers()):
+            b_avg.copy_(b)
+
+    @contextmanager
+    def swapped_into(self, model: torch.nn.Module):
+        """``model`` holds the averaged weights inside the block (validation, saving), its own again after it."""
+        own = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(self.module.state_dict())
+        try:
+            yield model
+        finally:
+            model.load_state_dict(own)
+
+
 def _draw(stream):
     """``stream.sample()`` timed as the loop's ``sampling`` phase (the batch is the span's value)."""
     with span("sampling") as s:
@@ -466,8 +507,23 @@ def fit(loop: TrainLoop) -> dict:
     cfg, ranks, device = loop.cfg, loop.ranks, loop.device
     prepare = loop.prepare or (lambda b, train=True: b.to(device))
     fsdp = distributed.sharded(loop.model)  # validation, gathers and saves are collective: every rank takes part
-    models = {loop.model_name: loop.model}
+    if cfg.ema_decay and fsdp:
+        raise ValueError(
+            "ema_decay with parallel=fsdp is not supported (the average would need its own shards): "
+            "use parallel=ddp or ema_decay=0"
+        )
+    ema = WeightAverage(loop.model, cfg.ema_decay) if cfg.ema_decay else None
+    if ema is not None and loop.start:  # open_run resumed the model; the average goes on from its own copy
+        ckpt = load_checkpoint(Path(getattr(loop.run, "path", loop.run)) / "checkpoints")
+        load_weights(ema.module, ckpt.model_dir(WeightAverage.NAME))
+    models = {loop.model_name: loop.model, **({WeightAverage.NAME: ema.module} if ema else {})}
     last_ckpt, final = (loop.start or None), {}
+
+    def validate() -> dict:
+        return validation_losses(
+            loop.train_loss if fsdp else loop.loss, loop.model, loop.val_batches, lambda b: prepare(b, train=False)
+        )
+
     bar = tqdm(
         total=cfg.steps,
         initial=loop.start,
@@ -496,6 +552,8 @@ def fit(loop: TrainLoop) -> dict:
                     cfg.precision,
                     device,
                 )
+            if ema is not None:
+                ema.update(loop.model, step)
             seen += cfg.batch_size
             if step % cfg.log_every == 0 or step == cfg.steps:
                 with span("step_metrics"):
@@ -508,14 +566,10 @@ def fit(loop: TrainLoop) -> dict:
                 }
                 if (ranks.main or fsdp) and (step % cfg.val_every == 0 or step == cfg.steps):
                     with span("validation"):
-                        metrics.update(
-                            validation_losses(
-                                loop.train_loss if fsdp else loop.loss,
-                                loop.model,
-                                loop.val_batches,
-                                lambda b: prepare(b, train=False),
-                            )
-                        )
+                        metrics.update(validate())
+                        if ema is not None:
+                            with ema.swapped_into(loop.model):
+                                metrics.update({f"val_ema/{k[4:]}": v for k, v in validate().items()})
                 with span("log"):
                     loop.logger.log(metrics, step)
                 final = metrics
@@ -534,8 +588,12 @@ def fit(loop: TrainLoop) -> dict:
             plot_metrics(loop.run.read_metrics(), loop.run.path / "plots")
     run_path = Path(cfg.run_root) / loop.stage / cfg.name
     with distributed.full_weights(loop.model, ranks):
-        if ranks.main and loop.save:
+        if ranks.main and loop.save and ema is None:
             loop.save(run_path / "model")
+        elif ranks.main and loop.save:
+            loop.save(run_path / "model_raw")  # the last step's weights, beside the average that is the run's model
+            with ema.swapped_into(loop.model):
+                loop.save(run_path / "model")
     if ranks.main:
         loop.run.close()
         print(

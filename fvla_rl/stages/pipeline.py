@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 
+from fvla_rl.collectors.evaluation import TEST_SEED
 from fvla_rl.models.presets import ModelSizes, model_sizes, size_overrides
 
 
@@ -88,7 +89,12 @@ class PipelineConfig:
     vlm_path: str | None = None  # model=paper: the Qwen3-VL-4B-Instruct directory
     eval_episodes: int = 10
     eval_max_steps: int | None = None  # the episode limit; None: the imitation limit (100 for PushCube / PickCube)
+    # the first scene seed of every row's evaluation: evaluate's test scenes (100000..); a lever is chosen on the
+    # validation scenes, eval_seed=200000
+    eval_seed: int = TEST_SEED
     execute_steps: int = 8
+    # the students' and the reference's moving average of the weights (training's ema_decay; 0: off), their saved model
+    ema_decay: float = 0.0
     seed: int = 0
     logger: str = "wandb"
     progress: bool = True
@@ -163,6 +169,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
     # pretrain's: the backbone's belong to the student alone (pretrain builds no VLM)
     pretrain_sizes = [o for o in sizes if not o.startswith("model.backbone.")]
     windows = [f"window_stride={cfg.window_stride}"]
+    ema = [f"ema_decay={cfg.ema_decay}"] if differs(cfg, "ema_decay") else []  # the policies', not the teacher's
     # the clip strategy decides the latent cache (its fingerprint) and the token count of M_f and F_a: every stage
     # that builds or reads clips gets it; recon_frame changes the cache's target (tokenizer) and what pretrain
     # reconstructs (align reads it from the teacher's model directory)
@@ -190,8 +197,10 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         + ([f"pretrained_path={cfg.vlm_path}"] if paper else [])
         + clip
         + ([f"batch_size={cfg.align_batch_size}"] if differs(cfg, "align_batch_size") else [])
+        + ema
     )
     limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
+    limit += [f"seed={cfg.eval_seed}"] if differs(cfg, "eval_seed") else []
     evaluate = [
         f"store={store}",
         f"tasks={tasks}",
@@ -237,7 +246,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         + clip,
         "align_jvpm": align + ["name=jvpm", f"align_weight={cfg.align_weight}"],
         "align_wo_jvpm": align + ["name=wo_jvpm", "align_weight=0"],
-        "reference": [f"store={store}", f"steps={cfg.reference_steps}", "name=cnn"] + common + windows,
+        "reference": [f"store={store}", f"steps={cfg.reference_steps}", "name=cnn"] + common + windows + ema,
         "evaluate_demonstrator": evaluate + ["name=demonstrator", "policy=demonstrator"],
         "evaluate_reference": evaluate + ["name=reference", f"policy={root / 'reference' / 'cnn' / 'model'}"],
         "evaluate_jvpm": evaluate + ["name=jvpm", f"policy={root / 'align' / 'jvpm' / 'model'}"],

@@ -117,6 +117,22 @@ def test_a_base_trial_of_variant_a_is_extended_in_place_by_the_default_trial(tmp
     assert sorted(set(new) - set(old)) == ["align_jvpm", "evaluate_jvpm", "pretrain"]
 
 
+def test_the_moving_average_reaches_every_trained_policy_and_eval_seed_every_evaluation(tmp_path):
+    from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
+
+    steps = stage_overrides(PipelineConfig(root=str(tmp_path), ema_decay=0.999, eval_seed=200000))
+    trained = {k for k, o in steps.items() if "ema_decay=0.999" in o}
+    assert trained == {"align_jvpm", "align_wo_jvpm", "reference"}  # the teacher trains as it did
+    assert {k for k, o in steps.items() if "seed=200000" in o} == {k for k in steps if k.startswith("evaluate_")}
+    assert not [
+        o
+        for k, v in steps.items()
+        if k.startswith("evaluate_")
+        for o in v
+        if o.startswith("seed=") and o != "seed=200000"
+    ]
+
+
 # --- the ablations' variant knobs (launchers/ablate_*.sh), built from explicit arguments (no YAML, no training)
 
 
@@ -124,7 +140,7 @@ def test_default_knobs_add_no_override_so_existing_stages_json_stay_valid(tmp_pa
     from fvla_rl.stages.pipeline import PipelineConfig, stage_overrides
 
     steps = stage_overrides(PipelineConfig(root=str(tmp_path)))
-    knobs = ("ablation=", "recon_frame=", "encoding=", "horizon=", "frames=", "model", "batch_size=")
+    knobs = ("ablation=", "recon_frame=", "encoding=", "horizon=", "frames=", "model", "batch_size=", "ema_decay=")
     assert not [o for overrides in steps.values() for o in overrides if o.startswith(knobs)]
     assert list(steps) == [
         "collect",

@@ -132,3 +132,43 @@ def test_the_reference_acts_through_fvla_evaluate(store, tmp_path):  # noqa: F81
         )
     )
     assert res["tasks"]["PushCube-v1"]["runs"][0]["length"] == 12 and res["max_steps"] == {"PushCube-v1": 12}
+
+
+def test_a_moving_average_leaves_training_alone_is_saved_as_the_model_and_resumes_exactly(
+    store,
+    tmp_path,
+    monkeypatch,  # noqa: F811
+):
+    from safetensors.torch import load_file
+
+    from fvla_rl.models.checkpoint import read_config
+    from fvla_rl.runs import train
+
+    def weights(model_dir):
+        return load_file(model_dir / read_config(model_dir)["weights"])
+
+    plain = reference(cfg(store, tmp_path / "plain", steps=8))
+    averaged = reference(cfg(store, tmp_path / "ema", steps=8, ema_decay=0.9))
+    raw, avg, ref = (weights(d) for d in (averaged.run_dir / "model_raw", averaged.model_dir, plain.model_dir))
+    assert raw.keys() == ref.keys() and all(torch.equal(raw[k], ref[k]) for k in ref)  # the average is a bystander
+    assert any(not torch.equal(avg[k], raw[k]) for k in raw)
+    last = rows(averaged.run_dir)[-1]
+    assert "val_ema/loss_action" in last and last["val/loss_action"] == rows(plain.run_dir)[-1]["val/loss_action"]
+    FutureVLAPolicy.from_pretrained(averaged.model_dir, execute_steps=2)  # a policy directory like any other
+
+    real = train.train_step
+
+    def dies_at_step_6(*args, **kw):  # the step-4 checkpoint, with its average, is the last
+        if args[6] == 6:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(train, "train_step", dies_at_step_6)
+    with pytest.raises(KeyboardInterrupt):
+        reference(cfg(store, tmp_path / "cut", steps=8, ema_decay=0.9))
+    monkeypatch.setattr(train, "train_step", real)
+    resumed = reference(cfg(store, tmp_path / "cut", steps=8, ema_decay=0.9))
+    again = weights(resumed.model_dir)
+    assert all(torch.equal(again[k], avg[k]) for k in avg)
+    strip = lambda rs: [{k: v for k, v in x.items() if not k.startswith("time/")} for x in rs]  # noqa: E731
+    assert strip(rows(resumed.run_dir)) == strip(rows(averaged.run_dir))
