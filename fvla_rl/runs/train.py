@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import copy
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -138,8 +138,6 @@ def autocast(precision: str, device: torch.device):
     """The forward pass's precision: bf16 autocast on CUDA for ``auto``/``bf16`` (weights and optimiser stay fp32;
     attention runs through PyTorch's SDPA kernels either way), fp32 elsewhere. bf16 on the CPU is refused: it is
     slower than fp32 there."""
-    from contextlib import nullcontext
-
     if not uses_bf16(precision, device):
         return nullcontext()
     if device.type != "cuda":
@@ -588,11 +586,10 @@ def fit(loop: TrainLoop) -> dict:
             plot_metrics(loop.run.read_metrics(), loop.run.path / "plots")
     run_path = Path(cfg.run_root) / loop.stage / cfg.name
     with distributed.full_weights(loop.model, ranks):
-        if ranks.main and loop.save and ema is None:
-            loop.save(run_path / "model")
-        elif ranks.main and loop.save:
-            loop.save(run_path / "model_raw")  # the last step's weights, beside the average that is the run's model
-            with ema.swapped_into(loop.model):
+        if ranks.main and loop.save:
+            if ema is not None:
+                loop.save(run_path / "model_raw")  # the last step's weights, beside the average that is the model
+            with ema.swapped_into(loop.model) if ema is not None else nullcontext():
                 loop.save(run_path / "model")
     if ranks.main:
         loop.run.close()

@@ -199,8 +199,8 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         + ([f"batch_size={cfg.align_batch_size}"] if differs(cfg, "align_batch_size") else [])
         + ema
     )
-    limit = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []
-    limit += [f"seed={cfg.eval_seed}"] if differs(cfg, "eval_seed") else []
+    scenes = [f"max_steps={cfg.eval_max_steps}"] if cfg.eval_max_steps else []  # the limit and the first seed
+    scenes += [f"seed={cfg.eval_seed}"] if differs(cfg, "eval_seed") else []
     evaluate = [
         f"store={store}",
         f"tasks={tasks}",
@@ -209,7 +209,7 @@ def stage_overrides(cfg: PipelineConfig) -> dict[str, list[str]]:
         f"workers={cfg.workers}",
         f"run_root={root}",
         f"progress={str(cfg.progress).lower()}",
-    ] + limit
+    ] + scenes
     steps = {
         "collect": [
             f"store={store}",
