@@ -23,6 +23,8 @@ teacher_cache: true   # M_f of every latent-cache window precomputed once into <
 teacher_cache_dtype: float16   # float16 | float32 storage of the cached M_f
 horizon: 17
 frames: null
+state_aux_weight: 0.0     # > 0 (head=oft): the action queries also predict the privileged xyz of state_aux_fields (training only)
+state_aux_fields: [cube]  # privileged fields (fvla_rl/envs/privileged.py) whose positions the auxiliary loss predicts
 # windows, pixels and proprio: the same for both students and the reference (fvla_rl/stages/policy_training.py)
 window_stride: 4          # windows every 4 frames of each episode: the latent cache's grid (tokenizer cache_stride), which must hold it
 shift: 4                  # random-shift augmentation of the current views, +-4 px (training batches only); 0: off

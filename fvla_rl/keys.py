@@ -40,6 +40,9 @@ Clip batch (``fvla_rl.data.clips.ClipSampler``)::
     store_index   [B] int64                  which store of a mixture the sample comes from (index into the
                                              stage's stores; fvla_rl.data.mixture); absent for one store.
                                              task_id / episode are ids within that store
+    state_target  [B, 3F] float32            align's state_aux_weight only: the standardised privileged xyz of its
+                                             F fields at frame t, NaN where the task has none
+                                             (fvla_rl.data.state_targets; set by the stage, not the sampler)
 
 Model graph keys (``fvla_rl.models``)::
 
@@ -121,6 +124,7 @@ CLIP_TOKENS = "clip_tokens"
 RECON_TARGET = "recon_target"
 CLIP_MASK = "clip_mask"
 STORE_INDEX = "store_index"
+STATE_TARGET = "state_target"  # [B, 3F]: standardised privileged positions an auxiliary head predicts (align)
 
 # --- model graphs
 VISUAL_EMBEDDING = "visual_embedding"

@@ -565,6 +565,9 @@ class StudentConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     head: HeadConfig = field(default_factory=FlowHeadConfig)
+    # > 0: a linear head on the mean action-query state predicting that many privileged state values (align's
+    # state_aux_weight: the object positions, training only; acting never calls it). OFT only (it has the queries)
+    state_aux_dim: int = 0
 
     def __post_init__(self):
         if isinstance(self.backbone, dict):
@@ -575,6 +578,11 @@ class StudentConfig:
             self.head = head_config(self.head)
         if isinstance(self.head, OFTHeadConfig) and self.head.reads != "queries":
             raise ValueError("the student's OFT head reads the VLM's action-query tokens: set head.reads='queries'")
+        if self.state_aux_dim < 0 or (self.state_aux_dim and not isinstance(self.head, OFTHeadConfig)):
+            raise ValueError(
+                f"state_aux_dim={self.state_aux_dim}: the auxiliary state head reads the OFT head's action queries; "
+                "use head=oft with state_aux_dim >= 1 (or 0: off)"
+            )
 
 
 class StudentVLA(nn.Module):
@@ -598,6 +606,9 @@ class StudentVLA(nn.Module):
         with torch.device(device or "cpu"):
             self.adapter = Adapter(config.adapter, self.backbone.hidden_size)
             self.head = build_action_head(config.head, self.backbone.hidden_size)
+            self.state_head = (
+                nn.Linear(self.backbone.hidden_size, config.state_aux_dim) if config.state_aux_dim else None
+            )
 
     def save_pretrained(self, directory: str | Path, extra: dict | None = None) -> Path:
         """The project's model format (:mod:`fvla_rl.models.checkpoint`), plus the tokenizer and image-processor

@@ -10,6 +10,10 @@
 beta (``align_weight``) is set by the stage's schedule (cosine decay in the paper); it is a
 schedulable buffer: ``loss.align_weight = 0.3``. With beta = 0 (the paper's "wo/ JVPM" baseline)
 the teacher and the adapter are not run and ``loss_align`` is an exact zero.
+
+With ``state_aux_weight > 0`` (and the student's ``state_head``) the mean action-query state also predicts the batch's
+``state_target`` (privileged object positions, :mod:`fvla_rl.data.state_targets`): ``loss_state`` =
+state_aux_weight * MSE over the targets the window's task has. An auxiliary loss, training only.
 """
 
 from __future__ import annotations
@@ -43,8 +47,13 @@ class AlignLoss(LossModule):
         align_weight: float = 1.0,
         head_keys: tuple[str, str | None] = (keys.VLM_OUTPUT, keys.VLM_MASK),
         normalizer: Normalizer | None = None,
+        state_head: torch.nn.Module | None = None,
+        state_aux_weight: float = 0.0,
     ):
         super().__init__()
+        if state_aux_weight > 0 and state_head is None:
+            raise ValueError("state_aux_weight > 0 needs the student's state_head (StudentConfig.state_aux_dim)")
+        self.state_head, self.state_aux_weight = state_head, float(state_aux_weight)
         self.normalizer = normalizer  # actions (and proprio) in normalised units for L_A
         self.backbone, self.adapter, self.action_head = backbone, adapter, action_head
         self.head_keys = head_keys
@@ -56,8 +65,11 @@ class AlignLoss(LossModule):
             list(backbone.in_keys)
             + [keys.ACTION_CHUNK, keys.ACTION_MASK]
             + ([keys.PROPRIO] if action_head.proprio_dim > 0 else [])
+            + ([keys.STATE_TARGET] if self.state_aux_weight > 0 else [])
         )
-        self.out_keys = ["loss_align", "loss_action", "align_mse"]
+        self.out_keys = ["loss_align", "loss_action", "align_mse"] + (
+            ["loss_state"] if self.state_aux_weight > 0 else []
+        )
 
     @classmethod
     def from_student(
@@ -66,6 +78,7 @@ class AlignLoss(LossModule):
         teacher: TensorDictModuleBase | None = None,
         align_weight: float = 1.0,
         normalizer: Normalizer | None = None,
+        state_aux_weight: float = 0.0,
     ) -> "AlignLoss":
         from fvla_rl.models import graphs
 
@@ -77,6 +90,8 @@ class AlignLoss(LossModule):
             align_weight,
             graphs.student_head_keys(student),
             normalizer,
+            student.state_head,
+            state_aux_weight,
         )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -91,9 +106,12 @@ class AlignLoss(LossModule):
         cond, mask = td.get(cond_key), (td.get(mask_key) if mask_key is not None else None)
         proprio = td.get(keys.PROPRIO) if self.action_head.proprio_dim > 0 else None
         loss_action = self.action_head.loss(cond, td.get(keys.ACTION_CHUNK), td.get(keys.ACTION_MASK), mask, proprio)
+        extra = {"loss_state": self.state_loss(td)} if self.state_aux_weight > 0 else {}
         if float(self.align_weight) == 0.0:
             zero = loss_action.new_zeros(())
-            return TensorDict({"loss_align": zero, "loss_action": loss_action, "align_mse": zero}, batch_size=[])
+            return TensorDict(
+                {"loss_align": zero, "loss_action": loss_action, "align_mse": zero, **extra}, batch_size=[]
+            )
         td = self.adapter(td)
         if keys.TEACHER_EMBEDDING not in td.keys():
             if self.teacher is None:
@@ -109,6 +127,15 @@ class AlignLoss(LossModule):
             )
         mse = (f_a - target).pow(2).mean()
         return TensorDict(
-            {"loss_align": self.align_weight * mse, "loss_action": loss_action, "align_mse": mse.detach()},
+            {"loss_align": self.align_weight * mse, "loss_action": loss_action, "align_mse": mse.detach(), **extra},
             batch_size=[],
         )
+
+    def state_loss(self, td: TensorDictBase) -> torch.Tensor:
+        """state_aux_weight * the MSE of the state head's prediction from the mean action-query state, over the finite
+        targets (a task without a field has NaN there)."""
+        target = td.get(keys.STATE_TARGET)
+        pred = self.state_head(td.get(keys.ACTION_QUERY_STATES).mean(1))
+        have = torch.isfinite(target)
+        err = (pred - target.nan_to_num()).pow(2) * have
+        return self.state_aux_weight * err.sum() / have.sum().clamp(min=1)

@@ -76,6 +76,11 @@ class AlignConfig(PolicyTrainConfig):
     lr: float = 1e-3
     warmup_steps: int = 100
     val_batches: int = 2
+    # > 0: an auxiliary loss (weight x MSE) making the OFT student's mean action-query state predict the privileged
+    # xyz of state_aux_fields at the window's frame (standardised; training only: acting never reads it), so what the
+    # head reads must locate the objects; needs head=oft, one store with privileged state (docs/stages/align.md)
+    state_aux_weight: float = 0.0
+    state_aux_fields: list[str] = field(default_factory=lambda: ["cube"])
 
     def __post_init__(self):
         super().__post_init__()
@@ -84,6 +89,12 @@ class AlignConfig(PolicyTrainConfig):
             raise ValueError("align_weight (beta) must be >= 0; 0 trains the wo/ JVPM baseline")
         if self.tokens not in ("cache", "pixels"):
             raise ValueError(f"tokens must be 'cache' or 'pixels', got {self.tokens!r}")
+        if self.state_aux_weight < 0:
+            raise ValueError(f"state_aux_weight must be >= 0 (0: off), got {self.state_aux_weight}")
+        if self.state_aux_weight and self.head != "oft":
+            raise ValueError(
+                "state_aux_weight reads the OFT head's action queries: use head=oft (or state_aux_weight=0)"
+            )
         if self.teacher_cache_dtype not in ("float16", "float32"):
             raise ValueError(f"teacher_cache_dtype must be float16 or float32, got {self.teacher_cache_dtype!r}")
 
@@ -130,6 +141,13 @@ def align(cfg: AlignConfig) -> TrainResult:
                 preset.student, backbone=replace(preset.student.backbone, pretrained_path=cfg.pretrained_path)
             ),
         )
+    state_targets = None
+    if cfg.state_aux_weight:
+        from fvla_rl.data.state_targets import StateTargets
+
+        if mix.is_mixture:
+            raise ValueError("state_aux_weight reads one store's privileged state: train on one store (store=...)")
+        state_targets = StateTargets(store, list(cfg.state_aux_fields), mix.splits[0][0])
     use_teacher = cfg.align_weight > 0 or cfg.align_weight_end > 0
     teacher, tokenizer, tok_dir = None, None, None
     # the teacher's tokenizer options (recon_frame, Table 12's encoding); the baseline has no teacher: the defaults
@@ -150,6 +168,7 @@ def align(cfg: AlignConfig) -> TrainResult:
             preset.student,
             adapter=replace(preset.student.adapter, num_queries=n_motor),
             head=replace(preset.student.head, proprio_dim=proprio_dim(cfg, mix)),
+            state_aux_dim=state_targets.dim if state_targets is not None else 0,
         ),
     )
     if use_teacher:
@@ -193,7 +212,7 @@ def align(cfg: AlignConfig) -> TrainResult:
     teacher_graph = None
     if teacher is not None:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
-    loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer)
+    loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer, cfg.state_aux_weight)
     train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device), FSDP_UNITS)
     opt = torch.optim.AdamW(
         [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
@@ -215,6 +234,11 @@ def align(cfg: AlignConfig) -> TrainResult:
     # the student's views are shifted in training batches; clip_pixels are gathered only for a teacher reading pixels
     # (make_clip_source), so there is nothing to drop
     prepare = make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix))
+    if state_targets is not None:
+        shifted = prepare
+
+        def prepare(td, train=True):  # the targets of training and validation batches alike
+            return shifted(state_targets.attach(td), train)
 
     def set_beta(step):
         # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and

@@ -293,3 +293,34 @@ def test_align_on_two_stores_saves_a_policy_that_acts_with_each_tasks_own_store_
         a.normalizer.normalize_actions(chunk_a), b.normalizer.normalize_actions(chunk_b), atol=1e-4, rtol=1e-4
     )
     assert (chunk_a - chunk_b).abs().mean() > 1
+
+
+def test_the_state_auxiliary_loss_trains_the_queries_to_locate_the_cube_and_leaves_acting_alone(tmp_path):
+    from fvla_rl.models.student import StudentVLA
+    from fvla_rl.objectives import AlignLoss
+    from tests.data.test_state_targets import privileged_store
+
+    store = privileged_store(tmp_path / "store", ["PickCube-v1", "PickCube-v1", "LiftPegUpright-v1"] * 4)
+    res = align(cfg(store.path, tmp_path / "no_teacher", tmp_path, align_weight=0.0, head="oft", state_aux_weight=0.5))
+    r = rows(res.run_dir)
+    assert all(x["train/loss_state"] > 0 for x in r) and r[-1]["val/loss_state"] > 0
+    # acting never reads the state head: the saved policy loads and acts from views, instruction and proprio alone
+    policy = FutureVLAPolicy.from_pretrained(res.model_dir, execute_steps=4)
+    assert policy(observation())["vla_action", "chunk"].shape == (2, 4, 7)
+    # the loss, by a second route: the head on the mean query state against the finite targets only
+    student = StudentVLA.from_pretrained(res.model_dir)
+    assert student.state_head.out_features == 3  # [cube]: its xyz
+    loss = AlignLoss.from_student(student, align_weight=0.0, state_aux_weight=0.5)
+    td = observation(3)
+    td.set(keys.ACTION_CHUNK, torch.zeros(3, student.config.head.horizon, 7))
+    td.set(keys.ACTION_MASK, torch.ones(3, student.config.head.horizon, dtype=torch.bool))
+    target = torch.tensor([[0.5, -1.0, 2.0], [float("nan")] * 3, [1.0, 0.0, -0.5]])
+    td.set(keys.STATE_TARGET, target)
+    with torch.no_grad():
+        got = loss(td)["loss_state"]
+        _, _, _, queries = student.backbone(td.get(keys.PIXELS), td.get(keys.INSTRUCTION))
+        pred = student.state_head(queries.mean(1))
+    want = 0.5 * (pred[[0, 2]] - target[[0, 2]]).pow(2).mean()
+    torch.testing.assert_close(got, want)
+    with pytest.raises(ValueError, match="use head=oft"):
+        cfg(store.path, tmp_path, tmp_path, head="flow", state_aux_weight=0.5)
