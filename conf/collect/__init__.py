@@ -1,1 +1,2 @@
-"""The ``model`` options of stage `collect` (``pkg://fvla_rl.conf.collect``, on the search path of ``conf/collect.yaml``)."""
+"""The ``model`` options of stage `collect` (``pkg://fvla_rl.conf.collect``, on the search path of
+``conf/collect.yaml``)."""
