@@ -6,6 +6,7 @@ import re
 import pytest
 
 from fvla_rl.benchmarks.evaluate import main
+from tests.benchmarks.rounding import ratio_allowed
 
 
 @pytest.mark.slow  # two evaluations on Ray workers with ManiSkill envs (~1-5 min on 2 shared cores)
@@ -16,8 +17,9 @@ def test_quick_run_prints_both_rates_and_the_ratio_for_the_same_episodes(capsys)
     assert [w for w, _ in rates] == ["1", "2"] and all(float(r) > 0 for _, r in rates)
     assert "same episodes with 1 and 2 workers: yes" in out
     ratio = float(re.search(r"ratio 2w/1w = ([\d.]+)", out).group(1))
-    # the rates are printed to 3 decimals: at a few hundredths of an episode per second that alone moves the ratio ~3%
-    assert ratio == pytest.approx(float(rates[1][1]) / float(rates[0][1]), rel=0.05)
+    # the rates printed to 3 decimals, the ratio to 2 (at 0.010 episodes/s each, a printed 0.95 is right)
+    lo, hi = ratio_allowed(float(rates[1][1]), float(rates[0][1]), rate_step=0.001)
+    assert lo <= ratio <= hi
     steady = re.search(
         r"steady state .*: 1 worker ([\d.]+), 2 workers ([\d.]+) episodes/s; ratio 2w/1w = ([\d.]+)", out
     )

@@ -6,6 +6,7 @@ import re
 import pytest
 
 from fvla_rl.benchmarks.rl import main
+from tests.benchmarks.rounding import ratio_allowed
 
 
 @pytest.mark.slow  # raw env loops, the collectors alone, then the rl stage twice, on 2 Ray workers (~3-5 min)
@@ -24,6 +25,12 @@ def test_quick_run_prints_the_phases_the_rates_and_their_ratios(capsys):
     raw = float(re.search(r"\| raw env loops \(no policy\) \| ([\d.]+) \|", out).group(1))
     fast = float(re.search(r"\| PPO loop, async \(\d+ stale batches\) \| ([\d.]+) \|", out).group(1))
     assert alone > 0 and ppo > 0 and raw > 0 and fast > 0
-    assert ratio == pytest.approx(ppo / alone, rel=0.05)  # the printed rates are rounded to 0.1
-    assert float(re.search(r"ratio PPO/raw env = ([\d.]+)", out).group(1)) == pytest.approx(ppo / raw, rel=0.05)
-    assert float(re.search(r"ratio async/sync = ([\d.]+)", out).group(1)) == pytest.approx(fast / ppo, rel=0.05)
+    # the printed rates are rounded to 0.1 env frames/s, the ratios to 0.01
+    printed = {
+        "PPO/collectors": (ratio, ppo, alone),
+        "PPO/raw env": (float(re.search(r"ratio PPO/raw env = ([\d.]+)", out).group(1)), ppo, raw),
+        "async/sync": (float(re.search(r"ratio async/sync = ([\d.]+)", out).group(1)), fast, ppo),
+    }
+    for name, (r, num, den) in printed.items():
+        lo, hi = ratio_allowed(num, den, rate_step=0.1)
+        assert lo <= r <= hi, f"ratio {name} = {r} is not {num} / {den} within rounding"
