@@ -414,9 +414,7 @@ class CachedClipSampler:
                 "pass stride= (the cache_stride it was built with)."
             )
         self.sampler, self.cache, self.stride = sampler, cache, int(stride)
-        self._episode_start = torch.zeros(max(e.id for e in store.meta.episodes) + 1, dtype=torch.int64)
-        for e in store.meta.episodes:
-            self._episode_start[e.id] = e.start
+        self._episode_start = store.episode_start_by_id()
         self._episode = store.column(keys.EPISODE)
         grid = window_starts(store, sampler.episodes, self.stride)
         missing = cache.missing(grid)

@@ -38,11 +38,10 @@ class StateTargets:
                 if name in layout:  # a pose [start, stop): its xyz position first
                     start = layout[name][0]
                     targets[rows, 3 * i : 3 * i + 3] = state[rows][:, start : start + 3]
-        self._start = torch.zeros(max(e.id for e in store.meta.episodes) + 1, dtype=torch.int64)
+        self._start = store.episode_start_by_id()
         train = torch.zeros(state.shape[0], dtype=torch.bool)
         chosen = set(train_episodes)
         for e in store.meta.episodes:
-            self._start[e.id] = e.start
             if e.id in chosen:
                 train[e.start : e.start + e.length] = True
         fit = targets[train]

@@ -628,6 +628,14 @@ class EpisodeStore:
         lengths = torch.tensor([e.length for e in self.meta.episodes], dtype=torch.int64)
         return starts, lengths
 
+    def episode_start_by_id(self) -> torch.Tensor:
+        """The first storage row of each episode, indexed by episode id: int64 ``[max id + 1]`` (0 for an id no
+        episode has). A frame's row is ``episode_start_by_id()[episode] + step``."""
+        starts = torch.zeros(max((e.id for e in self.meta.episodes), default=-1) + 1, dtype=torch.int64)
+        for e in self.meta.episodes:
+            starts[e.id] = e.start
+        return starts
+
     def privileged_layout(self) -> dict[str, dict[str, list[int]]]:
         """Task -> field -> ``[start, stop)`` in ``privileged_state``; a :class:`StoreError` if none is recorded."""
         if self.meta.privileged_state is None:
