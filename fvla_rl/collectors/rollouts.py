@@ -12,7 +12,43 @@ from __future__ import annotations
 
 import functools
 import warnings
+from datetime import timedelta
 from typing import Callable
+
+# How long the driver waits for every worker to join TorchRL's Ray weight-sync process group (and, after, for each
+# send/receive of the weights). TorchRL 0.15 fixes it at 60 s in a module constant (``_DIST_TIMEOUT`` in
+# ``torchrl.weight_update._ray``, used for the gloo group of the driver and of each worker) although its own
+# ``_setup_distributed_connection_sender`` says workers get 300 s to be ready: a worker joins only after it has built
+# its ManiSkill env and policy, which on a loaded 2-core machine took longer than 60 s ("DistStoreError: wait timeout
+# after 60000ms, keys: /weight-sync/.../0/1"). docs/stack.md "Ray weight sync".
+WEIGHT_SYNC_TIMEOUT = timedelta(seconds=300)
+
+
+def widen_weight_sync_timeout(timeout: timedelta = WEIGHT_SYNC_TIMEOUT) -> timedelta:
+    """Raise TorchRL's Ray weight-sync timeout to at least ``timeout`` in this process; returns the one now in force.
+
+    :func:`make_ray_collector` calls it in the driver before the collector is built, and in each worker before its
+    env is built (:func:`worker_env_fns`), so the workers' side of the group (each waits for the others) waits as
+    long. A TorchRL without the constant is left as it is."""
+    from torchrl.weight_update import _ray
+
+    current = getattr(_ray, "_DIST_TIMEOUT", None)
+    if current is None:
+        return timeout
+    if current < timeout:
+        _ray._DIST_TIMEOUT = timeout
+    return _ray._DIST_TIMEOUT
+
+
+def _env_with_weight_sync_timeout(make_env: Callable):
+    widen_weight_sync_timeout()
+    return make_env()
+
+
+def worker_env_fns(env_fns: list[Callable]) -> list[Callable]:
+    """``env_fns`` as the Ray workers call them: each widens the weight-sync timeout in its worker, then builds the
+    env (picklable: a partial of a module-level function)."""
+    return [functools.partial(_env_with_weight_sync_timeout, fn) for fn in env_fns]
 
 
 def maniskill_env_fns(task: str, workers: int, make=None, **env_kwargs) -> list[Callable]:
@@ -52,12 +88,13 @@ def make_ray_collector(
     if frames_per_batch % workers:
         raise ValueError(f"frames_per_batch={frames_per_batch} must be a multiple of the {workers} workers")
     init_ray(num_cpus=workers, address=ray_address)
+    widen_weight_sync_timeout()
     with warnings.catch_warnings():
         # with a policy_factory TorchRL warns that weight updates are a no-op: they are not, its Ray weight-sync
         # scheme sends them (tests/stages/test_rl_stage.py checks the workers act with the pushed weights)
         warnings.filterwarnings("ignore", message="The policy is not an nn.Module")
         return RayCollector(
-            list(env_fns),
+            worker_env_fns(env_fns),
             policy,
             policy_factory=policy_factory,
             trust_policy=trust_policy,

@@ -104,3 +104,20 @@ def test_worker_close_closes_its_demo_recorders_and_envs():
     worker._recorders["PickCube-v1"], worker._envs["PushCube-v1"] = rec, env
     worker.close()
     assert (rec.closed, env.closed) == (1, 1) and not worker._recorders and not worker._envs
+
+
+def test_weight_sync_waits_for_slow_workers_in_the_driver_and_in_each_worker(monkeypatch):
+    # TorchRL's Ray weight sync waits 60 s for every worker to join its gloo group; a worker joins after building its
+    # env, which on a loaded 2-core machine took longer (DistStoreError in the RL benchmark test)
+    from datetime import timedelta
+
+    from torchrl.weight_update import _ray
+
+    from fvla_rl.collectors.rollouts import WEIGHT_SYNC_TIMEOUT, widen_weight_sync_timeout, worker_env_fns
+
+    monkeypatch.setattr(_ray, "_DIST_TIMEOUT", timedelta(seconds=60))
+    built = []
+    (fn,) = worker_env_fns([lambda: built.append(_ray._DIST_TIMEOUT) or "env"])
+    assert fn() == "env" and built == [WEIGHT_SYNC_TIMEOUT] >= [timedelta(seconds=300)]  # widened before the env
+    monkeypatch.setattr(_ray, "_DIST_TIMEOUT", timedelta(hours=1))
+    assert widen_weight_sync_timeout() == timedelta(hours=1)  # a longer one is kept
