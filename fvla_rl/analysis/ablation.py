@@ -442,6 +442,34 @@ def infer_table(keys: list[Variant]) -> str:
     return varies[0]
 
 
+def shared_settings(variants: list[Variant], spec: Table) -> dict:
+    """The knobs outside ``spec``'s own that every trained variant (all but (a)) sets to one value other than the
+    paper's default: e.g. the long recipe's ``recon_weight=0.5`` for every trial of a gating or frames sweep. Empty
+    when there is none or the trials disagree (then each row shows its own setting in its label)."""
+    trained = {k for k in variants if k.ablation != "a"}
+    if not trained:
+        return {}
+    shared = {}
+    for knob in KNOBS:
+        values = {getattr(k, knob) for k in trained}
+        if knob not in spec.knobs and len(values) == 1 and (v := values.pop()) != getattr(D, knob):
+            shared[knob] = v
+    return shared
+
+
+def rebased(spec: Table, paper: dict, shared: dict) -> tuple[Table, dict]:
+    """``spec``'s expected variants and ``paper``'s rows moved to the ``shared`` settings (what row (a) never sees, a
+    pretrain-only knob, stays as it is for it), so the trials' rows are the table's rows and not extra ones."""
+
+    def move(key):
+        if not isinstance(key, Variant):
+            return key
+        return key._replace(**{k: v for k, v in shared.items() if not (key.ablation == "a" and k in PRETRAIN_ONLY)})
+
+    spec = Table(spec.name, spec.title, spec.knobs, tuple(move(k) for k in spec.expected))
+    return spec, {**paper, "rows": {move(k): v for k, v in paper["rows"].items()}}  # the values stay the paper's
+
+
 def build_table(trials: Trials, table: str | None = None) -> dict:
     """Group ``trials`` by variant over training seeds: the table as a JSON-ready dict (``format_markdown`` prints
     it)."""
@@ -451,8 +479,17 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
     if table not in TABLES:
         raise ValueError(f"--table must be one of {sorted(TABLES)}, got {table!r}")
     spec, paper = TABLES[table], PAPER[table]
-    groups: dict[Variant | str, dict[int, Sample]] = {}
     warnings = []
+    shared = shared_settings(variants, spec)
+    if shared:
+        spec, paper = rebased(spec, paper, shared)
+        warnings.append(
+            "every trained variant ran at "
+            + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in shared.items())
+            + f" (the paper's default: {', '.join(f'{k}={getattr(D, k)}' for k in shared)}): the table's rows are "
+            "at that setting, its own knobs varied from there; the paper's column is at its defaults"
+        )
+    groups: dict[Variant | str, dict[int, Sample]] = {}
     for s in trials.samples:
         slot = groups.setdefault(s.key, {})
         seed = 0 if s.key == DEMONSTRATOR else s.seed  # untrained: one evaluation, whatever the seed
@@ -553,7 +590,7 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
             "source": paper["source"],
             "benchmark": paper["benchmark"],
             "columns": list(paper["columns"]),
-            "rows": [{"label": label(k, table), "values": list(v)} for k, v in paper["rows"].items()],
+            "rows": [{"label": label(k, table), "values": list(v)} for k, v in PAPER[table]["rows"].items()],
             "claims": paper.get("claims"),
         },
         "ours": OURS,

@@ -318,3 +318,31 @@ def test_the_base_sweep_at_the_pipelines_defaults_gives_every_tables_default_row
     assert "reference CNN" in rows and "demonstrator (ceiling)" in rows
     assert len([r for r in t["rows"] if r["seeds"]]) == 2 + len(variants) + 1  # (a), default, variants, reference
     assert not t["warnings"]
+
+
+def test_trials_that_all_share_a_non_default_setting_are_the_tables_rows_not_extra_ones(tmp_path):
+    # the long recipe runs every trial at recon_weight=0.5: its gating table's (d) row is the lambda-0.5 student, with
+    # the paper's (d) beside it and a warning that says so, not a missing lambda-1 row plus an extra one
+    base, var = tmp_path / "base", tmp_path / "gating"
+    trial(
+        base, 0, {"wo_jvpm": two(1, 5), "reference": two(2, 9), "demonstrator": two(10, 10)}, seed=0, recon_weight=0.5
+    )
+    trial(var, 0, {"jvpm": two(3, 8)}, seed=0, recon_weight=0.5, ablation="d", baseline=False, references=False)
+    trial(var, 1, {"jvpm": two(2, 7)}, seed=0, recon_weight=0.5, ablation="b", baseline=False, references=False)
+    t = build_table(load_trials([base, var]), "gating")
+    rows = {r["label"]: r for r in t["rows"]}
+    d = rows["(d) full JVPM (gated) [recon_weight=0.5]"]
+    assert d["overall"]["successes"] == 11 and d["paper"] == list(FULL) and d["vs_a"] is not None
+    assert rows["(a) no future guidance (wo/ JVPM)"]["overall"]["successes"] == 6  # (a) never sees lambda
+    assert rows["(b) motor tokens only [recon_weight=0.5]"]["overall"]["successes"] == 9
+    missing = [m["variant"] for m in t["missing"]]
+    assert missing == ["(c) split + reconstruction, no gate [recon_weight=0.5]"]  # only what was never trained
+    assert any("recon_weight=0.5" in w and "paper's default" in w for w in t["warnings"])
+    assert [r["label"] for r in t["paper"]["rows"]][
+        -1
+    ] == "(d) full JVPM (gated)"  # the paper's block as the paper has it
+    # a knob the trials disagree on is not shared: each row keeps its own label, the table's expected rows stay
+    trial(var, 2, {"jvpm": two(1, 1)}, seed=1, recon_weight=1.0, ablation="d", baseline=False, references=False)
+    t = build_table(load_trials([base, var]), "gating")
+    assert not any("paper's default" in w for w in t["warnings"])
+    assert {"(d) full JVPM (gated)", "(d) full JVPM (gated) [recon_weight=0.5]"} <= {r["label"] for r in t["rows"]}
