@@ -6,6 +6,8 @@
         -> SuccessBonus(bonus)                      + bonus on the env step that succeeds (when bonus > 0)
       -> RewardSum                                episode_reward: the undiscounted return so far (logging)
         -> ChunkDiscount(gamma, k)                  reward of the i-th step inside a chunk times gamma^i
+        -> HoldEnded                                a batched env's sub-envs that ended inside the chunk keep
+                                                    their last outputs until the chunk is over
         -> MultiAction.from_vla(reward_aggregation="sum")
                                                     runs the k actions of ("vla_action", "chunk") [k, A]
                                                     as one step; stops early when the episode ends
@@ -18,6 +20,14 @@ takes R_t and n (the bootstrap uses gamma^n).
 Why the inner index is ``step_count mod k``: the policy acts at the reset (step 0) and then every k steps, and
 only a done ends a chunk early, which resets the count; so the i-th step of every chunk has ``step_count = i``
 mod k. :func:`executed_steps` checks the consequence (every chunk that did not end the episode ran k steps).
+
+Batched envs (ManiSkill's GPU env, ``num_envs > 1``): when some sub-envs end inside a chunk, MultiAction marks
+them inactive (``"_step"``) and, the env being batch-locked, trusts it to skip them; ManiSkill cannot (every scene
+steps together), so ``HoldEnded`` gives the ended ones their previous outputs back: the step count, the return,
+the done flags and the observation stay at the episode's end, the reward is 0. Without it an ended sub-env would
+count the chunk's remaining steps as executed, and its done flags would be recomputed from the scene it kept
+stepping (ManiSkill's success is a state test: it can turn false again), losing the episode end. The collector
+then resets only those sub-envs (``maniskill._ManiSkillGPUWrapper._reset``).
 """
 
 from __future__ import annotations
@@ -79,6 +89,40 @@ def _success_bonus_cls():
     return SuccessBonus
 
 
+def _hold_ended_cls():
+    from torchrl.envs.transforms import Transform
+
+    class HoldEnded(Transform):
+        """Sub-envs that MultiAction marked inactive (``"_step"`` False: their episode ended earlier in the chunk)
+        keep the previous step's outputs, and their reward is 0 (module docstring: the batched env steps them anyway).
+        A no-op for an unbatched env, where a done ends the chunk before another step."""
+
+        def __init__(self):
+            super().__init__(in_keys=[], out_keys=[])
+
+        def _step(self, tensordict, next_tensordict):
+            active = tensordict.get("_step", None)
+            if active is None or active.all():
+                return next_tensordict
+            ended = ~active.reshape(next_tensordict.batch_size)
+            rewards = set(self.parent.reward_keys) if self.parent is not None else {keys.REWARD}
+            for key in list(next_tensordict.keys(True, True)):
+                new = next_tensordict.get(key)
+                if not isinstance(new, torch.Tensor):
+                    continue
+                old = torch.zeros_like(new) if key in rewards else tensordict.get(key, None)
+                if old is None or old.shape != new.shape:
+                    continue
+                mask = ended.reshape(ended.shape + (1,) * (new.ndim - ended.ndim))
+                next_tensordict.set(key, torch.where(mask, old, new))
+            return next_tensordict
+
+        def _reset(self, tensordict, tensordict_reset):
+            return tensordict_reset
+
+    return HoldEnded
+
+
 def success_bonus(gamma: float) -> float:
     """The success bonus that ends lingering's advantage: ``1 / (1 - gamma)``, the discounted value of a reward of 1
     (the shaped reward's best) at every step forever (``SuccessBonus``); 100 at gamma 0.99."""
@@ -109,7 +153,6 @@ def make_chunk_env(
     (the collector's) are a fixed sequence per seed. ``num_envs > 1``: ManiSkill's batched GPU env (CUDA only).
     ``lite_wrist_camera`` / ``render_backend``: as make_env's (RL passes its store's render settings).
     ``bonus``: added to the reward of the env step that succeeds (``SuccessBonus``; 0: none)."""
-    from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
 
     if reward_mode not in REWARD_MODES:
         raise ValueError(
@@ -134,15 +177,24 @@ def make_chunk_env(
         render_backend=render_backend,
     )
     task_name, limit = env.task, env.max_episode_steps
+    add_chunk_transforms(env, execute_steps=execute_steps, gamma=gamma, bonus=bonus)
+    env.task, env.max_episode_steps, env.execute_steps = task_name, limit, execute_steps
+    if seed is not None:  # the seed must reach ManiSkill's reset (env.set_seed does not place the objects)
+        env.reset(seed=seed)
+    return env
+
+
+def add_chunk_transforms(env, *, execute_steps: int, gamma: float, bonus: float = 0.0):
+    """Appends the macro-step chain of the module docstring to a TransformedEnv of single env steps (in place)."""
+    from torchrl.envs.transforms import MultiAction, RewardSum, StepCounter
+
     env.append_transform(StepCounter(step_count_key=keys.STEP_COUNT))
     if bonus > 0:
         env.append_transform(_success_bonus_cls()(bonus))
     env.append_transform(RewardSum(in_keys=[keys.REWARD], out_keys=[keys.EPISODE_REWARD]))
     env.append_transform(_chunk_discount_cls()(gamma, execute_steps))
+    env.append_transform(_hold_ended_cls()())
     env.append_transform(MultiAction.from_vla(reward_aggregation="sum"))
-    env.task, env.max_episode_steps, env.execute_steps = task_name, limit, execute_steps
-    if seed is not None:  # the seed must reach ManiSkill's reset (env.set_seed does not place the objects)
-        env.reset(seed=seed)
     return env
 
 

@@ -12,7 +12,10 @@ Paths:
   batch size is empty. ManiSkill's CPU backend allows one env per process, so parallelism comes from
   processes (Ray actors, see :mod:`fvla_rl.collectors`).
 - GPU (``num_envs > 1``): GPU physics and rendering in one batched ManiSkill env, batch size
-  ``[num_envs]``. Written for CUDA machines; it cannot run on a machine without CUDA (untested).
+  ``[num_envs]``. A reset with TorchRL's ``_reset`` mask resets only the masked sub-envs (ManiSkill's
+  ``reset(options={"env_idx": ...})``), so a collector crosses episode ends that fall at different steps.
+  Needs CUDA: here the wrapper is tested over a batched stand-in env with ManiSkill's reset contract
+  (``tests/envs/test_chunks.py``), the real env by the gpu-marked test.
 
 "Lite wrist camera": the wrist camera's RealSense visual mesh has ~425k triangles that the software
 rasterizer draws every frame. With ``lite_wrist_camera=True`` the robot URDF is swapped for a copy
@@ -419,8 +422,7 @@ def make_env(
         env = _obs_wrapper_cls()(CPUGymWrapper(raw), resolution, batched=False, task=canonical_task(task))
         wrapped = cpu_cls(env, device=device or "cpu")
     else:  # GPU physics + rendering: the ManiSkill env itself is batched (torch tensors on the sim
-        # device), so it stays a gym.Env under the observation wrapper; TorchRL resets all sub-envs
-        # together (no partial resets). Written for CUDA machines, not run on the CPU machines.
+        # device), so it stays a gym.Env under the observation wrapper; partial resets: the wrapper's _reset
         env = _obs_wrapper_cls()(raw, resolution, batched=True, task=canonical_task(task))
         wrapped = gpu_cls(env, device=device or "cuda", num_envs=num_envs)
     wrapped.set_info_dict_reader(_success_reader(wrapped))
@@ -471,12 +473,36 @@ def _wrapper_classes():
             return torch.Size([])
 
     class _ManiSkillGPUWrapper(GymWrapper):
+        """GymWrapper over ManiSkill's batched env (not a gymnasium VectorEnv, so TorchRL sees one env).
+
+        A ``_reset`` mask that names only some sub-envs (a collector after some episodes ended) becomes ManiSkill's
+        partial reset, ``reset(options={"env_idx": idx})``, which re-initialises those scenes and returns every
+        sub-env's observation; TorchRL keeps the others' entries (``_update_during_reset`` applies the mask).
+        TorchRL's own GymLikeEnv raises "Partial resets are not handled at this level" instead.
+        """
+
         def __init__(self, env, num_envs: int, **kwargs):
             self._num = num_envs
             super().__init__(env, **kwargs)
 
         def _get_batch_size(self, env):
             return torch.Size([self._num])
+
+        def _reset(self, tensordict=None, **kwargs):
+            mask = None if tensordict is None else tensordict.get("_reset", None)
+            if mask is not None and not mask.all():
+                device = getattr(self._env.unwrapped, "device", None)
+                options = dict(kwargs.pop("options", None) or {})
+                options["env_idx"] = mask.reshape(self._num).nonzero().squeeze(-1).to(device or "cpu")
+                kwargs["options"] = options
+                tensordict = tensordict.exclude("_reset")
+            return super()._reset(tensordict, **kwargs)
+
+        def read_reward(self, reward):
+            # ManiSkill's [N] -> the spec's [N, 1]: EnvBase.step reshapes it, but a TransformedEnv's transforms see
+            # the base env's raw _step output (MultiAction's last step of a chunk), where RewardSum would broadcast
+            # [N] against the return's [N, 1] into [N, N]
+            return super().read_reward(reward).reshape(self.reward_spec.shape)
 
     class InstructionTransform(Transform):
         """Writes the task's language instruction (NonTensorData) into every reset and step."""

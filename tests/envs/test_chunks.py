@@ -1,5 +1,6 @@
 """The macro-step env of RL (fvla_rl.envs.chunks) against the same actions stepped one by one on real ManiSkill."""
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -120,3 +121,81 @@ def test_a_chunk_env_with_a_bonus_carries_it_before_the_discount_and_steps():
         type(t).__name__ for t in make_chunk_env("PushCube", execute_steps=2, gamma=0.9, resolution=32).transform
     ]
     env.close()
+
+
+class _BatchedCounters:
+    """A stand-in for ManiSkill's batched GPU env (which needs CUDA), with the parts of its contract the wrappers
+    rely on: every sub-env steps on every call (an ended one too), ``reset(options={"env_idx": idx})`` re-initialises
+    only those and returns every sub-env's observation, success is a state test (true only while the counter is at
+    its goal, so an ended sub-env that keeps stepping stops succeeding), truncation at the limit.
+    Observation: each sub-env's step counter and how many times it was reset."""
+
+    def __init__(self, goals, limit):
+        import gymnasium as gym
+
+        self.n, self.goals, self.limit = len(goals), torch.tensor(goals), limit
+        self.device = torch.device("cpu")
+        self.count = torch.zeros(self.n, dtype=torch.long)
+        self.resets = torch.zeros(self.n, dtype=torch.long)
+        self.observation_space = gym.spaces.Dict(
+            {keys.PROPRIO: gym.spaces.Box(-1e6, 1e6, (self.n, 2), dtype=np.float32)}
+        )
+        self.action_space = gym.spaces.Box(-1, 1, (self.n, 7), dtype=np.float32)
+        self.unwrapped, self.spec, self.metadata, self.render_mode = self, None, {}, None
+
+    def _obs(self):
+        return {keys.PROPRIO: torch.stack([self.count, self.resets], -1).float()}
+
+    def reset(self, *, seed=None, options=None):
+        idx = (options or {}).get("env_idx", torch.arange(self.n))
+        self.count[idx] = 0
+        self.resets[idx] += 1
+        return self._obs(), {keys.SUCCESS: torch.zeros(self.n, dtype=torch.bool)}
+
+    def step(self, action):
+        assert action.shape == (self.n, 7)
+        self.count += 1
+        success = self.count == self.goals
+        return self._obs(), torch.ones(self.n), success, self.count >= self.limit, {keys.SUCCESS: success}
+
+    def close(self):
+        pass
+
+
+def test_a_batched_env_crosses_episode_ends_at_different_steps_resetting_only_the_sub_envs_that_ended():
+    """The GPU path (num_envs > 1) without a GPU: the real wrapper class and chunk chain over the stand-in env.
+    Sub-env 0 succeeds at step 6 (chunks of 4 and 2), 1 at step 3 (inside its first chunk), 2 never (truncated
+    at 10)."""
+    from torchrl.envs import TransformedEnv
+
+    from fvla_rl.envs.chunks import add_chunk_transforms, executed_steps
+    from fvla_rl.envs.maniskill import _success_reader, _wrapper_classes
+
+    raw = _BatchedCounters(goals=[6, 3, 100], limit=10)
+    base = _wrapper_classes()[1](raw, device="cpu", num_envs=3)
+    base.set_info_dict_reader(_success_reader(base))
+    env = add_chunk_transforms(TransformedEnv(base), execute_steps=4, gamma=1.0)
+
+    def hold_still(td):
+        return td.set(keys.ACTION_CHUNK, torch.zeros(3, 4, 7))
+
+    traj = env.rollout(6, hold_still, break_when_any_done=False)
+    assert traj.batch_size == (3, 6)
+    n = executed_steps(traj, 4)  # also: every chunk that did not end its episode ran 4 steps
+    assert n.tolist() == [[4, 2, 4, 2, 4, 2], [3] * 6, [4, 4, 2, 4, 4, 2]]
+    assert traj[keys.NEXT, keys.REWARD].squeeze(-1).tolist() == n.float().tolist()  # 1 a step it ran, 0 after
+    done = traj[keys.NEXT, keys.DONE].squeeze(-1)
+    assert done.tolist() == [[False, True] * 3, [True] * 6, [False, False, True] * 2]
+    assert traj[keys.NEXT, keys.TERMINATED].squeeze(-1).tolist() == [[False, True] * 3, [True] * 6, [False] * 6]
+    assert traj[keys.NEXT, keys.SUCCESS].squeeze(-1).tolist() == [[False, True] * 3, [True] * 6, [False] * 6]
+    # the episode's own step count and return at its end, not the steps the ended sub-env was stepped after it
+    assert traj[keys.NEXT, keys.STEP_COUNT].squeeze(-1).tolist() == [[4, 6] * 3, [3] * 6, [4, 8, 10] * 2]
+    ended_return = traj[keys.NEXT, keys.EPISODE_REWARD].squeeze(-1)[done]
+    assert ended_return.tolist() == [6.0] * 3 + [3.0] * 6 + [10.0] * 2
+    # each chunk starts where the last left off, or at step 0 of a fresh scene where the last ended the episode;
+    # a reset touched only the sub-envs that ended (the stand-in counts its resets per sub-env)
+    start = traj[keys.PROPRIO][..., 0]
+    assert start.tolist() == [[0, 4] * 3, [0] * 6, [0, 4, 8] * 2]
+    resets = traj[keys.PROPRIO][..., 1]
+    assert resets.tolist() == [[1, 1, 2, 2, 3, 3], [1, 2, 3, 4, 5, 6], [1, 1, 1, 2, 2, 2]]
+    assert (traj[keys.STEP_COUNT].squeeze(-1) == start.long()).all()
