@@ -105,7 +105,7 @@ def _hold_ended_cls():
             if active is None or active.all():
                 return next_tensordict
             ended = ~active.reshape(next_tensordict.batch_size)
-            rewards = set(self.parent.reward_keys) if self.parent is not None else {keys.REWARD}
+            rewards = set(self.parent.reward_keys)  # always inside the env's chain (add_chunk_transforms)
             for key in list(next_tensordict.keys(True, True)):
                 new = next_tensordict.get(key)
                 if not isinstance(new, torch.Tensor):
@@ -153,7 +153,6 @@ def make_chunk_env(
     (the collector's) are a fixed sequence per seed. ``num_envs > 1``: ManiSkill's batched GPU env (CUDA only).
     ``lite_wrist_camera`` / ``render_backend``: as make_env's (RL passes its store's render settings).
     ``bonus``: added to the reward of the env step that succeeds (``SuccessBonus``; 0: none)."""
-
     if reward_mode not in REWARD_MODES:
         raise ValueError(
             f"reward_mode must be one of {REWARD_MODES} (sparse: 1 on success; normalized_dense: "
