@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from fvla_rl.envs.privileged import format_progress, summarize_progress
+from fvla_rl.machine import machine_info
 
 log = logging.getLogger(__name__)
 
@@ -319,6 +320,7 @@ class PolicyEvaluator:
             "seconds": round(time.perf_counter() - t0, 1),
             "max_steps": dict(self.limits),  # every result says the limit it was measured at
             "render": dict(self.render),  # and the rendering it saw
+            "machine": machine_info(),  # and where: another CPU type can give another student (fvla_rl.machine)
             "tasks": {
                 t: {**summarize(eps), "max_steps": self.limits[t], "progress": summarize_progress(eps), "runs": eps}
                 for t, eps in per_task.items()

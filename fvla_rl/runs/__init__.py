@@ -3,6 +3,7 @@
 <root>/<stage>/<name>/
     config.json        the resolved stage config (written once; a resume with another config is refused)
     git.json           revision and dirty flag of the code that started the run
+    machine.json       the CPU (and the kernels torch picked for it), torch threads and version, GPU that started it
     normalizer.json    the action/proprio statistics the run trains with (if the stage has them)
     metrics.jsonl      one JSON object per logged step (truncated to the checkpoint on resume)
     plots/*.png        curves of metrics.jsonl, grouped by prefix

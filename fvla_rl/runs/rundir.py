@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from fvla_rl.atomic import LockHeld, atomic_write_json, atomic_write_text, lock_file
+from fvla_rl.machine import machine_info
 
 
 class RunError(RuntimeError):
@@ -126,6 +127,7 @@ class RunDir:
         else:
             atomic_write_json(cfg_path, config)
             atomic_write_json(self.path / "git.json", {**git_revision(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+            atomic_write_json(self.path / "machine.json", machine_info())
         self.config = config
         self.checkpoints = self.path / "checkpoints"
         self._metrics = None

@@ -41,6 +41,7 @@ from typing import Iterator
 
 from fvla_rl import keys
 from fvla_rl.data.store import EpisodeStore, StoreError, StoreFullError, StoreMeta, format_summary
+from fvla_rl.machine import machine_info
 
 log = logging.getLogger(__name__)
 
@@ -385,6 +386,7 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
             min_demo_steps=cfg.min_demo_steps,
             settle_steps=cfg.settle_steps,
             worker_restarts=pool.restarts,
+            machine=machine_info(),  # the driver's host (Ray workers on other hosts are not recorded)
         )
     )
     store.commit()

@@ -50,6 +50,7 @@ import torch
 
 from fvla_rl import keys
 from fvla_rl.atomic import atomic_write_json
+from fvla_rl.machine import machine_info
 from fvla_rl.runs.rundir import git_revision
 from fvla_rl.data.clips import ClipSampler, frame_offsets, split_episodes, window_starts
 from fvla_rl.data.latents import LatentCache, build_store_cache, prune_replaced_caches
@@ -354,6 +355,7 @@ def fit_compact(
         "clip_frames": len(sampler.offsets),
         "torch_threads": torch.get_num_threads(),
         "git": git_revision(),
+        "machine": machine_info(),
         "config": asdict(cfg),
         "fit_config": fit_key,
     }
@@ -390,6 +392,7 @@ def evaluate_pretrained(
         "held_out_episodes": held_eps,
         "eval_clips": len(eval_clips),
         "git": git_revision(),
+        "machine": machine_info(),
         "config": asdict(cfg),
     }
     if cfg.plots:

@@ -164,6 +164,9 @@ def test_a_run_directory_has_one_writer_and_refuses_another_config(tmp_path):
     again = RunDir(tmp_path / "run", {"lr": 1e-3, "steps": 20})  # more steps: a continuation
     assert again.resumed and json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 20
     assert "commit" in json.loads((tmp_path / "run" / "git.json").read_text())
+    machine = json.loads((tmp_path / "run" / "machine.json").read_text())
+    assert machine["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert machine["torch"] == torch.__version__
     again.close()
 
 

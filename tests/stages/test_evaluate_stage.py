@@ -246,6 +246,7 @@ def test_the_workers_render_as_the_store_records(policy_dir, tmp_path, make_epis
     assert {k: no_workers.built[-1][k] for k in recorded} == recorded and res["render"] == recorded
     saved = json.loads((tmp_path / "runs" / "evaluate" / "default" / "results.json").read_text())
     assert saved["render"] == recorded
+    assert saved["machine"]["cpu_capability"] and saved["machine"]["torch"]  # where it ran (fvla_rl.machine)
 
 
 def test_a_store_without_render_settings_evaluates_with_this_machines_defaults(

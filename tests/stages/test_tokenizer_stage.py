@@ -86,6 +86,7 @@ def test_fitted_tokenizer_loads_through_the_wan22_path_with_identical_latents(fi
 def test_fit_report_holds_psnr_and_held_out_psnr_improves(fitted):
     report = json.loads((fitted.out / "fit_report.json").read_text())
     assert fitted.fitted and report["steps"] == 40 and report["store_frames"] == EPISODES * LENGTH
+    assert report["machine"]["torch_threads"] == report["torch_threads"]  # where the fit ran (fvla_rl.machine)
     assert (
         report["held_out_episodes"] == [3] and 3 not in report["train_episodes"]
     )  # every 4th id (split_episodes, 0.25)
