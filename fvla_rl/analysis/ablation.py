@@ -32,6 +32,7 @@ import json
 import math
 import statistics
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -281,6 +282,8 @@ class Trials:
     samples: list[Sample] = field(default_factory=list)
     unfinished: list[dict] = field(default_factory=list)  # {"source", "config", "seed", "reason"}
     configs: list[tuple[str, dict]] = field(default_factory=list)  # (source, config) of every finished trial
+    # (source, the summary's machine) of every finished trial; None: a summary from before the pipeline recorded it
+    machines: list[tuple[str, dict | None]] = field(default_factory=list)
     directories: list[str] = field(default_factory=list)
 
 
@@ -328,6 +331,7 @@ def load_trials(sweep_dirs: list[str | Path]) -> Trials:
                 summary = json.loads(summary_path.read_text())
                 config = {**defaults, **summary["config"]}
                 out.configs.append((source, config))
+                out.machines.append((source, summary.get("machine")))
                 for name in summary.get("success", {}):
                     key = variant_of(config, name) if name in ("jvpm", "wo_jvpm") else name
                     if name in ("jvpm", "wo_jvpm", REFERENCE, DEMONSTRATOR):
@@ -470,6 +474,26 @@ def rebased(spec: Table, paper: dict, shared: dict) -> tuple[Table, dict]:
     return spec, {**paper, "rows": {move(k): v for k, v in paper["rows"].items()}}  # the values stay the paper's
 
 
+# what makes two machines train differently (fvla_rl.machine): the CPU and the kernels torch picks, torch, the GPU
+MACHINE_KEYS = ("cpu", "cpu_family", "cpu_model", "cpu_capability", "torch", "cuda")
+
+
+def machine_warnings(machines: list[tuple[str, dict | None]]) -> list[str]:
+    """A warning when the trials ran on machines that differ in :data:`MACHINE_KEYS`: on one machine the code trains
+    bit-identical students, across machines a student moves as another training seed would (docs/stack.md
+    "Determinism across machines"). Trials from before the pipeline recorded its machine are counted, not guessed."""
+    kinds = Counter(", ".join(f"{k}={m.get(k)}" for k in MACHINE_KEYS) for _, m in machines if m)
+    unrecorded = sum(1 for _, m in machines if not m)
+    if len(kinds) < 2:
+        return []
+    listed = "; ".join(f"{kind} ({n} trial{'s' * (n > 1)})" for kind, n in sorted(kinds.items()))
+    unknown = f"; {unrecorded} trial(s) record no machine" if unrecorded else ""
+    return [
+        f"the trials ran on {len(kinds)} kinds of machine ({listed}{unknown}): a machine change moves a student as a "
+        'training seed does, so compare rows within one machine (docs/stack.md "Determinism across machines")'
+    ]
+
+
 def build_table(trials: Trials, table: str | None = None) -> dict:
     """Group ``trials`` by variant over training seeds: the table as a JSON-ready dict (``format_markdown`` prints
     it)."""
@@ -572,6 +596,7 @@ def build_table(trials: Trials, table: str | None = None) -> dict:
         values = {json.dumps(c.get(setting), sort_keys=True) for _, c in trials.configs if used(c)}
         if len(values) > 1:
             warnings.append(f"trials differ in {setting} ({', '.join(sorted(values))}): their rows are not comparable")
+    warnings += machine_warnings(trials.machines)
     tasks = sorted({t for r in rows for t in r["tasks"]})
     eval_episodes = sorted({c["eval_episodes"] for _, c in trials.configs})
     unfinished = [{"source": u["source"], "seed": u["seed"], "reason": u["reason"]} for u in trials.unfinished]

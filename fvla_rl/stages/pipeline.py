@@ -39,6 +39,7 @@ from functools import partial
 from pathlib import Path
 
 from fvla_rl.collectors.evaluation import TEST_SEED
+from fvla_rl.machine import machine_info
 from fvla_rl.models.presets import ModelSizes, model_sizes, size_overrides
 
 
@@ -348,8 +349,8 @@ def run_steps(
 def make_summary(cfg: PipelineConfig, done: dict, results: dict[str, dict]) -> dict:
     """``summary.json``: the config, seconds per step, per row (``{name: evaluate results}``) the success per task and
     overall, its 95% interval and the counts ``[successes, episodes]`` (``fvla ablation-table`` pools them over training
-    seeds), the episode limit, and ``student``: the row of the variant's student, whose overall success is
-    ``objective`` (what a sweep over the pipeline maximises)."""
+    seeds), the episode limit, the machine (:mod:`fvla_rl.machine`), and ``student``: the row of the variant's
+    student, whose overall success is ``objective`` (what a sweep over the pipeline maximises)."""
     student = student_row(cfg)
     summary = {
         "config": asdict(cfg),
@@ -369,6 +370,7 @@ def make_summary(cfg: PipelineConfig, done: dict, results: dict[str, dict]) -> d
     summary["objective"] = summary["success"][student]["overall"] if student in results else None
     summary["root"] = str(Path(cfg.root))
     summary["max_steps"] = next(iter(results.values()))["max_steps"] if results else None  # the limit of every row
+    summary["machine"] = machine_info()  # where the stages ran: another CPU type can train another student
     return summary
 
 

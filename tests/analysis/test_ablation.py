@@ -228,6 +228,29 @@ def test_trials_whose_students_trained_at_another_batch_are_warned_of(tmp_path):
     assert any("differ in align_batch_size (16, 32)" in w for w in t["warnings"])
 
 
+def test_trials_from_other_machines_are_warned_of_and_unrecorded_ones_counted(tmp_path):
+    sweep = tmp_path / "sweeps" / "lambda"
+    common = dict(seed=0, baseline=False, references=False)
+    for num, weight in enumerate((0.5, 1.0, 1.5)):
+        trial(sweep, num, {"jvpm": two(1, 0)}, recon_weight=weight, **common)
+
+    def machine_warnings():
+        return [w for w in build_table(load_trials([sweep]), "lambda")["warnings"] if "machine" in w]
+
+    assert not machine_warnings()  # one machine, this one, in every summary
+
+    def rewrite(num, edit):
+        path = sweep / f"trial_{num}" / "summary.json"
+        summary = json.loads(path.read_text())
+        edit(summary)
+        path.write_text(json.dumps(summary))
+
+    rewrite(1, lambda s: s["machine"].update(cpu_capability="AVX2", cpu_family=25))
+    rewrite(2, lambda s: s.pop("machine"))  # a summary from before the pipeline recorded its machine
+    (warning,) = machine_warnings()
+    assert "on 2 kinds of machine" in warning and "cpu_capability=AVX2" in warning and "1 trial(s) record no" in warning
+
+
 def test_a_setting_is_compared_only_among_the_trials_that_use_it(tmp_path):
     # the variants' trials train no reference and (a) no teacher: their reference / pretrain steps are not a difference
     base, var = tmp_path / "base", tmp_path / "lambda"
