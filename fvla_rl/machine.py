@@ -4,7 +4,7 @@ tokenizer's report and in a store's collect provenance.
 
 Why: CPU training with one torch thread is bit-for-bit deterministic on one machine type, but another CPU can take
 other kernels (torch's ``cpu_capability``: AVX2 against AVX512), whose float rounding differs; over thousands of
-steps a student then ends elsewhere, as another training seed would (docs/stack.md "Determinism across machines").
+steps a student can then end elsewhere, as another training seed would (docs/stack.md "Determinism across machines").
 Without this record a changed number cannot be told apart from a changed machine."""
 
 from __future__ import annotations

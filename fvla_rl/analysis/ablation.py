@@ -480,7 +480,7 @@ MACHINE_KEYS = ("cpu", "cpu_family", "cpu_model", "cpu_capability", "torch", "cu
 
 def machine_warnings(machines: list[tuple[str, dict | None]]) -> list[str]:
     """A warning when the trials ran on machines that differ in :data:`MACHINE_KEYS`: on one machine the code trains
-    bit-identical students, across machines a student moves as another training seed would (docs/stack.md
+    bit-identical students, across machines a student can move as much as with another training seed (docs/stack.md
     "Determinism across machines"). Trials from before the pipeline recorded its machine are counted, not guessed."""
     kinds = Counter(", ".join(f"{k}={m.get(k)}" for k in MACHINE_KEYS) for _, m in machines if m)
     unrecorded = sum(1 for _, m in machines if not m)
@@ -489,8 +489,8 @@ def machine_warnings(machines: list[tuple[str, dict | None]]) -> list[str]:
     listed = "; ".join(f"{kind} ({n} trial{'s' * (n > 1)})" for kind, n in sorted(kinds.items()))
     unknown = f"; {unrecorded} trial(s) record no machine" if unrecorded else ""
     return [
-        f"the trials ran on {len(kinds)} kinds of machine ({listed}{unknown}): a machine change moves a student as a "
-        'training seed does, so compare rows within one machine (docs/stack.md "Determinism across machines")'
+        f"the trials ran on {len(kinds)} kinds of machine ({listed}{unknown}): a machine change can move a student as "
+        'much as a training seed, so compare rows within one machine (docs/stack.md "Determinism across machines")'
     ]
 
 
