@@ -16,7 +16,7 @@ fvla probe STORE [--tokenizer DIR]       R² of a linear probe: tokens -> object
 fvla analyze paac MODEL_DIR [...] --out DIR   Fig. 8: PAAC of the top-3 embedding neighbours (docs/analyses.md)
 fvla analyze robustness MODEL_DIR [...] --out DIR   Tab. 14: M_f and action drift under colour jitter / pixel noise
 fvla analyze views POLICY_DIR [...]   does a policy act on its views or on its proprio alone? (docs/analyses.md)
-fvla store-summary STORE [--json]        episodes / frames per task, sizes, success
+fvla store-summary STORE [--json] [--digest]   episodes / frames per task, sizes, success; a content fingerprint
 fvla sweep-summary SWEEP_DIR [--json]    a sweep's trials: swept values, losses, success, run dirs (+ sweep.png)
 fvla sweep-time SWEEP_DIR [...]          the sweeps' wall time at the full step counts, from a short run of them
 fvla ablation-table SWEEP_DIR [...] [--table gating|lambda|recon_frame|frames] [--json]
@@ -39,17 +39,30 @@ def _store_summary(argv):
     p = argparse.ArgumentParser(prog="fvla store-summary")
     p.add_argument("store")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument(
+        "--digest",
+        action="store_true",
+        help="add the content fingerprint per column (EpisodeStore.digest: equal for the same demos, the same bytes)",
+    )
     a = p.parse_args(argv)
     import json
 
     from fvla_rl.data.store import EpisodeStore, StoreError, format_summary
 
     try:
-        s = EpisodeStore.open(a.store).summary()
+        store = EpisodeStore.open(a.store)
+        s = store.summary()
+        if a.digest:
+            s["digest"] = store.digest()
     except StoreError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(s, indent=1) if a.json else format_summary(s))
+    if a.json:
+        print(json.dumps(s, indent=1))
+    else:
+        print(format_summary(s))
+        if a.digest:
+            print("digest: " + ", ".join(f"{k} {v}" for k, v in s["digest"].items()))
     return 0
 
 

@@ -129,3 +129,16 @@ def test_import_lerobot_refuses_a_non_positive_resolution(tmp_path, capsys):
     code, _, err = fvla(["import-lerobot", tmp_path, tmp_path / "store", "--resolution", "0"], capsys)
     assert code == 2 and "Traceback" not in err and "argument --resolution: expected a positive integer, got 0" in err
     assert not (tmp_path / "store").exists()
+
+
+def test_store_summary_prints_the_digest_it_is_asked_for_and_a_missing_store_is_one_line(store, tmp_path, capsys):
+    import json
+
+    from fvla_rl.data.store import EpisodeStore
+
+    code, out, _ = fvla(["store-summary", store, "--digest", "--json"], capsys)
+    assert code == 0 and json.loads(out)["digest"] == EpisodeStore.open(store).digest()
+    code, out, _ = fvla(["store-summary", store, "--digest"], capsys)
+    assert code == 0 and f"all {EpisodeStore.open(store).digest()['all']}" in out.splitlines()[-1]
+    assert "digest" not in fvla(["store-summary", store, "--json"], capsys)[1]
+    one_error_line(*fvla(["store-summary", tmp_path / "nothing", "--digest"], capsys)[::2])

@@ -636,6 +636,33 @@ class EpisodeStore:
             starts[e.id] = e.start
         return starts
 
+    # columns that name where an episode sits, not what it holds: the order episodes arrived in decides them
+    _PLACEMENT = (keys.EPISODE, "task_id")
+
+    def digest(self) -> dict[str, str]:
+        """A content fingerprint: per column (and ``"all"``) the first 16 hex digits of a SHA-256 over the episodes'
+        rows, the episodes taken in (task, seed, source) order with their length and success. Two stores that hold the
+        same demos with the same bytes have the same digest, whatever order their workers committed them in (episode
+        ids and task ids are left out: they record that order). Another digest on the same seeds says which column
+        differs: the pixels of a renderer that rounds otherwise, the states of another physics build."""
+        import hashlib
+
+        columns = sorted(c for c in self.meta.row_schema if c not in self._PLACEMENT)
+        hashes = {c: hashlib.sha256() for c in columns}
+        episodes = hashlib.sha256()
+        order = sorted(self.meta.episodes, key=lambda e: (e.task, -1 if e.seed is None else e.seed, e.source, e.id))
+        data = {c: self.column(_column_key(c)).numpy() for c in columns} if self.meta.num_frames else {}
+        for e in order:
+            episodes.update(f"{e.task}|{e.seed}|{e.source}|{e.length}|{int(e.success)};".encode())
+            for c, rows in data.items():
+                hashes[c].update(rows[e.start : e.start + e.length].tobytes())
+        combined = hashlib.sha256(episodes.digest())
+        for c in columns:
+            combined.update(c.encode() + hashes[c].digest())
+        return {"episodes": episodes.hexdigest()[:16], **{c: h.hexdigest()[:16] for c, h in hashes.items()}} | {
+            "all": combined.hexdigest()[:16]
+        }
+
     def privileged_layout(self) -> dict[str, dict[str, list[int]]]:
         """Task -> field -> ``[start, stop)`` in ``privileged_state``; a :class:`StoreError` if none is recorded."""
         if self.meta.privileged_state is None:

@@ -387,6 +387,8 @@ def _collect_into(store: EpisodeStore, cfg: CollectConfig) -> None:
             settle_steps=cfg.settle_steps,
             worker_restarts=pool.restarts,
             machine=machine_info(),  # the driver's host (Ray workers on other hosts are not recorded)
+            # the content after this run, to compare with another machine's store of the same seeds (fvla store-summary)
+            digest=store.digest()["all"],
         )
     )
     store.commit()

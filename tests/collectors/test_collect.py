@@ -164,6 +164,7 @@ def test_a_demo_solved_at_reset_is_refused_recorded_and_not_retried(tmp_path, mo
     run = store.meta.provenance["collect"][-1]
     assert (run["refused"], run["failed"], run["min_demo_steps"]) == (2, 2, 5)
     assert run["machine"]["cpu_capability"]  # the host the store was collected on (fvla_rl.machine)
+    assert run["digest"] == store.digest()["all"]  # the content it left
     assert "2 failed (planner or conversion), 2 refused" in format_summary(store.summary())
 
     monkeypatch.setattr(_OutOfOrderPool, "ran", [])

@@ -381,3 +381,30 @@ def test_kill_9_of_a_writer_at_random_moments_always_leaves_an_openable_store(tm
                 make_episode(last.length, resolution=32, seed=last.seed)[keys.PIXELS],
             )
     assert len(EpisodeStore.open(path)) > 0
+
+
+def test_the_digest_fingerprints_the_content_whatever_order_the_episodes_were_committed_in(tmp_path, make_episode):
+    import hashlib
+
+    eps = [(make_episode(30, seed=1), "PickCube-v1", 0), (make_episode(12, seed=2), "PushCube-v1", 0)]
+    eps.append((make_episode(9, seed=3), "PickCube-v1", 1))
+
+    def store(name, order, pixel_bump=False):
+        s = EpisodeStore.create(tmp_path / name, StoreMeta(resolution=16, control_mode="pd_ee_delta_pose"))
+        for i in order:
+            ep, task, seed = eps[i]
+            if pixel_bump and i == 2:
+                ep = ep.clone()
+                ep[keys.PIXELS][3, 0, 0, 5, 5] ^= 1  # one bit of one pixel of one frame
+            s.append_episode(ep, task=task, seed=seed, source="test")
+        s.commit()
+        return EpisodeStore.open(tmp_path / name)
+
+    a, b, c = store("a", [0, 1, 2]), store("b", [2, 1, 0]), store("c", [0, 1, 2], pixel_bump=True)
+    assert a.column(keys.EPISODE).tolist() != b.column(keys.EPISODE).tolist()  # other ids, other rows
+    assert a.digest() == b.digest()
+    changed = {k for k in a.digest() if a.digest()[k] != c.digest()[k]}
+    assert changed == {"pixels", "all"}
+    # a second route to one column's fingerprint: the episodes' pixel bytes in (task, seed) order
+    want = hashlib.sha256(b"".join(eps[i][0][keys.PIXELS].numpy().tobytes() for i in (0, 2, 1))).hexdigest()[:16]
+    assert a.digest()["pixels"] == want
