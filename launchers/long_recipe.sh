@@ -22,7 +22,8 @@
 # recon_weight=0.5 (the teacher's lambda; the paper's is 1, `recon_weight=1.0` restores it): at 100 demos over 3
 # training seeds the w/ JVPM student's PickCube 24% -> 44% on validation scenes (p = 0.0004), PushCube 87% -> 86%;
 # on the test scenes 21% -> 41% and 86% -> 80% (docs/results.md "λ = 0.5 at 100 demos", "The long recipe's
-# defaults").
+# defaults"). Measured on one machine; on another (2026-12-25, the code bit-identical) the same trials gave PickCube
+# 26% and PushCube 84% (docs/results.md "The long recipe on one machine"): compare runs within one machine.
 # model.backbone.patch_size=8: the students' 16 visual tokens per view, at which every number below was measured (the
 # main job's students see 64, patch 4, since 2026-12-24; here, on validation scenes at 100 demos, patch 4 lost PickCube:
 # 14/50 -> 6/50 at 3,000 x 32, 4/50 at 1,500 x 32, PushCube 42 -> 41 and 47; docs/results.md "The main job's patch 4
