@@ -9,6 +9,7 @@ Without this record a changed number cannot be told apart from a changed machine
 
 from __future__ import annotations
 
+import os
 import platform
 from functools import lru_cache
 
@@ -21,8 +22,7 @@ def _cpu() -> dict:
             lines = f.read().split("\n\n")[0].splitlines()
     except OSError:
         return info
-    fields = dict(line.split(":", 1) for line in lines if ":" in line)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    fields = {k.strip(): v.strip() for k, v in (line.split(":", 1) for line in lines if ":" in line)}
     info["cpu"] = fields.get("model name", info["cpu"])
     for name, key in (("cpu_family", "cpu family"), ("cpu_model", "model")):
         if fields.get(key, "").isdigit():
@@ -34,8 +34,6 @@ def machine_info() -> dict:
     """``{"cpu", "cpu_family", "cpu_model", "cpu_capability", "cpus", "torch", "torch_threads", "cuda"}``: the CPU's
     name and family / model numbers (``/proc/cpuinfo``; None where absent), the SIMD level torch's kernels dispatch
     to, the logical CPU count, torch's version and intra-op threads now, the CUDA device's name (None without one)."""
-    import os
-
     import torch
 
     cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None

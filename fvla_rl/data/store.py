@@ -637,7 +637,7 @@ class EpisodeStore:
         return starts
 
     # columns that name where an episode sits, not what it holds: the order episodes arrived in decides them
-    _PLACEMENT = (keys.EPISODE, "task_id")
+    _PLACEMENT = (keys.EPISODE, keys.TASK_ID)
 
     def digest(self) -> dict[str, str]:
         """A content fingerprint: per column (and ``"all"``) the first 16 hex digits of a SHA-256 over the episodes'
