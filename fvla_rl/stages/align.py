@@ -113,25 +113,16 @@ def align(cfg: AlignConfig) -> TrainResult:
     from fvla_rl.models import graphs, presets
     from fvla_rl.models.checkpoint import read_config
     from fvla_rl.models.gating import TokenLayout
-    from fvla_rl.models.policy import FutureVLAPolicy
-    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.models.teacher import Teacher
     from fvla_rl.models.tokenizer import TokenizerConfig, build_tokenizer, recorded_options, temporal_factor
     from fvla_rl.objectives import AlignLoss
-    from fvla_rl.schedules import cosine_decay, make_lr_scheduler
-    from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import TrainData, TrainLoop, fit, make_normalizer, open_run, uses_bf16
-    from fvla_rl.stages.policy_training import (
-        PeriodicEvaluation,
-        augment_generator,
-        dropped_proprio,
-        make_prepare,
-        proprio_dim,
-    )
+    from fvla_rl.schedules import cosine_decay
+    from fvla_rl.runs.train import TrainData, make_normalizer
+    from fvla_rl.stages.policy_training import PeriodicEvaluation, proprio_dim, train_policy
 
     # --- 1. data and teacher (under torchrun every rank runs this with its own windows: fvla_rl.runs.distributed)
     data = TrainData.open(cfg)
-    ranks, device, mix, store, samplers = data.ranks, data.device, data.mix, data.store, data.samplers
+    ranks, device, mix, store = data.ranks, data.device, data.mix, data.store
     evaluation = PeriodicEvaluation(cfg, store, ranks)  # eval_every on the first store's tasks: seeds checked now
     preset = presets.get_preset(cfg.model, head=cfg.head)
     if cfg.pretrained_path:
@@ -207,38 +198,12 @@ def align(cfg: AlignConfig) -> TrainResult:
     )
     normalizer = make_normalizer(mix, cfg.norm_mode)  # per store for a mixture
 
-    # --- 2. student, loss, optimizer, run directory
+    # --- 2. student and loss
     student = presets.build_student(preset).to(device)
     teacher_graph = None
     if teacher is not None:
         teacher_graph = graphs.make_teacher_graph(teacher, tokenizer.to(device) if cfg.tokens == "pixels" else None)
     loss_fn = AlignLoss.from_student(student, teacher_graph, cfg.align_weight, normalizer, cfg.state_aux_weight)
-    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, student, uses_bf16(cfg.precision, device), FSDP_UNITS)
-    opt = torch.optim.AdamW(
-        [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
-    )
-    sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    generators = {**samplers, **augment_generator(cfg, ranks)}
-    run, start, logger = open_run(
-        "align",
-        cfg,
-        ranks,
-        {"student": student},
-        opt,
-        sched,
-        generators,
-        {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()},
-    )
-
-    # --- 3. the loop (fvla_rl.runs.train.fit: the one training loop of every stage)
-    # the student's views are shifted in training batches; clip_pixels are gathered only for a teacher reading pixels
-    # (make_clip_source), so there is nothing to drop
-    prepare = make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix))
-    if state_targets is not None:
-        shifted = prepare
-
-        def prepare(td, train=True):  # the targets of training and validation batches alike
-            return shifted(state_targets.attach(td), train)
 
     def set_beta(step):
         # beta reaches align_weight_end only after the last step, so every step of a w/ JVPM run aligns (and
@@ -248,34 +213,23 @@ def align(cfg: AlignConfig) -> TrainResult:
         )
         return {"train/beta": beta}
 
-    try:
-        final = fit(
-            TrainLoop(
-                "align",
-                cfg,
-                student,
-                "student",
-                loss_fn,
-                train_loss,
-                streams,
-                val_batches,
-                opt,
-                sched,
-                generators,
-                run,
-                start,
-                logger,
-                ranks,
-                device,
-                prepare=prepare,
-                before_step=set_beta,
-                after_log=evaluation.hook(run, student, normalizer, logger),
-                save=FutureVLAPolicy(student, normalizer).save,
-            )
-        )
-    finally:
-        evaluation.close()
-    return data.finish("align", cfg, final, evaluation.best_record)
+    # --- 3. optimiser, run directory and the loop (fvla_rl.runs.train.fit: the one training loop of every stage),
+    # shared with the reference (train_policy). The student's views are shifted in training batches; clip_pixels are
+    # gathered only for a teacher reading pixels (make_clip_source), so there is nothing to drop
+    return train_policy(
+        "align",
+        cfg,
+        data,
+        student,
+        "student",
+        loss_fn,
+        normalizer,
+        streams,
+        val_batches,
+        evaluation,
+        attach=state_targets.attach if state_targets is not None else None,  # training and validation batches alike
+        before_step=set_beta,
+    )
 
 
 def make_teacher_cache(cfg: AlignConfig, teacher, latents, device):

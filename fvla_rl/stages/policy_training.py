@@ -1,7 +1,8 @@
 """What the stages that train an acting policy share (align's students and the reference policy): the config fields
 of their windows, augmentation, proprioception and closed-loop evaluation, and the pieces built from them. The loop
-itself is :func:`fvla_rl.runs.train.fit`; this module only makes what both stages hand it, so that the w/ JVPM
-student, the wo/ JVPM student and the reference see the same windows, pixels and evaluations.
+itself is :func:`fvla_rl.runs.train.fit`; this module makes what both stages hand it and hands it over once
+(:func:`train_policy`: optimiser, schedule, run directory, hooks), so that the w/ JVPM student, the wo/ JVPM student
+and the reference see the same windows, pixels, optimisation and evaluations.
 
 - Windows: every ``window_stride`` frames of each training episode (the starts a latent cache of that
   ``cache_stride`` holds); the same stride and seed draw the same windows in every stage.
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from fvla_rl.collectors.evaluation import TEST_SEED, VALIDATION_SEED
-from fvla_rl.runs.train import TrainLoopConfig
+from fvla_rl.runs.train import TrainLoopConfig, TrainResult
 
 
 @dataclass
@@ -136,6 +137,73 @@ def make_prepare(
         return td.to(device)
 
     return prepare
+
+
+def train_policy(
+    stage: str,
+    cfg: PolicyTrainConfig,
+    data,
+    model: torch.nn.Module,
+    model_name: str,
+    loss_fn: torch.nn.Module,
+    normalizer,
+    streams: list,
+    val_batches: list,
+    evaluation: PeriodicEvaluation,
+    attach=None,
+    before_step=None,
+) -> TrainResult:
+    """Train ``model`` (checkpointed as ``model_name``) by ``loss_fn`` on ``data``'s windows: what align's students
+    and the reference share once their network and loss are built. The loss wrapped for DDP / FSDP, AdamW over the
+    trainable weights with the warm-up + cosine schedule, the run directory (its normaliser and split), the
+    ``prepare`` hook (:func:`make_prepare`, after ``attach(batch)`` where given: align's state targets), ``after_log``
+    = ``evaluation``'s closed-loop hook, then :func:`fvla_rl.runs.train.fit` and the model directory as a policy
+    that ``fvla evaluate`` loads."""
+    from fvla_rl.models.policy import FutureVLAPolicy
+    from fvla_rl.models.sharding import FSDP_UNITS
+    from fvla_rl.runs import distributed
+    from fvla_rl.runs.train import TrainLoop, fit, open_run, uses_bf16
+    from fvla_rl.schedules import make_lr_scheduler
+
+    ranks, device, mix = data.ranks, data.device, data.mix
+    try:
+        train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, model, uses_bf16(cfg.precision, device), FSDP_UNITS)
+        opt = torch.optim.AdamW(
+            [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+        )
+        sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+        generators = {**data.samplers, **augment_generator(cfg, ranks)}
+        files = {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()}
+        run, start, logger = open_run(stage, cfg, ranks, {model_name: model}, opt, sched, generators, files)
+        shift = make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix))
+        prepare = shift if attach is None else (lambda td, train=True: shift(attach(td), train))
+        final = fit(
+            TrainLoop(
+                stage,
+                cfg,
+                model,
+                model_name,
+                loss_fn,
+                train_loss,
+                streams,
+                val_batches,
+                opt,
+                sched,
+                generators,
+                run,
+                start,
+                logger,
+                ranks,
+                device,
+                prepare=prepare,
+                before_step=before_step,
+                after_log=evaluation.hook(run, model, normalizer, logger),
+                save=FutureVLAPolicy(model, normalizer).save,
+            )
+        )
+    finally:
+        evaluation.close()
+    return data.finish(stage, cfg, final, evaluation.best_record)
 
 
 class PeriodicEvaluation:

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import torch
-
 from fvla_rl.runs.train import TrainResult
 from fvla_rl.stages.policy_training import PolicyTrainConfig
 
@@ -47,29 +45,19 @@ class ReferenceStageConfig(PolicyTrainConfig):
 
 
 def reference(cfg: ReferenceStageConfig) -> TrainResult:
-    from fvla_rl.models.policy import FutureVLAPolicy
     from fvla_rl.models.reference import ReferenceConfig, ReferencePolicyNet
-    from fvla_rl.models.sharding import FSDP_UNITS
     from fvla_rl.objectives import BCLoss
-    from fvla_rl.runs import distributed
-    from fvla_rl.runs.train import TrainData, TrainLoop, fit, make_normalizer, open_run, uses_bf16
-    from fvla_rl.schedules import make_lr_scheduler
-    from fvla_rl.stages.policy_training import (
-        PeriodicEvaluation,
-        augment_generator,
-        dropped_proprio,
-        make_prepare,
-        proprio_dim,
-    )
+    from fvla_rl.runs.train import TrainData, make_normalizer
+    from fvla_rl.stages.policy_training import PeriodicEvaluation, proprio_dim, train_policy
 
     # --- 1. data: the students' split, windows and normaliser
     data = TrainData.open(cfg)
-    ranks, device, mix, store, samplers = data.ranks, data.device, data.mix, data.store, data.samplers
-    evaluation = PeriodicEvaluation(cfg, store, ranks)
+    mix, store = data.mix, data.store
+    evaluation = PeriodicEvaluation(cfg, store, data.ranks)
     streams, val_batches = data.windows(cfg, None, None, "none", pixels=True, stride=cfg.window_stride)
     normalizer = make_normalizer(mix, cfg.norm_mode)
 
-    # --- 2. network, loss, optimiser, run directory
+    # --- 2. network and loss
     action_dim = int(store.meta.row_schema["action"][0][-1])
     net = ReferencePolicyNet(
         ReferenceConfig(
@@ -81,51 +69,12 @@ def reference(cfg: ReferenceStageConfig) -> TrainResult:
             proprio_dim=proprio_dim(cfg, mix),
             resolution=store.meta.resolution,
         )
-    ).to(device)
-    loss_fn = BCLoss(net, normalizer)
-    train_loss = distributed.wrap(loss_fn, ranks, cfg.parallel, net, uses_bf16(cfg.precision, device), FSDP_UNITS)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = make_lr_scheduler(opt, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
-    generators = {**samplers, **augment_generator(cfg, ranks)}
-    run, start, logger = open_run(
-        "reference",
-        cfg,
-        ranks,
-        {"policy": net},
-        opt,
-        sched,
-        generators,
-        {"normalizer.json": normalizer.to_dict(), "split.json": mix.split_record()},
-    )
+    ).to(data.device)
 
-    # --- 3. the loop
-    try:
-        final = fit(
-            TrainLoop(
-                "reference",
-                cfg,
-                net,
-                "policy",
-                loss_fn,
-                train_loss,
-                streams,
-                val_batches,
-                opt,
-                sched,
-                generators,
-                run,
-                start,
-                logger,
-                ranks,
-                device,
-                prepare=make_prepare(cfg, device, generators["augment"], normalizer, dropped_proprio(cfg, mix)),
-                after_log=evaluation.hook(run, net, normalizer, logger),
-                save=FutureVLAPolicy(net, normalizer).save,
-            )
-        )
-    finally:
-        evaluation.close()
-    return data.finish("reference", cfg, final, evaluation.best_record)
+    # --- 3. the students' optimiser, run directory and loop
+    return train_policy(
+        "reference", cfg, data, net, "policy", BCLoss(net, normalizer), normalizer, streams, val_batches, evaluation
+    )
 
 
 SCHEMA = ReferenceStageConfig  # what conf/reference.yaml is checked against (tests/test_config.py)
