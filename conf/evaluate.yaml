@@ -11,6 +11,7 @@ episodes_per_task: 10
 seed: 100000                       # seeds seed .. seed+episodes_per_task-1, disjoint from the store's
 allow_seed_overlap: false
 execute_steps: 8                   # env steps per chunk before replanning (of the 16-step chunk)
+temporal_ensemble: null            # ACT's temporal ensembling m (e.g. 0.01): needs execute_steps=1; null: off
 max_steps: null                    # episode limit; null: the imitation limit (100 for PushCube / PickCube, else 2x ManiSkill's)
 resolution: null                   # null: the store's
 workers: 2

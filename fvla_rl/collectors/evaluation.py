@@ -230,17 +230,25 @@ class PolicyEvaluator:
         normalizer_store: str | None = None,
         lite_wrist_camera: bool | None = None,
         render_backend: str | None = None,
+        temporal_ensemble: float | None = None,
     ):
         """``normalizer_store``: for a policy trained on a mixture, act with this store's statistics on every task
         (default: the store that holds the task). ``lite_wrist_camera``, ``render_backend``: the training store's
-        render settings (:func:`store_render`); None: this machine's defaults."""
+        render settings (:func:`store_render`); None: this machine's defaults. ``temporal_ensemble``: ACT's temporal
+        ensembling with that m (:class:`~fvla_rl.models.policy.FutureVLAPolicy`; needs ``execute_steps=1``)."""
         if not seeds or not all(seeds.values()):
             raise ValueError(f"nothing to evaluate: seeds must give at least one seed per task, got {seeds}")
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps must be >= 1 (or null for the imitation limit), got {max_steps}")
         from fvla_rl.envs.maniskill import imitation_limit, render_settings
 
+        if temporal_ensemble is not None and execute_steps != 1:
+            raise ValueError(
+                f"temporal_ensemble replans at every env step: set execute_steps=1 (got {execute_steps}), or "
+                "temporal_ensemble=null"
+            )
         self.seeds, self.execute_steps, self.normalizer_store = seeds, execute_steps, normalizer_store
+        self.temporal_ensemble = temporal_ensemble
         # the episode limit of each task: max_steps, else the imitation limit (100 for PushCube / PickCube)
         self.limits = {t: int(max_steps or imitation_limit(t)) for t in seeds}
         # resolved here and sent to every worker, so workers on other machines (ray_address) render alike
@@ -278,7 +286,16 @@ class PolicyEvaluator:
         else:
             jobs, method = (
                 [
-                    (t, seed, policy, self.execute_steps, self.limits[t], k < videos_per_task, self.normalizer_store)
+                    (
+                        t,
+                        seed,
+                        policy,
+                        self.execute_steps,
+                        self.limits[t],
+                        k < videos_per_task,
+                        self.normalizer_store,
+                        self.temporal_ensemble,
+                    )
                     for t, seed, k in order
                 ],
                 "evaluate",

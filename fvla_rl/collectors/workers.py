@@ -137,10 +137,12 @@ class EpisodeWorker:
         max_steps: int | None = None,
         video: bool = False,
         normalizer_store: str | None = None,
+        temporal_ensemble: float | None = None,
     ) -> EpisodeResult:
         """One closed-loop episode of the policy saved in ``policy_dir`` (:class:`FutureVLAPolicy`): every
         ``execute_steps`` env steps the policy replans, and TorchRL's ``MultiAction`` runs the k steps of the
-        chunk as one macro-step. ``seed`` seeds the scene and the flow head's noise, so a job is reproducible.
+        chunk as one macro-step (``temporal_ensemble``: k = 1, the mean of the step's predictions). ``seed`` seeds
+        the scene and the flow head's noise, so a job is reproducible.
         ``info``: success, length (env steps), return, progress (how far it got); ``episode``: the frames at every
         replanning step (for videos) when ``video``. A policy trained on a mixture of stores acts with the statistics
         of the store holding ``task`` (or of ``normalizer_store``).
@@ -161,7 +163,7 @@ class EpisodeWorker:
         from fvla_rl.models.checkpoint import read_config
 
         # a rewritten directory is reloaded; the task picks a mixture's normaliser
-        key = (policy_dir, execute_steps, read_config(policy_dir)["weights"], task, normalizer_store)
+        key = (policy_dir, execute_steps, read_config(policy_dir)["weights"], task, normalizer_store, temporal_ensemble)
         policy = self._policies.get(key)
         if policy is None:
             for stale in [
@@ -169,9 +171,15 @@ class EpisodeWorker:
             ]:  # align's eval_every rewrites one directory per eval
                 del self._policies[stale]
             policy = self._policies[key] = FutureVLAPolicy.from_pretrained(
-                policy_dir, execute_steps, generator=torch.Generator(), task=task, normalizer_store=normalizer_store
+                policy_dir,
+                execute_steps,
+                generator=torch.Generator(),
+                task=task,
+                normalizer_store=normalizer_store,
+                temporal_ensemble=temporal_ensemble,
             )
         policy.generator.manual_seed(seed)
+        policy.reset()
         steps = env.max_episode_steps
         with torch.no_grad():
             traj = env.rollout(

@@ -12,6 +12,11 @@ batch size ``[]``) are handled by adding and removing the batch dimension here.
 
 The flow head samples its chunk from noise; ``generator`` makes that reproducible (evaluation seeds it).
 
+``temporal_ensemble`` (m, ACT's temporal ensembling, Zhao et al. 2023): the policy replans at every env step
+(``execute_steps`` = 1) and acts with the weighted mean of every prediction of the current step among the last H
+chunks, the chunk predicted i steps before the oldest weighted ``exp(-m i)`` (ACT's m = 0.01: nearly uniform, older
+slightly more); :meth:`FutureVLAPolicy.reset` starts an episode. None: off (the first k steps of one chunk).
+
 The normaliser's statistics are saved inside the student's model directory (``save``: ``config.json``'s
 ``extra.normalizer``, or ``extra.store_normalizers`` for a student trained on a mixture of stores) and
 :meth:`FutureVLAPolicy.from_pretrained` restores them with the weights, so a checkpoint evaluated on another
@@ -21,6 +26,8 @@ stores takes the largest-weight one; ``normalizer_store`` names a store for a ta
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -48,11 +55,17 @@ class FutureVLAPolicy(VLAWrapperBase):
         generator: torch.Generator | None = None,
         task: str | None = None,
         normalizer_store: str | None = None,
+        temporal_ensemble: float | None = None,
     ):
         head = student.head if isinstance(student, StudentVLA) else student  # what sizes the chunk
         k = head.horizon if execute_steps is None else int(execute_steps)
         if not 1 <= k <= head.horizon:
             raise ValueError(f"execute_steps must be in 1..{head.horizon} (the chunk length), got {execute_steps}")
+        if temporal_ensemble is not None and (k != 1 or not math.isfinite(temporal_ensemble)):
+            raise ValueError(
+                f"temporal_ensemble (ACT's m, a finite number, e.g. 0.01) replans at every step: it needs "
+                f"execute_steps=1, got execute_steps={k} and temporal_ensemble={temporal_ensemble}"
+            )
         super().__init__(
             model=student,
             action_dim=head.action_dim,
@@ -66,6 +79,7 @@ class FutureVLAPolicy(VLAWrapperBase):
         )
         self.proprio_dim = head.proprio_dim
         self.normalizers, self.generator = normalizer, generator  # what save() writes (every store's statistics)
+        self.temporal_ensemble, self._chunks = temporal_ensemble, []  # the last H chunks, oldest first
         # the statistics it acts with; a mixture's policy needs the task to choose them (None: it cannot act)
         self.normalizer = (
             normalizer
@@ -89,6 +103,7 @@ class FutureVLAPolicy(VLAWrapperBase):
         generator: torch.Generator | None = None,
         task: str | None = None,
         normalizer_store: str | None = None,
+        temporal_ensemble: float | None = None,
     ) -> "FutureVLAPolicy":
         """``task``: the task it will act on, which picks a mixture's statistics (ignored for one store). The directory
         holds a student or a reference policy (:data:`POLICY_KINDS`)."""
@@ -106,7 +121,31 @@ class FutureVLAPolicy(VLAWrapperBase):
             generator,
             task,
             normalizer_store,
+            temporal_ensemble,
         )
+
+    def reset(self) -> None:
+        """Forget the chunks predicted so far (a new episode); only ``temporal_ensemble`` keeps any."""
+        self._chunks = []
+
+    def _act(self, chunk: torch.Tensor) -> torch.Tensor:
+        """The whole predicted chunk [B, H, A] (normalised) -> what the env executes [B, k, A] in its units: the
+        chunk's first k steps, or with ``temporal_ensemble`` the weighted mean of the current step's predictions
+        [B, 1, A]."""
+        if self.temporal_ensemble is None:
+            return self.normalizer.denormalize_actions(chunk[:, : self.chunk_size].float())
+        chunk = self.normalizer.denormalize_actions(chunk.float())
+        if self._chunks and self._chunks[-1].shape != chunk.shape:
+            raise ValueError(
+                f"temporal_ensemble keeps one episode's chunks: got a batch of shape {tuple(chunk.shape)} after "
+                f"{tuple(self._chunks[-1].shape)}; call reset() at each episode's start"
+            )
+        self._chunks = [*self._chunks, chunk][-chunk.shape[1] :]
+        n = len(self._chunks)
+        # the chunk predicted n-1-i steps ago holds the current step at its index n-1-i
+        preds = torch.stack([c[:, n - 1 - i] for i, c in enumerate(self._chunks)], 1)  # [B, n, A], oldest first
+        w = torch.exp(-self.temporal_ensemble * torch.arange(n, dtype=preds.dtype))
+        return (preds * (w / w.sum())[None, :, None]).sum(1, keepdim=True)
 
     @torch.no_grad()
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -121,14 +160,14 @@ class FutureVLAPolicy(VLAWrapperBase):
             proprio = self.normalizer.normalize_proprio(proprio)
         if not isinstance(student, StudentVLA):
             chunk = student.predict_chunk(pixels, instructions, proprio, generator=self.generator)
-            chunk = self.normalizer.denormalize_actions(chunk[:, : self.chunk_size].float())
+            chunk = self._act(chunk)
             return chunk[0] if unbatched else chunk
         cond, mask, _ = head_conditioning(student, pixels, instructions)
         if isinstance(student.head, FlowMatchingHead):
             chunk = student.head.sample(cond, mask, proprio, generator=self.generator)
         else:
             chunk = student.head(cond, mask, proprio)
-        chunk = self.normalizer.denormalize_actions(chunk[:, : self.chunk_size].float())
+        chunk = self._act(chunk)
         return chunk[0] if unbatched else chunk
 
 

@@ -47,6 +47,9 @@ class EvaluateConfig:
     seed: int = TEST_SEED  # the test scenes; align picks model_best on its own validation seeds (200000..)
     allow_seed_overlap: bool = False
     execute_steps: int = 8
+    # ACT's temporal ensembling (its m, e.g. 0.01): replan every step (needs execute_steps=1) and act with the weighted
+    # mean of the last 16 chunks' predictions of that step; None: off
+    temporal_ensemble: float | None = None
     # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
     max_steps: int | None = None
     resolution: int | None = None  # None: the store's
@@ -66,6 +69,11 @@ class EvaluateConfig:
     def __post_init__(self):
         if self.episodes_per_task < 1 or self.execute_steps < 1 or self.workers < 0:
             raise ValueError("episodes_per_task and execute_steps must be >= 1 and workers >= 0")
+        if self.temporal_ensemble is not None and self.execute_steps != 1:
+            raise ValueError(
+                f"temporal_ensemble replans at every env step: add execute_steps=1 (got {self.execute_steps}), or "
+                "drop temporal_ensemble"
+            )
 
 
 def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
@@ -117,10 +125,10 @@ def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
         write_mp4(as_numpy_video(frames), out / "videos" / f"{task}_seed{seed}.mp4", fps=4, scale=2)
 
     args = (seeds, resolution, cfg.workers, cfg.execute_steps, cfg.max_steps, cfg.ray_address, cfg.normalizer_store)
-    key = repr((args, sorted(render.items())))
+    key = repr((args, sorted(render.items()), cfg.temporal_ensemble))
     evaluator = evaluators.get(key) if evaluators is not None else None
     if evaluator is None:
-        evaluator = PolicyEvaluator(*args, **render)
+        evaluator = PolicyEvaluator(*args, **render, temporal_ensemble=cfg.temporal_ensemble)
         if evaluators is not None:
             evaluators[key] = evaluator
     try:

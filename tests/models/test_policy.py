@@ -147,3 +147,49 @@ def test_a_policy_reads_the_proprio_prefix_it_was_trained_on_and_refuses_a_short
     assert read_observation(td, 0)[2] is None
     with pytest.raises(ValueError, match="reads 24-d proprio but the observation's 'proprio' has 21"):
         read_observation(td, 24)
+
+
+def test_temporal_ensembling_averages_every_prediction_of_the_current_step_as_act_weights_them():
+    """ACT's rule recomputed by loops: at step t the chunk predicted at step j (t - H < j <= t) holds step t at its
+    index t - j, weighted exp(-m (j - j_oldest)); reset() starts a new episode."""
+    import math
+
+    identity = Normalizer.from_stats("mean_std", {"mean": [0.0] * 7, "std": [1.0] * 7})
+    policy = FutureVLAPolicy(constant_student(), identity, execute_steps=1, temporal_ensemble=0.3)
+    horizon = 4  # tiny_student's chunk
+    gen = torch.Generator().manual_seed(0)
+    chunks = [torch.randn(2, horizon, 7, generator=gen) for _ in range(7)]
+    for t, chunk in enumerate(chunks):
+        acted = policy._act(chunk)
+        assert acted.shape == (2, 1, 7)
+        live = [j for j in range(t + 1) if t - j < horizon]
+        weights = [math.exp(-0.3 * (j - live[0])) for j in live]
+        expected = sum(w * chunks[j][:, t - j] for w, j in zip(weights, live)) / sum(weights)
+        torch.testing.assert_close(acted[:, 0], expected)
+    policy.reset()
+    torch.testing.assert_close(policy._act(chunks[3])[:, 0], chunks[3][:, 0])  # a new episode: its own first step
+
+
+def test_temporal_ensembling_acts_in_env_units_one_step_at_a_time_and_needs_execute_steps_1():
+    norm, mean, std = env_units()
+    policy = FutureVLAPolicy(constant_student(0.5), norm, execute_steps=1, temporal_ensemble=0.01)
+    obs = student_batch().select(keys.PIXELS, keys.INSTRUCTION)
+    for _ in range(3):  # a constant chunk: every mean of its predictions is the constant
+        torch.testing.assert_close(policy(obs.clone())["vla_action", "chunk"], (mean + 0.5 * std).expand(2, 1, 7))
+    with pytest.raises(ValueError, match="reset"):  # another batch size mid-episode
+        policy._act(torch.zeros(3, 4, 7))
+    with pytest.raises(ValueError, match="execute_steps=1"):
+        FutureVLAPolicy(constant_student(), norm, execute_steps=2, temporal_ensemble=0.01)
+    with pytest.raises(ValueError, match="finite"):
+        FutureVLAPolicy(constant_student(), norm, execute_steps=1, temporal_ensemble=float("nan"))
+
+
+def test_evaluate_refuses_temporal_ensembling_without_execute_steps_1():
+    from fvla_rl.collectors.evaluation import PolicyEvaluator
+    from fvla_rl.stages.evaluate import EvaluateConfig
+
+    with pytest.raises(ValueError, match="execute_steps=1"):
+        EvaluateConfig(temporal_ensemble=0.01)
+    with pytest.raises(ValueError, match="execute_steps=1"):
+        PolicyEvaluator({"PushCube-v1": [0]}, 64, 0, 8, temporal_ensemble=0.01)
+    assert EvaluateConfig(temporal_ensemble=0.01, execute_steps=1).temporal_ensemble == 0.01

@@ -143,6 +143,21 @@ def test_a_mixture_policy_acts_with_the_statistics_of_the_tasks_store(mixture_po
 
 
 @pytest.mark.slow
+def test_temporal_ensembling_acts_every_step_and_each_episode_starts_afresh(policy_dir, tmp_path):
+    """With ``temporal_ensemble`` the worker's cached policy is reset per episode: the second of two episodes equals
+    the same seed evaluated alone. Its actions are the ensemble's, not the newest chunk's first step."""
+    kw = dict(execute_steps=1, max_steps=12, videos_per_task=0)
+    both = evaluate(cfg(policy_dir, tmp_path / "both", temporal_ensemble=0.01, **kw))["tasks"]["PushCube-v1"]["runs"]
+    alone = evaluate(cfg(policy_dir, tmp_path / "alone", temporal_ensemble=0.01, seed=100001, episodes_per_task=1, **kw))
+    assert alone["tasks"]["PushCube-v1"]["runs"] == both[1:]
+    assert all(r["length"] == 12 or r["success"] for r in both)
+    plain = evaluate(cfg(policy_dir, tmp_path / "plain", **kw))["tasks"]["PushCube-v1"]["runs"]
+    assert [r["ret"] for r in plain] != [r["ret"] for r in both]
+    saved = json.loads((tmp_path / "both" / "evaluate" / "default" / "results.json").read_text())
+    assert saved["config"]["temporal_ensemble"] == 0.01 and saved["config"]["execute_steps"] == 1
+
+
+@pytest.mark.slow
 def test_the_episode_limit_reaches_the_env_and_is_recorded(policy_dir, tmp_path):
     """``max_steps`` is the env's time limit: a random-weight policy never succeeds, so every episode runs to it.
     At 100 the episodes run past ManiSkill's registered 50 (the limit was once silently dropped), and every
