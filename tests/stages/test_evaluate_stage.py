@@ -148,7 +148,9 @@ def test_temporal_ensembling_acts_every_step_and_each_episode_starts_afresh(poli
     the same seed evaluated alone. Its actions are the ensemble's, not the newest chunk's first step."""
     kw = dict(execute_steps=1, max_steps=12, videos_per_task=0)
     both = evaluate(cfg(policy_dir, tmp_path / "both", temporal_ensemble=0.01, **kw))["tasks"]["PushCube-v1"]["runs"]
-    alone = evaluate(cfg(policy_dir, tmp_path / "alone", temporal_ensemble=0.01, seed=100001, episodes_per_task=1, **kw))
+    alone = evaluate(
+        cfg(policy_dir, tmp_path / "alone", temporal_ensemble=0.01, seed=100001, episodes_per_task=1, **kw)
+    )
     assert alone["tasks"]["PushCube-v1"]["runs"] == both[1:]
     assert all(r["length"] == 12 or r["success"] for r in both)
     plain = evaluate(cfg(policy_dir, tmp_path / "plain", **kw))["tasks"]["PushCube-v1"]["runs"]
