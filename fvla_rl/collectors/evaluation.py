@@ -241,12 +241,9 @@ class PolicyEvaluator:
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps must be >= 1 (or null for the imitation limit), got {max_steps}")
         from fvla_rl.envs.maniskill import imitation_limit, render_settings
+        from fvla_rl.models.policy import check_temporal_ensemble
 
-        if temporal_ensemble is not None and execute_steps != 1:
-            raise ValueError(
-                f"temporal_ensemble replans at every env step: set execute_steps=1 (got {execute_steps}), or "
-                "temporal_ensemble=null"
-            )
+        check_temporal_ensemble(execute_steps, temporal_ensemble)
         self.seeds, self.execute_steps, self.normalizer_store = seeds, execute_steps, normalizer_store
         self.temporal_ensemble = temporal_ensemble
         # the episode limit of each task: max_steps, else the imitation limit (100 for PushCube / PickCube)

@@ -46,6 +46,16 @@ POLICY_MODELS: dict[str, type] = {StudentVLA.KIND: StudentVLA, ReferencePolicyNe
 POLICY_KINDS = tuple(POLICY_MODELS)
 
 
+def check_temporal_ensemble(execute_steps: int, temporal_ensemble: float | None) -> None:
+    """Refuse a ``temporal_ensemble`` the policy cannot act with (evaluate checks it before any worker starts)."""
+    if temporal_ensemble is not None and (execute_steps != 1 or not math.isfinite(temporal_ensemble)):
+        raise ValueError(
+            f"temporal_ensemble (ACT's m, a finite number, e.g. 0.01) replans at every env step: it needs "
+            f"execute_steps=1, got execute_steps={execute_steps} and temporal_ensemble={temporal_ensemble} "
+            "(or temporal_ensemble=null)"
+        )
+
+
 class FutureVLAPolicy(VLAWrapperBase):
     def __init__(
         self,
@@ -61,11 +71,7 @@ class FutureVLAPolicy(VLAWrapperBase):
         k = head.horizon if execute_steps is None else int(execute_steps)
         if not 1 <= k <= head.horizon:
             raise ValueError(f"execute_steps must be in 1..{head.horizon} (the chunk length), got {execute_steps}")
-        if temporal_ensemble is not None and (k != 1 or not math.isfinite(temporal_ensemble)):
-            raise ValueError(
-                f"temporal_ensemble (ACT's m, a finite number, e.g. 0.01) replans at every step: it needs "
-                f"execute_steps=1, got execute_steps={k} and temporal_ensemble={temporal_ensemble}"
-            )
+        check_temporal_ensemble(k, temporal_ensemble)
         super().__init__(
             model=student,
             action_dim=head.action_dim,

@@ -48,7 +48,7 @@ class EvaluateConfig:
     allow_seed_overlap: bool = False
     execute_steps: int = 8
     # ACT's temporal ensembling (its m, e.g. 0.01): replan every step (needs execute_steps=1) and act with the weighted
-    # mean of the last 16 chunks' predictions of that step; None: off
+    # mean of the last H chunks' predictions of that step (H: the chunk, 16); None: off
     temporal_ensemble: float | None = None
     # the episode limit; None: the imitation limit (100 for PushCube / PickCube; envs.maniskill.imitation_limit)
     max_steps: int | None = None
@@ -69,11 +69,9 @@ class EvaluateConfig:
     def __post_init__(self):
         if self.episodes_per_task < 1 or self.execute_steps < 1 or self.workers < 0:
             raise ValueError("episodes_per_task and execute_steps must be >= 1 and workers >= 0")
-        if self.temporal_ensemble is not None and self.execute_steps != 1:
-            raise ValueError(
-                f"temporal_ensemble replans at every env step: add execute_steps=1 (got {self.execute_steps}), or "
-                "drop temporal_ensemble"
-            )
+        from fvla_rl.models.policy import check_temporal_ensemble
+
+        check_temporal_ensemble(self.execute_steps, self.temporal_ensemble)
 
 
 def evaluate(cfg: EvaluateConfig, evaluators: dict | None = None) -> dict:
